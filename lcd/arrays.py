@@ -1,0 +1,75 @@
+"""NDArray wire format shared by the REST API and the SDK (numpy only).
+
+JSON form: ``{"dtype": "float32", "shape": [N, D], "b64": "<base64 of little-endian C-order bytes>"}``.
+Nested lists (``[[0.1, 0.2], ...]``) are accepted on input for small arrays.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+from typing import Any
+
+import numpy as np
+
+DTYPES = ("float32", "float64", "float16", "uint8", "uint16", "int32", "int64", "bool")
+
+
+class ArrayFormatError(ValueError):
+    """An NDArray payload that cannot be decoded; the message says what was wrong."""
+
+
+def encode(array: np.ndarray) -> dict[str, Any]:
+    """numpy array -> ``{"dtype", "shape", "b64"}`` (little-endian, C order)."""
+    array = np.asarray(array)
+    if array.dtype.name not in DTYPES:
+        raise ArrayFormatError(f"dtype {array.dtype.name} is not supported; use one of {', '.join(DTYPES)}")
+    data = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
+    return {"dtype": array.dtype.name, "shape": list(array.shape), "b64": base64.b64encode(data.tobytes()).decode("ascii")}
+
+
+def decode(payload: Any, name: str = "array") -> np.ndarray:
+    """``{"dtype", "shape", "b64"}`` or nested lists -> numpy array (native byte order).
+
+    Raises:
+        ArrayFormatError: naming ``name`` and what was wrong (bad base64, size mismatch, ...).
+    """
+    if isinstance(payload, (list, tuple)):
+        try:
+            array = np.asarray(payload)
+        except ValueError as exc:  # ragged lists
+            raise ArrayFormatError(f"{name}: nested lists are not a rectangular array ({exc})") from None
+        if array.dtype == object or array.dtype.kind not in "biuf":
+            raise ArrayFormatError(f"{name}: nested lists must hold numbers only")
+        return array
+    if not isinstance(payload, dict):
+        raise ArrayFormatError(f"{name}: expected an NDArray object {{dtype, shape, b64}} or nested lists, got {type(payload).__name__}")
+    unknown = set(payload) - {"dtype", "shape", "b64"}
+    if unknown:
+        raise ArrayFormatError(f"{name}: unknown fields {sorted(unknown)}; an NDArray has dtype, shape and b64")
+    missing = {"dtype", "shape", "b64"} - set(payload)
+    if missing:
+        raise ArrayFormatError(f"{name}: missing fields {sorted(missing)}")
+    dtype, shape, b64 = payload["dtype"], payload["shape"], payload["b64"]
+    if dtype not in DTYPES:
+        raise ArrayFormatError(f"{name}: dtype {dtype!r} is not supported; use one of {', '.join(DTYPES)}")
+    if not isinstance(shape, (list, tuple)) or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+        raise ArrayFormatError(f"{name}: shape must be a list of non-negative integers, got {shape!r}")
+    if not isinstance(b64, str):
+        raise ArrayFormatError(f"{name}: b64 must be a base64 string")
+    try:
+        raw = base64.b64decode(b64, validate=True)
+    except (binascii.Error, ValueError):
+        raise ArrayFormatError(f"{name}: b64 is not valid base64") from None
+    return from_bytes(raw, dtype, shape, name)
+
+
+def from_bytes(raw: bytes, dtype: str, shape: list[int] | tuple[int, ...], name: str = "array") -> np.ndarray:
+    """Little-endian C-order bytes -> numpy array of ``shape``; checks the byte count."""
+    if dtype not in DTYPES:
+        raise ArrayFormatError(f"{name}: dtype {dtype!r} is not supported; use one of {', '.join(DTYPES)}")
+    dt = np.dtype(dtype).newbyteorder("<")
+    expected = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if len(raw) != expected:
+        raise ArrayFormatError(f"{name}: {len(raw)} bytes do not fit shape {list(shape)} of {dtype} ({expected} bytes expected)")
+    return np.frombuffer(raw, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=False)
