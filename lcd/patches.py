@@ -1,0 +1,318 @@
+"""2D and 3D patch extraction with the conventions of the official 2D-3D Match dataset.
+
+- 3D patch around a world point p: the points inside the axis-aligned cube
+  ``|x - p|_inf <= radius`` (world axes, radius 0.15 m), resampled to exactly
+  ``num_points`` (1024), xyz -> (xyz - p) / radius, rgb in [0, 1]: (1024, 6) float32.
+  Resampling: n >= num_points points -> a random subset without replacement;
+  fewer -> all n points plus num_points - n random duplicates (with replacement),
+  so no measured point is dropped. Below ``min_points`` the patch is invalid.
+- 2D patch around pixel (u, v) at depth z: the cube's 8 corners p +- radius along the
+  CAMERA axes of the viewing frame (so the box depends on the view only through z),
+  projected; their bounding box (rounded to pixels, inclusive) is cropped and resized
+  to 64x64 (INTER_AREA when shrinking, INTER_LINEAR when enlarging), RGB float32 in
+  [0, 1], NHWC. Without depth, a square of ``patch_size_px`` pixels centred on (u, v).
+  A box that leaves the image, or a corner behind the camera, makes the patch invalid
+  (it is never clamped).
+
+Invalid patches are all zeros with ``valid[k] == False``. Everything is numpy, scipy and
+OpenCV; the server reuses it, so there is no torch here.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from lcd import NUM_POINTS, PATCH_SIZE, RADIUS
+from lcd.geometry import Intrinsics, backproject, backproject_pixels, rigid_inverse, transform
+
+MIN_POINTS = 32  # default: fewer measured points than this and a 3D patch is invalid
+
+# Unit cube corners, in the order of the official script (x slowest, z fastest).
+_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+
+
+def _check(arr: np.ndarray, shape: tuple, name: str) -> np.ndarray:
+    arr = np.asarray(arr)
+    ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
+    if not ok:
+        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
+    return arr
+
+
+def cube_corners(centers: np.ndarray, radius: float = RADIUS) -> np.ndarray:
+    """(K, 3) centres -> (K, 8, 3) corners of the axis-aligned cubes of half side radius."""
+    centers = _check(centers, (None, 3), "centers").astype(np.float64)
+    return centers[:, None, :] + radius * _CORNERS[None]
+
+
+def resample_indices(n: int, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices into n points giving exactly num_points: a subset if n >= num_points, else all plus duplicates."""
+    if n <= 0:
+        raise ValueError("cannot resample an empty point set")
+    if n >= num_points:
+        return rng.choice(n, num_points, replace=False)
+    return np.concatenate([np.arange(n), rng.integers(0, n, num_points - n)])
+
+
+def _normalise(points: np.ndarray, center: np.ndarray, radius: float, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    idx = resample_indices(len(points), num_points, rng)
+    out = points[idx].astype(np.float32)
+    out[:, :3] = ((points[idx, :3] - center) / radius).astype(np.float32)
+    return out
+
+
+def _check_cloud(cloud: np.ndarray) -> np.ndarray:
+    cloud = _check(cloud, (None, 6), "cloud")
+    if len(cloud) and (cloud[:, 3:].min() < 0 or cloud[:, 3:].max() > 1):
+        raise ValueError(f"cloud rgb must lie in [0, 1], got [{cloud[:, 3:].min()}, {cloud[:, 3:].max()}] (uint8 colours? divide by 255)")
+    return cloud
+
+
+class CloudPatcher:
+    """3D patches from a coloured point cloud through a KD-tree.
+
+    cloud: (M, 6) xyz (metres, any frame) + rgb in [0, 1].
+    """
+
+    def __init__(self, cloud: np.ndarray, leafsize: int = 32):
+        self.cloud = np.ascontiguousarray(_check_cloud(cloud), dtype=np.float64)
+        if not len(self.cloud):
+            raise ValueError("cloud is empty")
+        self.tree = cKDTree(self.cloud[:, :3], leafsize=leafsize)
+
+    def __len__(self) -> int:
+        return len(self.cloud)
+
+    def patches(
+        self,
+        centers: np.ndarray,
+        rng: np.random.Generator,
+        radius: float = RADIUS,
+        num_points: int = NUM_POINTS,
+        min_points: int = MIN_POINTS,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Cube patches around centers (K, 3).
+
+        Returns patches (K, num_points, 6) float32 and valid (K,) bool.
+        """
+        centers = _check(centers, (None, 3), "centers").astype(np.float64)
+        out = np.zeros((len(centers), num_points, 6), np.float32)
+        valid = np.zeros(len(centers), bool)
+        if not len(centers):
+            return out, valid
+        # p=inf makes the ball a cube: exactly the official |x - p|_inf <= r membership.
+        balls = self.tree.query_ball_point(centers, r=radius, p=np.inf, return_sorted=True)
+        for k, idx in enumerate(balls):
+            if len(idx) >= max(min_points, 1):
+                out[k] = _normalise(self.cloud[idx], centers[k], radius, num_points, rng)
+                valid[k] = True
+        return out, valid
+
+
+def cloud_from_frame(frame, stride: int = 1, max_depth: float | None = None) -> np.ndarray:
+    """Back-project a frame's valid depth pixels to world points.
+
+    frame: an :class:`lcd.scans.Frame`; stride: keep every stride-th row and column.
+    Returns (M, 6) float32: world xyz in metres + rgb in [0, 1].
+    """
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    pts = backproject(frame.depth, frame.intrinsics)[::stride, ::stride]
+    rgb = frame.color[::stride, ::stride]
+    z = pts[..., 2]
+    mask = z > 0
+    if max_depth is not None:
+        mask &= z <= max_depth
+    world = transform(frame.pose, pts[mask])
+    return np.concatenate([world, rgb[mask].astype(np.float64) / 255.0], axis=1).astype(np.float32)
+
+
+def depth_footprint(T_wc: np.ndarray, intr: Intrinsics, corners_world: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Pixel box [x0, y0, x1, y1] (inclusive) covering the projection of 8 world corners, and whether it fits the image.
+
+    Any point inside the cube projects inside this box (the projection of a convex body
+    lies in the hull of its corners) as long as every corner is in front of the camera;
+    otherwise the box is the whole image and fits is False.
+    """
+    cam = transform(T_wc, corners_world)
+    full = np.array([0, 0, intr.width - 1, intr.height - 1])
+    if (cam[:, 2] <= 0).any():
+        return full, False
+    u = intr.fx * cam[:, 0] / cam[:, 2] + intr.cx
+    v = intr.fy * cam[:, 1] / cam[:, 2] + intr.cy
+    box = np.array([np.floor(u.min() + 0.5), np.floor(v.min() + 0.5), np.floor(u.max() + 0.5), np.floor(v.max() + 0.5)]).astype(int)
+    fits = bool(box[0] >= 0 and box[1] >= 0 and box[2] < intr.width and box[3] < intr.height)
+    return np.clip(box, 0, [full[2], full[3], full[2], full[3]]), fits
+
+
+def point_patches_from_depth(
+    frame,
+    centers_world: np.ndarray,
+    rng: np.random.Generator,
+    radius: float = RADIUS,
+    num_points: int = NUM_POINTS,
+    min_points: int = MIN_POINTS,
+    require_inside: bool = True,
+) -> tuple[np.ndarray, np.ndarray]:
+    """3D patches of world points from one depth frame (only that view's pixels).
+
+    frame: an :class:`lcd.scans.Frame` (finite pose); centers_world: (K, 3) metres.
+    Only the pixels in each cube's image footprint are back-projected. With
+    require_inside (the official rule) a cube whose footprint leaves the image, so
+    that the view would cut the patch, is invalid.
+    Returns patches (K, num_points, 6) float32 and valid (K,) bool.
+    """
+    centers = _check(centers_world, (None, 3), "centers_world").astype(np.float64)
+    if not np.isfinite(frame.pose).all():
+        raise ValueError(f"frame {frame.name} has a non-finite pose")
+    intr = frame.intrinsics
+    T_wc = rigid_inverse(frame.pose)
+    out = np.zeros((len(centers), num_points, 6), np.float32)
+    valid = np.zeros(len(centers), bool)
+    corners = cube_corners(centers, radius)
+    for k in range(len(centers)):
+        (x0, y0, x1, y1), fits = depth_footprint(T_wc, intr, corners[k])
+        if require_inside and not fits:
+            continue
+        z = frame.depth[y0 : y1 + 1, x0 : x1 + 1].astype(np.float64)
+        vv, uu = np.nonzero(z > 0)
+        if len(vv) < min_points:
+            continue
+        zz = z[vv, uu]
+        cam = backproject_pixels(np.stack([uu + x0, vv + y0], axis=1), zz, intr)
+        world = transform(frame.pose, cam)
+        inside = (np.abs(world - centers[k]) <= radius).all(axis=1)
+        if inside.sum() < max(min_points, 1):
+            continue
+        rgb = frame.color[vv[inside] + y0, uu[inside] + x0].astype(np.float64) / 255.0
+        pts = np.concatenate([world[inside], rgb], axis=1)
+        out[k] = _normalise(pts, centers[k], radius, num_points, rng)
+        valid[k] = True
+    return out, valid
+
+
+def point_patch_from_depth(frame, center_world: np.ndarray, rng: np.random.Generator, **kwargs) -> tuple[np.ndarray, bool]:
+    """One 3D patch: center_world (3,) -> patch (num_points, 6) float32, valid bool. See point_patches_from_depth."""
+    center = _check(center_world, (3,), "center_world")
+    patches, valid = point_patches_from_depth(frame, center[None], rng, **kwargs)
+    return patches[0], bool(valid[0])
+
+
+def image_boxes(
+    uv: np.ndarray,
+    image_size: tuple[int, int],
+    depth: np.ndarray | None = None,
+    intrinsics: Intrinsics | None = None,
+    patch_size_px: float | None = None,
+    radius: float = RADIUS,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel boxes of 2D patches.
+
+    uv: (K, 2) pixel coordinates; image_size: (height, width); depth: (K,) metres of the
+    keypoints (with intrinsics) or None (then patch_size_px is the box side in pixels).
+    Returns boxes (K, 4) int64 [x0, y0, x1, y1], inclusive, and valid (K,) bool.
+    """
+    uv = _check(uv, (None, 2), "uv").astype(np.float64)
+    height, width = image_size
+    K = len(uv)
+    if depth is not None:
+        if intrinsics is None:
+            raise ValueError("image patches from depth need the camera intrinsics")
+        z = _check(depth, (K,), "depth").astype(np.float64)
+        front = np.isfinite(z) & (z - radius > 0)
+        zs = np.where(front, z, 1.0)
+        x = (uv[:, 0] - intrinsics.cx) * zs / intrinsics.fx
+        y = (uv[:, 1] - intrinsics.cy) * zs / intrinsics.fy
+        corners = np.stack([x, y, zs], axis=1)[:, None, :] + radius * _CORNERS[None]
+        cu = intrinsics.fx * corners[..., 0] / corners[..., 2] + intrinsics.cx
+        cv = intrinsics.fy * corners[..., 1] / corners[..., 2] + intrinsics.cy
+        lo = np.stack([cu.min(1), cv.min(1)], axis=1)
+        hi = np.stack([cu.max(1), cv.max(1)], axis=1)
+    else:
+        if patch_size_px is None or patch_size_px < 1:
+            raise ValueError(f"image patches without depth need patch_size_px >= 1, got {patch_size_px}")
+        front = np.ones(K, bool)
+        # A side of s pixels centred on u covers the pixel centres u - (s - 1) / 2 ... u + (s - 1) / 2.
+        half = (float(patch_size_px) - 1.0) / 2.0
+        lo, hi = uv - half, uv + half
+    with np.errstate(invalid="ignore"):
+        boxes_f = np.floor(np.concatenate([lo, hi], axis=1) + 0.5)
+        finite = np.isfinite(boxes_f).all(axis=1)
+        boxes = np.where(finite[:, None], boxes_f, -1).astype(np.int64)
+    valid = front & finite & (boxes[:, 0] >= 0) & (boxes[:, 1] >= 0) & (boxes[:, 2] < width) & (boxes[:, 3] < height)
+    valid &= (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
+    return boxes, valid
+
+
+def crop_resize(color: np.ndarray, box: np.ndarray, out_size: int = PATCH_SIZE) -> np.ndarray:
+    """Crop an inclusive box [x0, y0, x1, y1] of an (H, W, 3) uint8 image -> (out_size, out_size, 3) float32 in [0, 1]."""
+    x0, y0, x1, y1 = (int(b) for b in box)
+    crop = color[y0 : y1 + 1, x0 : x1 + 1]
+    shrink = crop.shape[0] > out_size or crop.shape[1] > out_size
+    resized = cv2.resize(crop, (out_size, out_size), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return resized.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+def image_patches(
+    color: np.ndarray,
+    uv: np.ndarray,
+    depth: np.ndarray | None = None,
+    intrinsics: Intrinsics | None = None,
+    patch_size_px: float | None = None,
+    radius: float = RADIUS,
+    out_size: int = PATCH_SIZE,
+) -> tuple[np.ndarray, np.ndarray]:
+    """2D patches around pixels.
+
+    color: (H, W, 3) uint8 RGB; uv: (K, 2) pixels (u = column, v = row); depth: (K,)
+    metres with intrinsics, or None with patch_size_px.
+    Returns patches (K, out_size, out_size, 3) float32 in [0, 1] (NHWC) and valid (K,) bool.
+    """
+    color = _check(color, (None, None, 3), "color")
+    if color.dtype != np.uint8:
+        raise ValueError(f"color must be uint8 RGB, got {color.dtype}")
+    if intrinsics is not None and color.shape[:2] != (intrinsics.height, intrinsics.width):
+        raise ValueError(f"color is {color.shape[1]}x{color.shape[0]} but the intrinsics say {intrinsics.width}x{intrinsics.height}")
+    boxes, valid = image_boxes(uv, color.shape[:2], depth, intrinsics, patch_size_px, radius)
+    out = np.zeros((len(boxes), out_size, out_size, 3), np.float32)
+    for k in np.flatnonzero(valid):
+        out[k] = crop_resize(color, boxes[k], out_size)
+    return out, valid
+
+
+def voxel_keypoints(cloud: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Uniformly spaced keypoints: the centroid of the points in each occupied voxel.
+
+    cloud: (M, 3) or (M, 6) (only xyz is used). Returns (K, 3) float64, ordered by voxel index.
+    """
+    cloud = np.asarray(cloud)
+    if cloud.ndim != 2 or cloud.shape[1] not in (3, 6):
+        raise ValueError(f"cloud must have shape (M, 3) or (M, 6), got {cloud.shape}")
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+    xyz = cloud[:, :3].astype(np.float64)
+    if not len(xyz):
+        return np.zeros((0, 3))
+    keys = np.floor(xyz / voxel_size).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, xyz)
+    return sums / counts[:, None]
+
+
+def grid_keypoints(height: int, width: int, step_px: int, margin_px: int | None = None) -> np.ndarray:
+    """A regular grid of pixels (u, v), row-major, starting margin_px (default step_px // 2) from the border.
+
+    Returns (K, 2) float64 with u = column, v = row.
+    """
+    if step_px < 1:
+        raise ValueError(f"step_px must be >= 1, got {step_px}")
+    m = step_px // 2 if margin_px is None else margin_px
+    us = np.arange(m, width - m, step_px)
+    vs = np.arange(m, height - m, step_px)
+    vv, uu = np.meshgrid(vs, us, indexing="ij")
+    return np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)

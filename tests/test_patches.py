@@ -1,0 +1,290 @@
+import cv2
+import numpy as np
+import pytest
+
+from lcd.geometry import Intrinsics, backproject_pixels, rigid_inverse, transform
+from lcd.patches import (
+    CloudPatcher,
+    cloud_from_frame,
+    cube_corners,
+    grid_keypoints,
+    image_boxes,
+    image_patches,
+    point_patch_from_depth,
+    point_patches_from_depth,
+    resample_indices,
+    voxel_keypoints,
+)
+
+INTR = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+
+
+def random_cloud(rng, n: int, extent: float = 1.0) -> np.ndarray:
+    return np.concatenate([rng.uniform(-extent / 2, extent / 2, (n, 3)), rng.uniform(0, 1, (n, 3))], axis=1)
+
+
+def rows(a: np.ndarray, decimals: int = 5) -> set:
+    return set(map(tuple, np.round(a, decimals)))
+
+
+class TestCubeCorners:
+    def test_extent(self):
+        c = cube_corners(np.array([[1.0, 2.0, 3.0]]), 0.15)
+        assert c.shape == (1, 8, 3)
+        np.testing.assert_allclose(c.min(1), [[0.85, 1.85, 2.85]])
+        np.testing.assert_allclose(c.max(1), [[1.15, 2.15, 3.15]])
+        assert len(rows(c[0])) == 8
+
+
+class TestResampleIndices:
+    def test_subset_without_replacement(self):
+        idx = resample_indices(5000, 1024, np.random.default_rng(0))
+        assert idx.shape == (1024,) and len(np.unique(idx)) == 1024 and idx.max() < 5000
+
+    def test_all_points_kept_when_few(self):
+        idx = resample_indices(100, 1024, np.random.default_rng(0))
+        assert idx.shape == (1024,) and set(idx.tolist()) == set(range(100))
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="empty"):
+            resample_indices(0, 1024, np.random.default_rng(0))
+
+
+class TestCloudPatcher:
+    def test_shape_dtype_range(self):
+        rng = np.random.default_rng(0)
+        patcher = CloudPatcher(random_cloud(rng, 50_000, 2.0))
+        patches, valid = patcher.patches(rng.uniform(-0.5, 0.5, (10, 3)), rng)
+        assert patches.shape == (10, 1024, 6) and patches.dtype == np.float32 and valid.dtype == bool
+        assert valid.all()
+        assert np.abs(patches[..., :3]).max() <= 1.0 and patches[..., 3:].min() >= 0 and patches[..., 3:].max() <= 1
+
+    @pytest.mark.parametrize("n_cloud", [20_000, 200_000])  # about 540 and 5400 points per cube
+    def test_cube_membership_brute_force(self, n_cloud):
+        rng = np.random.default_rng(1)
+        cloud = random_cloud(rng, n_cloud)
+        centers = rng.uniform(-0.3, 0.3, (5, 3))
+        patches, valid = CloudPatcher(cloud).patches(centers, rng)
+        assert valid.all()
+        for p, c in zip(patches, centers):
+            inside = cloud[(np.abs(cloud[:, :3] - c) <= 0.15).all(axis=1)]
+            want = np.concatenate([(inside[:, :3] - c) / 0.15, inside[:, 3:]], axis=1)
+            got = rows(p)
+            if len(inside) < 1024:  # every point, plus duplicates
+                assert got == rows(want.astype(np.float32))
+            else:  # a subset of distinct points
+                assert len(got) == 1024 and got <= rows(want.astype(np.float32))
+
+    def test_normalisation_inverts(self):
+        rng = np.random.default_rng(2)
+        cloud = random_cloud(rng, 30_000)
+        center = np.array([0.1, -0.05, 0.2])
+        patches, _ = CloudPatcher(cloud).patches(center[None], rng)
+        world = patches[0, :, :3].astype(np.float64) * 0.15 + center
+        dist, _ = CloudPatcher(cloud).tree.query(world)
+        assert dist.max() < 1e-6
+
+    def test_invalid_below_min_points(self):
+        rng = np.random.default_rng(3)
+        cloud = random_cloud(rng, 1000)
+        patches, valid = CloudPatcher(cloud).patches(np.array([[0.0, 0, 0], [5.0, 5, 5]]), rng, min_points=10)
+        assert valid.tolist() == [True, False] and not patches[1].any()
+        _, valid = CloudPatcher(cloud).patches(np.zeros((1, 3)), rng, min_points=10_000)
+        assert not valid[0]
+
+    def test_deterministic_for_rng(self):
+        cloud = random_cloud(np.random.default_rng(4), 40_000)
+        centers = np.zeros((3, 3))
+        a, _ = CloudPatcher(cloud).patches(centers, np.random.default_rng(7))
+        b, _ = CloudPatcher(cloud).patches(centers, np.random.default_rng(7))
+        assert np.array_equal(a, b)
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match=r"cloud must have shape \(N, 6\)"):
+            CloudPatcher(np.zeros((10, 3)))
+        with pytest.raises(ValueError, match="divide by 255"):
+            CloudPatcher(np.full((10, 6), 200.0))
+        with pytest.raises(ValueError, match=r"centers must have shape \(N, 3\)"):
+            CloudPatcher(random_cloud(np.random.default_rng(0), 10)).patches(np.zeros(3), np.random.default_rng(0))
+
+
+class TestCloudFromFrame:
+    def test_points_on_surfaces(self, synthetic_scene):
+        frame = synthetic_scene.frame(3)
+        cloud = cloud_from_frame(frame)
+        h, w = frame.depth.shape
+        assert cloud.shape == (h * w, 6) and cloud.dtype == np.float32
+        np.testing.assert_allclose(cloud[:, 3:], frame.color.reshape(-1, 3) / 255.0, atol=1e-6)
+        # every point lies at the depth the scene ray-casts along its own ray
+        pts = cloud[::97, :3].astype(np.float64)
+        z = transform(rigid_inverse(frame.pose), pts)[:, 2]
+        np.testing.assert_allclose(synthetic_scene.first_hit_depth(3, pts), z, atol=1e-4)
+
+    def test_stride(self, synthetic_scene):
+        cloud = cloud_from_frame(synthetic_scene.frame(0), stride=4)
+        assert cloud.shape == (60 * 80, 6)
+
+
+class TestPointPatchesFromDepth:
+    def lifted(self, frame, pixels):
+        uv = np.array(pixels, np.float64)
+        z = frame.depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+        return transform(frame.pose, backproject_pixels(uv, z, frame.intrinsics))
+
+    def test_all_view_points_in_cube(self, synthetic_scene):
+        frame = synthetic_scene.frame(5)
+        centers = self.lifted(frame, [[160, 120], [100, 150], [220, 60]])
+        # more slots than points: every point of the cube appears, so the set is comparable
+        patches, valid = point_patches_from_depth(frame, centers, np.random.default_rng(0), num_points=20_000)
+        assert valid.all()
+        h, w = frame.depth.shape
+        vv, uu = np.mgrid[:h, :w]
+        world = transform(frame.pose, backproject_pixels(np.stack([uu.ravel(), vv.ravel()], 1), frame.depth.ravel(), frame.intrinsics))
+        rgb = frame.color.reshape(-1, 3) / 255.0
+        for p, c in zip(patches, centers):
+            inside = (np.abs(world - c) <= 0.15).all(axis=1)
+            want = np.concatenate([(world[inside] - c) / 0.15, rgb[inside]], axis=1).astype(np.float32)
+            assert rows(p) == rows(want)
+
+    def test_agrees_with_cloud_patcher(self, synthetic_scene):
+        frame = synthetic_scene.frame(5)
+        centers = self.lifted(frame, [[160, 120], [100, 150]])
+        a, _ = point_patches_from_depth(frame, centers, np.random.default_rng(0), num_points=20_000)
+        b, _ = CloudPatcher(cloud_from_frame(frame)).patches(centers, np.random.default_rng(0), num_points=20_000)
+        for pa, pb in zip(a, b):
+            na, nb = len(rows(pa, 4)), len(rows(pb, 4))
+            assert abs(na - nb) <= 0.01 * na  # float32 cloud vs float64 lift: only boundary points may differ
+
+    def test_shape_and_single(self, synthetic_scene):
+        frame = synthetic_scene.frame(5)
+        c = self.lifted(frame, [[160, 120]])[0]
+        patch, ok = point_patch_from_depth(frame, c, np.random.default_rng(0))
+        assert ok and patch.shape == (1024, 6) and patch.dtype == np.float32
+        assert np.abs(patch[:, :3]).max() <= 1.0 and 0 <= patch[:, 3:].min() and patch[:, 3:].max() <= 1
+
+    def test_footprint_leaving_image_is_invalid(self, synthetic_scene):
+        frame = synthetic_scene.frame(5)
+        c = self.lifted(frame, [[2, 120]])[0]
+        patch, ok = point_patch_from_depth(frame, c, np.random.default_rng(0))
+        assert not ok and not patch.any()
+        _, ok = point_patch_from_depth(frame, c, np.random.default_rng(0), require_inside=False)
+        assert ok  # the truncated patch, when asked for
+
+    def test_exception(self, synthetic_scene):
+        frame = synthetic_scene.frame(0)
+        frame.pose = np.full((4, 4), np.nan)
+        with pytest.raises(ValueError, match="non-finite pose"):
+            point_patches_from_depth(frame, np.zeros((1, 3)), np.random.default_rng(0))
+        with pytest.raises(ValueError, match=r"center_world must have shape \(3\)"):
+            point_patch_from_depth(synthetic_scene.frame(0), np.zeros(2), np.random.default_rng(0))
+
+
+class TestImageBoxes:
+    def test_box_geometry_straight_ahead(self):
+        boxes, valid = image_boxes(np.array([[320.0, 240.0]]), (480, 640), np.array([1.5]), INTR)
+        # near face at z = 1.35: half side 500 * 0.15 / 1.35 = 55.6 px
+        assert valid[0] and boxes[0].tolist() == [264, 184, 376, 296]
+
+    def test_centre_offset_bound(self):
+        # The box of the 8 projected corners is not centred on the keypoint off-axis; the
+        # offset is at most fx * r^2 (z + |x|) / (z (z^2 - r^2)) (perspective), plus rounding.
+        rng = np.random.default_rng(0)
+        uv = rng.uniform([150, 150], [490, 330], (200, 2))
+        z = rng.uniform(0.8, 4.0, 200)
+        boxes, valid = image_boxes(uv, (480, 640), z, INTR)
+        assert valid.all()
+        centre = (boxes[:, :2] + boxes[:, 2:]) / 2
+        x = np.abs(uv - [320, 240]) * z[:, None] / 500
+        bound = 500 * 0.15**2 * (z[:, None] + x) / (z[:, None] * (z[:, None] ** 2 - 0.15**2)) + 1.0
+        assert (np.abs(centre - uv) <= bound).all()
+        assert ((boxes[:, :2] <= uv) & (uv <= boxes[:, 2:])).all()
+
+    def test_invalid_at_border_not_clamped(self):
+        boxes, valid = image_boxes(np.array([[30.0, 240.0], [320.0, 470.0], [320.0, 240.0]]), (480, 640), np.array([1.5, 1.5, 1.5]), INTR)
+        assert valid.tolist() == [False, False, True]
+        assert boxes[0, 0] < 0 and boxes[1, 3] >= 480  # reported as they are, not clamped
+
+    def test_behind_camera(self):
+        _, valid = image_boxes(np.array([[320.0, 240.0]] * 2), (480, 640), np.array([0.1, np.nan]), INTR)
+        assert not valid.any()  # the near face would be behind the camera / no depth
+
+    def test_patch_size_px(self):
+        boxes, valid = image_boxes(np.array([[100.0, 50.0], [10.0, 50.0]]), (480, 640), patch_size_px=32)
+        assert valid.tolist() == [True, False]
+        assert boxes[0].tolist() == [85, 35, 116, 66] and boxes[0, 2] - boxes[0, 0] + 1 == 32
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="intrinsics"):
+            image_boxes(np.zeros((1, 2)), (480, 640), np.ones(1))
+        with pytest.raises(ValueError, match="patch_size_px"):
+            image_boxes(np.zeros((1, 2)), (480, 640))
+        with pytest.raises(ValueError, match=r"depth must have shape \(2\)"):
+            image_boxes(np.zeros((2, 2)), (480, 640), np.ones(3), INTR)
+
+
+class TestImagePatches:
+    def test_shape_and_content(self):
+        rng = np.random.default_rng(0)
+        img = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+        uv = np.array([[320.0, 240.0], [5.0, 5.0]])
+        patches, valid = image_patches(img, uv, np.array([1.5, 1.5]), INTR)
+        assert patches.shape == (2, 64, 64, 3) and patches.dtype == np.float32 and valid.tolist() == [True, False]
+        assert not patches[1].any()
+        want = cv2.resize(img[184:297, 264:377], (64, 64), interpolation=cv2.INTER_AREA) / 255.0
+        np.testing.assert_allclose(patches[0], want, atol=1e-6)
+
+    def test_enlarging_uses_linear(self):
+        rng = np.random.default_rng(1)
+        img = rng.integers(0, 256, (100, 100, 3), dtype=np.uint8)
+        patches, valid = image_patches(img, np.array([[50.0, 50.0]]), patch_size_px=16)
+        # 16 pixels centred on 50 cover the centres 42.5 ... 57.5: rounded, pixels 43 ... 58
+        want = cv2.resize(img[43:59, 43:59], (64, 64), interpolation=cv2.INTER_LINEAR) / 255.0
+        assert valid[0]
+        np.testing.assert_allclose(patches[0], want, atol=1e-6)
+
+    def test_out_size(self):
+        img = np.zeros((100, 100, 3), np.uint8)
+        patches, _ = image_patches(img, np.array([[50.0, 50.0]]), patch_size_px=20, out_size=32)
+        assert patches.shape == (1, 32, 32, 3)
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="uint8"):
+            image_patches(np.zeros((480, 640, 3), np.float32), np.zeros((1, 2)), patch_size_px=8)
+        with pytest.raises(ValueError, match=r"color must have shape \(N, N, 3\)"):
+            image_patches(np.zeros((480, 640), np.uint8), np.zeros((1, 2)), patch_size_px=8)
+        with pytest.raises(ValueError, match="intrinsics say 640x480"):
+            image_patches(np.zeros((100, 100, 3), np.uint8), np.zeros((1, 2)), np.ones(1), INTR)
+
+
+class TestVoxelKeypoints:
+    def test_one_centroid_per_voxel(self):
+        rng = np.random.default_rng(0)
+        centres = np.array([[0.05, 0.05, 0.05], [0.35, 0.05, 0.05], [0.05, 0.25, 0.15]])
+        pts = np.repeat(centres, 50, axis=0) + rng.uniform(-0.03, 0.03, (150, 3))
+        kp = voxel_keypoints(np.concatenate([pts, rng.uniform(0, 1, (150, 3))], 1), 0.1)
+        assert kp.shape == (3, 3)
+        want = np.stack([pts[k * 50 : (k + 1) * 50].mean(0) for k in range(3)])
+        assert rows(kp, 9) == rows(want, 9)
+
+    def test_empty_and_exception(self):
+        assert voxel_keypoints(np.zeros((0, 3)), 0.1).shape == (0, 3)
+        with pytest.raises(ValueError, match="voxel_size"):
+            voxel_keypoints(np.zeros((5, 3)), 0.0)
+        with pytest.raises(ValueError, match=r"\(M, 3\) or \(M, 6\)"):
+            voxel_keypoints(np.zeros((5, 4)), 0.1)
+
+
+class TestGridKeypoints:
+    def test_layout(self):
+        kp = grid_keypoints(100, 200, 20)
+        # u in [10, 189], v in [10, 89]: a patch of side 2 * margin stays inside the image
+        assert kp.shape == (9 * 4, 2)
+        assert kp[0].tolist() == [10, 10] and kp[1].tolist() == [30, 10] and kp[-1].tolist() == [170, 70]
+
+    def test_margin(self):
+        kp = grid_keypoints(100, 200, 20, margin_px=32)
+        assert kp[:, 0].min() == 32 and kp[:, 0].max() <= 200 - 32 and kp[:, 1].min() == 32
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="step_px"):
+            grid_keypoints(10, 10, 0)
