@@ -1,0 +1,27 @@
+"""The Python SDK of the LCD descriptor service: numpy in, numpy out.
+
+    from lcd.client import LCDClient, LCDGrpcClient, LCDError
+
+    http = LCDClient("http://localhost:8000")      # REST
+    rpc = LCDGrpcClient("localhost:50051")         # gRPC, same methods
+    descriptors = rpc.describe_points(patches=patches)            # (N, 1024, 6) -> (N, D)
+    matches, distances = http.match(descriptors_2d, descriptors)
+
+``AsyncLCDClient`` / ``AsyncLCDGrpcClient`` are the asyncio variants. Every failure
+is an :class:`LCDError` with the HTTP ``status``, the gRPC ``code`` and the server's
+``message``. Needs only numpy, httpx, grpcio and protobuf (no torch, no onnxruntime).
+"""
+
+from .errors import LCDError
+from .grpc_client import AsyncLCDGrpcClient, LCDGrpcClient
+from .http import AsyncLCDClient, LCDClient
+from .retry import Retry
+
+__all__ = ["AsyncLCDClient", "AsyncLCDGrpcClient", "LCDClient", "LCDError", "LCDGrpcClient", "Retry", "connect"]
+
+
+def connect(server: str, **kwargs) -> LCDClient | LCDGrpcClient:
+    """A client for ``server``: ``http(s)://host:port`` -> :class:`LCDClient`, ``grpc://host:port`` -> :class:`LCDGrpcClient`."""
+    if server.startswith("grpc://"):
+        return LCDGrpcClient(server, **kwargs)
+    return LCDClient(server, **kwargs)

@@ -1,0 +1,152 @@
+"""Client commands of the ``lcd`` CLI: talk to a running service through the SDK.
+
+    lcd describe scene.png --keypoints kp.json --patch-size 32 --server http://127.0.0.1:8000 --out desc.npy
+    lcd describe scene.png --keypoints kp.json --depth depth.png --intrinsics '{"fx": 525, "fy": 525, "cx": 319.5, "cy": 239.5}'
+    lcd describe cloud.ply --voxel-size 0.3 --server grpc://127.0.0.1:50051 --out cloud.npz
+    lcd describe patches.npy                     # (N, 64, 64, 3) image or (N, 1024, 6) point patches
+    lcd match a.npy b.npy --ratio 0.9 --out matches.npz
+    lcd submaps add room-1 room1.ply --metadata '{"floor": 1}'   |   list   |   get ID   |   delete ID
+    lcd submaps search query.png --k 5
+
+``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC.
+Results print as JSON on stdout; ``--out`` writes arrays (.npy: the descriptors / matches,
+.npz: every array of the result). Errors print the server's status and message and exit 1.
+The parsers live in :mod:`lcd.cli` (argparse only, so ``lcd --help`` stays instant).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
+def _client(args: argparse.Namespace):
+    from lcd.client import connect
+
+    server = args.server or os.environ.get("LCD_SERVER") or DEFAULT_SERVER
+    return connect(server, timeout=args.timeout)
+
+
+def _load_array(path: Path, name: str) -> np.ndarray:
+    """A .npy array, or a JSON list of numbers."""
+    path = Path(path)
+    if path.suffix == ".npy":
+        return np.load(path, allow_pickle=False)
+    try:
+        return np.asarray(json.loads(path.read_text()), dtype=np.float32)
+    except (json.JSONDecodeError, ValueError) as exc:
+        raise SystemExit(f"lcd: {name} {path} is neither .npy nor a JSON list of numbers ({exc})") from None
+
+
+def _json_arg(value: str | None, name: str) -> Any:
+    """Inline JSON, or the path of a JSON file."""
+    if value is None:
+        return None
+    text = Path(value).read_text() if not value.lstrip().startswith(("{", "[")) and Path(value).is_file() else value
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"lcd: {name} is not valid JSON ({exc})") from None
+
+
+def _write(out: Path | None, arrays: dict[str, np.ndarray], summary: dict) -> None:
+    if out is not None:
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.suffix == ".npz":
+            np.savez(out, **arrays)
+        else:
+            np.save(out, next(iter(arrays.values())))
+        summary["out"] = str(out)
+    print(json.dumps(summary))
+
+
+def describe(args: argparse.Namespace) -> None:
+    """``lcd describe INPUT``: descriptors of an image + keypoints, a cloud, or a .npy of patches."""
+    path = Path(args.input)
+    keypoints = _load_array(args.keypoints, "--keypoints") if args.keypoints else None
+    with _client(args) as client:
+        if path.suffix.lower() in IMAGE_SUFFIXES:
+            if keypoints is None:
+                raise SystemExit("lcd describe: an image needs --keypoints (JSON [[x, y], ...] or .npy)")
+            descriptors, valid = client.describe_image(
+                image=path, keypoints=keypoints, depth=args.depth, intrinsics=_json_arg(args.intrinsics, "--intrinsics"),
+                depth_scale=args.depth_scale, patch_size=args.patch_size,
+            )
+            result = {"descriptors": descriptors, "valid": valid}
+        elif path.suffix.lower() == ".ply" or (path.suffix == ".npy" and np.load(path, mmap_mode="r").ndim == 2):
+            cloud = path if path.suffix.lower() == ".ply" else np.load(path)
+            descriptors, used = client.describe_points(cloud=cloud, keypoints=keypoints, voxel_size=args.voxel_size, radius=args.radius)
+            result = {"descriptors": descriptors, "keypoints": used}
+        elif path.suffix == ".npy":
+            patches = np.load(path)
+            if patches.ndim == 4 and patches.shape[-1] == 3:
+                result = {"descriptors": client.describe_image(patches=patches)}
+            else:
+                result = {"descriptors": client.describe_points(patches=patches)}
+        else:
+            raise SystemExit(f"lcd describe: {path} is not an image ({', '.join(IMAGE_SUFFIXES)}), a .ply cloud or a .npy array")
+    summary = {"input": str(path), "descriptors": list(result["descriptors"].shape)}
+    if "valid" in result:
+        summary["valid"] = int(result["valid"].sum())
+    if "keypoints" in result:
+        summary["keypoints"] = len(result["keypoints"])
+    _write(args.out, result, summary)
+
+
+def match(args: argparse.Namespace) -> None:
+    """``lcd match A B``: nearest-neighbour matches of two descriptor arrays (.npy)."""
+    a, b = np.load(args.a), np.load(args.b)
+    with _client(args) as client:
+        matches, distances = client.match(a, b, mutual=args.mutual, ratio=args.ratio, max_distance=args.max_distance)
+    summary = {"count": len(matches)}
+    if args.out is None:
+        summary.update(matches=matches.tolist(), distances=[round(float(d), 6) for d in distances])
+    _write(args.out, {"matches": matches, "distances": distances}, summary)
+
+
+def submaps(args: argparse.Namespace) -> None:
+    """``lcd submaps add|list|get|delete|search``."""
+    with _client(args) as client:
+        if args.submaps_command == "add":
+            path = Path(args.cloud)
+            if path.suffix.lower() == ".ply":
+                raise SystemExit("lcd submaps add: give the cloud as an (M, 6) .npy (the submap API takes arrays)")
+            result: Any = client.add_submap(args.id, np.load(path), _json_arg(args.metadata, "--metadata") or {})
+        elif args.submaps_command == "list":
+            result = client.list_submaps()
+        elif args.submaps_command == "get":
+            result = client.get_submap(args.id)
+        elif args.submaps_command == "delete":
+            client.delete_submap(args.id)
+            result = {"id": args.id, "deleted": True}
+        else:
+            image = Path(args.image)
+            result = client.search_submaps(np.load(image) if image.suffix == ".npy" else image, k=args.k)
+    print(json.dumps(result))
+
+
+COMMANDS = {"describe": describe, "match": match, "submaps": submaps}
+
+
+def main(args: argparse.Namespace) -> None:
+    """Run the client command of parsed ``args`` (``args.client_command``); LCDError -> exit 1."""
+    from lcd.client import LCDError
+
+    try:
+        COMMANDS[args.client_command](args)
+    except LCDError as err:
+        print(f"lcd {args.client_command}: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
+    except (OSError, ValueError) as exc:
+        print(f"lcd {args.client_command}: {exc}", file=sys.stderr)
+        raise SystemExit(1) from None

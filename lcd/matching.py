@@ -1,0 +1,101 @@
+"""Nearest-neighbour matching of descriptor sets (numpy only).
+
+Distances are Euclidean; on unit descriptors ``d^2 = 2 - 2 cos``. The full
+distance matrix is never held at once: rows are processed in chunks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_CHUNK_ELEMENTS = 1 << 24  # float32 entries of one distance block (64 MiB)
+
+
+def _check(x: np.ndarray, name: str) -> np.ndarray:
+    x = np.asarray(x)
+    if x.ndim != 2:
+        raise ValueError(f"{name} must have shape (N, D), got {x.shape}")
+    if x.dtype.kind not in "fiu":
+        raise ValueError(f"{name} must be numeric, got dtype {x.dtype}")
+    x = x.astype(np.float32, copy=False)
+    if not np.isfinite(x).all():
+        raise ValueError(f"{name} contains NaN or Inf")
+    return x
+
+
+def _two_nearest(q: np.ndarray, db: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each row of ``q`` (N, D): nearest index in ``db`` (M, D), its distance and the second distance.
+
+    Returns (idx (N,) int64, d1 (N,) float32, d2 (N,) float32); d2 is inf when M < 2.
+    """
+    n, m = len(q), len(db)
+    idx = np.empty(n, np.int64)
+    d1 = np.empty(n, np.float32)
+    d2 = np.full(n, np.inf, np.float32)
+    if n == 0 or m == 0:
+        return idx, d1, d2
+    db_sq = np.einsum("ij,ij->i", db, db)
+    step = max(1, _CHUNK_ELEMENTS // m)
+    for s in range(0, n, step):
+        qc = q[s : s + step]
+        d = db_sq[None, :] - 2.0 * (qc @ db.T)
+        d += np.einsum("ij,ij->i", qc, qc)[:, None]
+        np.maximum(d, 0.0, out=d)
+        if m >= 2:
+            part = np.argpartition(d, 1, axis=1)[:, :2]
+            dp = np.take_along_axis(d, part, axis=1)
+            first = np.argmin(dp, axis=1)
+            rows = np.arange(len(qc))
+            idx[s : s + step] = part[rows, first]
+            d1[s : s + step] = np.sqrt(dp[rows, first])
+            d2[s : s + step] = np.sqrt(dp[rows, 1 - first])
+        else:
+            idx[s : s + step] = 0
+            d1[s : s + step] = np.sqrt(d[:, 0])
+    return idx, d1, d2
+
+
+def match_descriptors(
+    a: np.ndarray,
+    b: np.ndarray,
+    mutual: bool = True,
+    ratio: float | None = None,
+    max_distance: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Match each descriptor of ``a`` to its nearest neighbour in ``b``.
+
+    Args:
+        a: (N, D) descriptors.
+        b: (M, D) descriptors, same D.
+        mutual: keep (i, j) only if i is also the nearest neighbour of j in ``a``.
+        ratio: Lowe's test, keep if d1 < ratio * d2 (d2: second nearest in ``b``;
+            a match passes when ``b`` has a single row). None: off.
+        max_distance: keep if d1 <= max_distance. None: off.
+
+    Returns:
+        matches: (L, 2) int64 pairs [i, j], sorted by i.
+        distances: (L,) float32 Euclidean distances of the pairs.
+
+    Raises:
+        ValueError: wrong shapes, different D, NaN/Inf, or a bad ratio / max_distance.
+    """
+    a, b = _check(a, "a"), _check(b, "b")
+    if a.shape[1] != b.shape[1]:
+        raise ValueError(f"a and b must have the same descriptor size, got {a.shape[1]} and {b.shape[1]}")
+    if ratio is not None and not (0.0 < ratio <= 1.0):
+        raise ValueError(f"ratio must be in (0, 1], got {ratio}")
+    if max_distance is not None and not (max_distance >= 0.0 and np.isfinite(max_distance)):
+        raise ValueError(f"max_distance must be a finite number >= 0, got {max_distance}")
+    if len(a) == 0 or len(b) == 0:
+        return np.empty((0, 2), np.int64), np.empty(0, np.float32)
+    j, d1, d2 = _two_nearest(a, b)
+    keep = np.ones(len(a), bool)
+    if mutual:
+        back, _, _ = _two_nearest(b, a)
+        keep &= back[j] == np.arange(len(a))
+    if ratio is not None:
+        keep &= d1 < ratio * d2
+    if max_distance is not None:
+        keep &= d1 <= max_distance
+    i = np.flatnonzero(keep)
+    return np.stack([i, j[i]], axis=1).astype(np.int64), d1[i].astype(np.float32)

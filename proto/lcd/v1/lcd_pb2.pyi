@@ -1,0 +1,227 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Tensor(_message.Message):
+    __slots__ = ("dtype", "shape", "data")
+    DTYPE_FIELD_NUMBER: _ClassVar[int]
+    SHAPE_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    dtype: str
+    shape: _containers.RepeatedScalarFieldContainer[int]
+    data: bytes
+    def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class Intrinsics(_message.Message):
+    __slots__ = ("fx", "fy", "cx", "cy", "width", "height")
+    FX_FIELD_NUMBER: _ClassVar[int]
+    FY_FIELD_NUMBER: _ClassVar[int]
+    CX_FIELD_NUMBER: _ClassVar[int]
+    CY_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
+
+class DescribeImageRequest(_message.Message):
+    __slots__ = ("patches", "image", "image_array", "keypoints", "depth_png", "depth", "intrinsics", "depth_scale", "patch_size")
+    PATCHES_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
+    KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_PNG_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
+    PATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    patches: Tensor
+    image: bytes
+    image_array: Tensor
+    keypoints: Tensor
+    depth_png: bytes
+    depth: Tensor
+    intrinsics: Intrinsics
+    depth_scale: float
+    patch_size: int
+    def __init__(self, patches: _Optional[_Union[Tensor, _Mapping]] = ..., image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., keypoints: _Optional[_Union[Tensor, _Mapping]] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., patch_size: _Optional[int] = ...) -> None: ...
+
+class DescribeImageReply(_message.Message):
+    __slots__ = ("model", "descriptors", "valid")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    VALID_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    descriptors: Tensor
+    valid: _containers.RepeatedScalarFieldContainer[bool]
+    def __init__(self, model: _Optional[str] = ..., descriptors: _Optional[_Union[Tensor, _Mapping]] = ..., valid: _Optional[_Iterable[bool]] = ...) -> None: ...
+
+class DescribePointsRequest(_message.Message):
+    __slots__ = ("patches", "cloud", "cloud_ply", "keypoints", "voxel_size", "radius")
+    PATCHES_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_PLY_FIELD_NUMBER: _ClassVar[int]
+    KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    VOXEL_SIZE_FIELD_NUMBER: _ClassVar[int]
+    RADIUS_FIELD_NUMBER: _ClassVar[int]
+    patches: Tensor
+    cloud: Tensor
+    cloud_ply: bytes
+    keypoints: Tensor
+    voxel_size: float
+    radius: float
+    def __init__(self, patches: _Optional[_Union[Tensor, _Mapping]] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., keypoints: _Optional[_Union[Tensor, _Mapping]] = ..., voxel_size: _Optional[float] = ..., radius: _Optional[float] = ...) -> None: ...
+
+class DescribePointsReply(_message.Message):
+    __slots__ = ("model", "descriptors", "keypoints", "index")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    descriptors: Tensor
+    keypoints: Tensor
+    index: int
+    def __init__(self, model: _Optional[str] = ..., descriptors: _Optional[_Union[Tensor, _Mapping]] = ..., keypoints: _Optional[_Union[Tensor, _Mapping]] = ..., index: _Optional[int] = ...) -> None: ...
+
+class MatchRequest(_message.Message):
+    __slots__ = ("a", "b", "mutual", "ratio", "max_distance")
+    A_FIELD_NUMBER: _ClassVar[int]
+    B_FIELD_NUMBER: _ClassVar[int]
+    MUTUAL_FIELD_NUMBER: _ClassVar[int]
+    RATIO_FIELD_NUMBER: _ClassVar[int]
+    MAX_DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    a: Tensor
+    b: Tensor
+    mutual: bool
+    ratio: float
+    max_distance: float
+    def __init__(self, a: _Optional[_Union[Tensor, _Mapping]] = ..., b: _Optional[_Union[Tensor, _Mapping]] = ..., mutual: _Optional[bool] = ..., ratio: _Optional[float] = ..., max_distance: _Optional[float] = ...) -> None: ...
+
+class MatchReply(_message.Message):
+    __slots__ = ("matches", "distances")
+    MATCHES_FIELD_NUMBER: _ClassVar[int]
+    DISTANCES_FIELD_NUMBER: _ClassVar[int]
+    matches: Tensor
+    distances: Tensor
+    def __init__(self, matches: _Optional[_Union[Tensor, _Mapping]] = ..., distances: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+
+class ReconstructRequest(_message.Message):
+    __slots__ = ("descriptors", "domain")
+    DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    DOMAIN_FIELD_NUMBER: _ClassVar[int]
+    descriptors: Tensor
+    domain: str
+    def __init__(self, descriptors: _Optional[_Union[Tensor, _Mapping]] = ..., domain: _Optional[str] = ...) -> None: ...
+
+class ReconstructReply(_message.Message):
+    __slots__ = ("model", "patches")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    PATCHES_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    patches: Tensor
+    def __init__(self, model: _Optional[str] = ..., patches: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+
+class AddSubmapRequest(_message.Message):
+    __slots__ = ("id", "cloud", "metadata_json")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_FIELD_NUMBER: _ClassVar[int]
+    METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    cloud: Tensor
+    metadata_json: str
+    def __init__(self, id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., metadata_json: _Optional[str] = ...) -> None: ...
+
+class Submap(_message.Message):
+    __slots__ = ("id", "metadata_json", "num_points", "num_descriptors", "info_json")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
+    NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
+    NUM_DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    INFO_JSON_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    metadata_json: str
+    num_points: int
+    num_descriptors: int
+    info_json: str
+    def __init__(self, id: _Optional[str] = ..., metadata_json: _Optional[str] = ..., num_points: _Optional[int] = ..., num_descriptors: _Optional[int] = ..., info_json: _Optional[str] = ...) -> None: ...
+
+class ListSubmapsRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ListSubmapsReply(_message.Message):
+    __slots__ = ("submaps",)
+    SUBMAPS_FIELD_NUMBER: _ClassVar[int]
+    submaps: _containers.RepeatedCompositeFieldContainer[Submap]
+    def __init__(self, submaps: _Optional[_Iterable[_Union[Submap, _Mapping]]] = ...) -> None: ...
+
+class GetSubmapRequest(_message.Message):
+    __slots__ = ("id",)
+    ID_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    def __init__(self, id: _Optional[str] = ...) -> None: ...
+
+class DeleteSubmapRequest(_message.Message):
+    __slots__ = ("id",)
+    ID_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    def __init__(self, id: _Optional[str] = ...) -> None: ...
+
+class DeleteSubmapReply(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class SearchSubmapsRequest(_message.Message):
+    __slots__ = ("image", "image_array", "k", "patch_size", "grid_step")
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
+    K_FIELD_NUMBER: _ClassVar[int]
+    PATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    GRID_STEP_FIELD_NUMBER: _ClassVar[int]
+    image: bytes
+    image_array: Tensor
+    k: int
+    patch_size: int
+    grid_step: int
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., k: _Optional[int] = ..., patch_size: _Optional[int] = ..., grid_step: _Optional[int] = ...) -> None: ...
+
+class SearchHit(_message.Message):
+    __slots__ = ("id", "score", "metadata_json")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    score: float
+    metadata_json: str
+    def __init__(self, id: _Optional[str] = ..., score: _Optional[float] = ..., metadata_json: _Optional[str] = ...) -> None: ...
+
+class SearchSubmapsReply(_message.Message):
+    __slots__ = ("hits",)
+    HITS_FIELD_NUMBER: _ClassVar[int]
+    hits: _containers.RepeatedCompositeFieldContainer[SearchHit]
+    def __init__(self, hits: _Optional[_Iterable[_Union[SearchHit, _Mapping]]] = ...) -> None: ...
+
+class GetModelRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ModelCard(_message.Message):
+    __slots__ = ("name", "descriptor_dim", "trained", "card_json")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTOR_DIM_FIELD_NUMBER: _ClassVar[int]
+    TRAINED_FIELD_NUMBER: _ClassVar[int]
+    CARD_JSON_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    descriptor_dim: int
+    trained: bool
+    card_json: str
+    def __init__(self, name: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., trained: _Optional[bool] = ..., card_json: _Optional[str] = ...) -> None: ...

@@ -1,0 +1,140 @@
+"""``lcd serve``: REST (uvicorn) and gRPC in ONE process and event loop, over one Service.
+
+Start-up: bind REST and gRPC first (``/healthz`` answers, ``/readyz`` and gRPC
+health say not ready), then load + verify the bundle, create the sessions and
+warm up off the event loop, then report ready (``/readyz`` 200, gRPC health
+SERVING, a "ready" log line).
+
+Shutdown on SIGTERM / SIGINT drains: readiness goes off, new requests get 503 /
+UNAVAILABLE, both servers stop accepting and let in-flight calls finish (up to
+``drain_timeout_s``), the batchers finish what is queued, then the process exits.
+A second signal stops at once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import sys
+
+import uvicorn
+
+from .rest import create_app
+from .service import Service
+from .settings import Settings
+
+log = logging.getLogger("lcd.server")
+
+
+class _Uvicorn(uvicorn.Server):
+    """uvicorn without its own signal handling: :func:`serve` owns SIGTERM/SIGINT (drain order)."""
+
+    @contextlib.contextmanager
+    def capture_signals(self):
+        yield
+
+
+def _grpc_server(service: Service, settings: Settings):
+    if not settings.grpc_enabled:
+        return None
+    try:
+        from .grpc_api import create_grpc_server
+    except ImportError as exc:  # the gRPC transport is optional only while it is being written
+        log.warning("gRPC disabled: cannot import lcd.server.grpc_api (%s)", exc)
+        return None
+    return create_grpc_server(service, settings)
+
+
+async def _run_http(http: _Uvicorn) -> int:
+    """uvicorn exits with SystemExit when it cannot bind; keep that inside this task."""
+    try:
+        await http.serve()
+    except SystemExit as exc:
+        return int(exc.code or 1)
+    return 0
+
+
+async def serve(settings: Settings) -> None:
+    """Run the service until SIGTERM/SIGINT; raises SystemExit(1) if the model cannot load."""
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    log.setLevel(settings.log_level.upper())
+    loop = asyncio.get_running_loop()
+    service = Service(settings)
+    app = create_app(service, settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="off",
+        access_log=settings.access_log, timeout_graceful_shutdown=max(settings.drain_timeout_s, 0.1),
+    )
+    http = _Uvicorn(config)
+
+    stop = asyncio.Event()
+    signals = {"count": 0}
+
+    def on_signal(sig: signal.Signals) -> None:
+        signals["count"] += 1
+        log.info("received %s, draining", sig.name)
+        if signals["count"] > 1:
+            http.force_exit = True
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, on_signal, sig)
+
+    try:
+        grpc_server = _grpc_server(service, settings)
+    except RuntimeError as exc:  # e.g. the gRPC port is taken
+        log.error("%s", exc)
+        raise SystemExit(1) from None
+    if grpc_server is not None:
+        await grpc_server.start()
+    http_task = asyncio.create_task(_run_http(http), name="uvicorn")
+    while not http.started and not http_task.done():
+        await asyncio.sleep(0.01)
+    if http_task.done():  # could not bind; uvicorn logged why
+        if grpc_server is not None:
+            await grpc_server.stop(0)
+        await http_task
+        raise SystemExit(1)
+
+    starting = asyncio.create_task(service.start())
+    stopping = asyncio.create_task(stop.wait())
+    await asyncio.wait([starting, stopping], return_when=asyncio.FIRST_COMPLETED)
+    failed = starting.done() and starting.exception() is not None
+    if failed or not starting.done():  # could not load, or told to stop while loading
+        if failed:
+            log.error("cannot start the service: %s", starting.exception())
+        http.should_exit = True
+        if grpc_server is not None:
+            await grpc_server.stop(0)
+        await http_task
+        if failed:
+            raise SystemExit(1)
+        return
+    if grpc_server is not None:
+        await grpc_server.set_serving(True)
+    grpc_where = f", gRPC {settings.host}:{grpc_server.port}" if grpc_server is not None else ""
+    trained = "" if service.card.get("trained") else " (untrained)"
+    log.info("ready: REST http://%s:%d%s, model %s%s", settings.host, settings.port, grpc_where, service.model_name, trained)
+
+    await asyncio.wait([http_task, stopping], return_when=asyncio.FIRST_COMPLETED)
+    # drain: readiness off and new work refused, then the transports finish in-flight calls
+    service.ready = False
+    service.draining = True
+    http.should_exit = True
+    stops = [http_task]
+    if grpc_server is not None:
+        stops.append(asyncio.create_task(grpc_server.stop(settings.drain_timeout_s)))
+    await asyncio.gather(*stops, return_exceptions=True)
+    await service.stop()
+    log.info("stopped")
+
+
+def main(settings: Settings | None = None) -> None:
+    """Blocking entry point (``lcd serve``)."""
+    settings = settings or Settings()
+    try:
+        asyncio.run(serve(settings))
+    except KeyboardInterrupt:
+        pass

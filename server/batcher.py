@@ -1,0 +1,291 @@
+"""Dynamic micro-batcher (Triton's dynamic-batcher semantics, on asyncio).
+
+One :class:`Batcher` per graph. Callers ``await batcher.submit(rows, deadline)``;
+one worker task forms batches:
+
+- a batch is cut when ``max_batch_size`` *patches* (rows, not requests) wait, or
+  when the oldest waiting request has waited ``max_queue_delay``;
+- a request larger than the room left in a batch is split across batches; its
+  rows are written back at their offsets, so each caller gets its rows in order;
+- the queue is bounded in patches: a request that does not fit is refused at
+  once with :class:`~lcd.server.errors.Unavailable` (503 / UNAVAILABLE);
+- each request has a deadline; requests that expired, or whose caller went away
+  (the future was cancelled), are dropped before they run; a caller whose
+  deadline passes while its rows run gets DeadlineExceeded at that moment;
+- a batch that raises fails every request with rows in it, with that error.
+
+The worker awaits the compute function (the engine's executor), so inference
+never blocks the event loop and the next batch fills while one runs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from typing import Awaitable, Callable
+
+import numpy as np
+
+from .errors import DeadlineExceeded, Internal, InvalidInput, ServiceError, TooLarge, Unavailable
+from .metrics import Metrics
+
+log = logging.getLogger("lcd.server")
+
+RunFn = Callable[[np.ndarray], Awaitable[np.ndarray]]
+
+
+class _Request:
+    """One caller's rows; ``taken`` rows were handed to batches, ``done`` came back."""
+
+    __slots__ = ("rows", "n", "taken", "done", "out", "future", "deadline", "enqueued")
+
+    def __init__(self, rows: np.ndarray, future: asyncio.Future, deadline: float):
+        self.rows = rows
+        self.n = len(rows)
+        self.taken = 0
+        self.done = 0
+        self.out: np.ndarray | None = None
+        self.future = future
+        self.deadline = deadline
+        self.enqueued = time.monotonic()
+
+
+class Batcher:
+    """Coalesce row-wise work for one graph.
+
+    Args:
+        name: graph name, the ``model`` label of the metrics.
+        run: async function (B, *item_in) float32 -> (B, *item_out) float32.
+        max_batch_size: most rows per execution.
+        max_queue_delay: seconds the oldest request may wait for a fuller batch.
+        max_queue_size: most rows waiting (not yet handed to a batch).
+        metrics: where to count; optional.
+        retry_after: seconds suggested to refused callers.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        run: RunFn,
+        max_batch_size: int = 256,
+        max_queue_delay: float = 0.002,
+        max_queue_size: int = 8192,
+        metrics: Metrics | None = None,
+        retry_after: float = 1.0,
+    ):
+        if max_batch_size < 1 or max_queue_size < 1 or max_queue_delay < 0:
+            raise ValueError(f"need max_batch_size >= 1, max_queue_size >= 1, max_queue_delay >= 0; got {max_batch_size}, {max_queue_size}, {max_queue_delay}")
+        self.name = name
+        self._run = run
+        self.max_batch_size = max_batch_size
+        self.max_queue_delay = max_queue_delay
+        self.max_queue_size = max_queue_size
+        self.metrics = metrics
+        self.retry_after = retry_after
+        self._queue: deque[_Request] = deque()
+        self._pending = 0  # rows queued and not yet taken
+        self._wakeup = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
+        self._accepting = True
+        self._task: asyncio.Task | None = None
+
+    # -- caller side -------------------------------------------------------------------
+    @property
+    def pending(self) -> int:
+        """Rows waiting to be batched."""
+        return self._pending
+
+    def start(self) -> None:
+        """Start the worker task on the running loop."""
+        if self._task is None:
+            self._task = asyncio.get_running_loop().create_task(self._worker(), name=f"batcher-{self.name}")
+
+    async def submit(self, rows: np.ndarray, deadline: float) -> np.ndarray:
+        """Run ``rows`` (N, *item_in) and return (N, *item_out), rows in order.
+
+        Args:
+            rows: the request's rows; N >= 1.
+            deadline: absolute ``time.monotonic()`` time.
+
+        Raises:
+            Unavailable: queue full, or the batcher is draining.
+            TooLarge: N exceeds the whole queue.
+            DeadlineExceeded: the deadline passed before the result was ready.
+        """
+        n = len(rows)
+        if n == 0:
+            raise InvalidInput(f"{self.name}: no rows to run")
+        if not self._accepting or self._task is None:
+            self._count_rejection("draining")
+            raise Unavailable("the server is shutting down", self.retry_after)
+        if time.monotonic() >= deadline:
+            self._count_rejection("deadline")
+            raise DeadlineExceeded(f"deadline exceeded before {n} patches were queued")
+        if n > self.max_queue_size:
+            self._count_rejection("too_large")
+            raise TooLarge(f"{n} patches in one request exceed the {self.name} queue of {self.max_queue_size}; send smaller requests")
+        if self._pending + n > self.max_queue_size:
+            self._count_rejection("queue_full")
+            raise Unavailable(f"{self.name} queue is full ({self._pending} of {self.max_queue_size} patches waiting); retry later", self.retry_after)
+        req = _Request(rows, asyncio.get_running_loop().create_future(), deadline)
+        self._queue.append(req)
+        self._pending += n
+        self._idle.clear()
+        self._set_depth()
+        self._wakeup.set()
+        try:
+            # wait_for cancels the future on timeout or when our caller is cancelled;
+            # the worker then drops the request's rows that did not run yet.
+            return await asyncio.wait_for(req.future, timeout=max(0.0, deadline - time.monotonic()))
+        except TimeoutError:
+            self._count_outcome("deadline")
+            raise DeadlineExceeded(f"deadline exceeded after {time.monotonic() - req.enqueued:.3f} s waiting for {n} {self.name} patches") from None
+        except asyncio.CancelledError:
+            self._count_outcome("cancelled")
+            raise
+
+    async def drain(self, timeout: float) -> None:
+        """Refuse new work, let queued and running work finish (up to ``timeout`` s), stop."""
+        self._accepting = False
+        try:
+            await asyncio.wait_for(self._idle.wait(), timeout)
+        except TimeoutError:
+            log.warning("%s: drain timed out with %d patches waiting", self.name, self._pending)
+        await self.close()
+
+    async def close(self) -> None:
+        """Stop the worker; requests still waiting fail with Unavailable."""
+        self._accepting = False
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+            self._task = None
+        while self._queue:
+            req = self._queue.popleft()
+            if not req.future.done():
+                req.future.set_exception(Unavailable("the server shut down before this request ran", self.retry_after))
+        self._pending = 0
+        self._set_depth()
+        self._idle.set()
+
+    # -- worker side -------------------------------------------------------------------
+    async def _worker(self) -> None:
+        while True:
+            try:
+                await self._wait_for_batch()
+                parts = self._take()
+                if parts:
+                    await self._execute(parts)
+                if not self._queue:
+                    self._idle.set()
+            except asyncio.CancelledError:
+                raise
+            except Exception:  # a bug here must not kill the batcher
+                log.exception("%s: batcher worker error", self.name)
+                await asyncio.sleep(0.01)
+
+    async def _wait_for_batch(self) -> None:
+        """Return when a batch should be cut: full, or the oldest request waited long enough."""
+        while not self._queue:
+            self._idle.set()
+            self._wakeup.clear()
+            await self._wakeup.wait()
+        cut_at = self._queue[0].enqueued + self.max_queue_delay
+        while self._pending < self.max_batch_size:
+            remaining = cut_at - time.monotonic()
+            if remaining <= 0:
+                return
+            self._wakeup.clear()
+            try:
+                await asyncio.wait_for(self._wakeup.wait(), remaining)
+            except TimeoutError:
+                return
+
+    def _take(self) -> list[tuple[_Request, int, int]]:
+        """Pop up to max_batch_size rows from the head; drop cancelled and expired requests."""
+        parts: list[tuple[_Request, int, int]] = []
+        total = 0
+        now = time.monotonic()
+        while self._queue and total < self.max_batch_size:
+            req = self._queue[0]
+            if req.future.done() or req.deadline <= now:
+                self._queue.popleft()
+                self._pending -= req.n - req.taken
+                if not req.future.done():
+                    req.future.set_exception(DeadlineExceeded(f"deadline exceeded after {now - req.enqueued:.3f} s in the {self.name} queue"))
+                    self._count_outcome("deadline")
+                continue
+            k = min(req.n - req.taken, self.max_batch_size - total)
+            if req.taken == 0 and self.metrics:
+                self.metrics.queue_time.labels(self.name).observe(now - req.enqueued)
+            parts.append((req, req.taken, req.taken + k))
+            req.taken += k
+            total += k
+            self._pending -= k
+            if req.taken == req.n:
+                self._queue.popleft()
+        self._set_depth()
+        return parts
+
+    async def _execute(self, parts: list[tuple[_Request, int, int]]) -> None:
+        """Run one batch and hand each request its rows."""
+        if len(parts) == 1:
+            req, a, b = parts[0]
+            batch = req.rows[a:b]
+        else:
+            batch = np.concatenate([req.rows[a:b] for req, a, b in parts])
+        t0 = time.monotonic()
+        try:
+            out = await self._run(batch)
+            if len(out) != len(batch):
+                raise RuntimeError(f"returned {len(out)} rows for a batch of {len(batch)}")
+        except asyncio.CancelledError:
+            for req, _, _ in parts:
+                if not req.future.done():
+                    req.future.set_exception(Unavailable("the server shut down while this request ran", self.retry_after))
+            raise
+        except Exception as exc:
+            err = exc if isinstance(exc, ServiceError) else Internal(f"{self.name} inference failed: {exc}")
+            log.error("%s: batch of %d failed: %s", self.name, len(batch), exc)
+            for req, _, _ in parts:
+                if not req.future.done():
+                    req.future.set_exception(err)
+                    self._count_outcome("error")
+            return
+        if self.metrics:
+            m = self.metrics
+            m.compute_time.labels(self.name).observe(time.monotonic() - t0)
+            m.inference_execs.labels(self.name).inc()
+            m.inference_count.labels(self.name).inc(len(batch))
+            m.batch_size.labels(self.name).observe(len(batch))
+        offset = 0
+        for req, a, b in parts:
+            k = b - a
+            if not req.future.done():
+                if req.out is None:
+                    req.out = np.empty((req.n, *out.shape[1:]), dtype=out.dtype)
+                req.out[a:b] = out[offset : offset + k]
+                req.done += k
+                if req.done == req.n:
+                    req.future.set_result(req.out)
+                    self._count_outcome("ok")
+            offset += k
+
+    # -- metrics -----------------------------------------------------------------------
+    def _set_depth(self) -> None:
+        if self.metrics:
+            self.metrics.queue_depth.labels(self.name).set(self._pending)
+
+    def _count_rejection(self, reason: str) -> None:
+        if self.metrics:
+            self.metrics.rejections.labels(self.name, reason).inc()
+
+    def _count_outcome(self, outcome: str) -> None:
+        if self.metrics:
+            self.metrics.inference_requests.labels(self.name, outcome).inc()

@@ -1,0 +1,102 @@
+"""Service errors: one table, used by both transports.
+
+Each class carries its HTTP status and its gRPC status code *name* (a
+``grpc.StatusCode`` member name, mapped as in ``google/rpc/code.proto``), so REST
+and gRPC translate the same exception and this module needs no grpc import.
+
+=================  ====  ===================  ==================================
+class              HTTP  gRPC                 when
+=================  ====  ===================  ==================================
+InvalidInput       400   INVALID_ARGUMENT     bad shape, dtype, value, encoding
+NotFound           404   NOT_FOUND            unknown submap id
+TooLarge           413   RESOURCE_EXHAUSTED   body or request over a limit
+Unavailable        503   UNAVAILABLE          queue full, not ready, draining
+DeadlineExceeded   504   DEADLINE_EXCEEDED    deadline passed before the result
+Internal           500   INTERNAL             a bug or a failed inference
+=================  ====  ===================  ==================================
+"""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    """Base class: ``http_status``, ``grpc_code`` (StatusCode name) and ``message``."""
+
+    http_status = 500
+    grpc_code = "INTERNAL"
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+    def to_dict(self) -> dict:
+        """The REST error body: ``{"error": {"code": grpc_code, "message": message}}``."""
+        return {"error": {"code": self.grpc_code, "message": self.message}}
+
+
+class InvalidInput(ServiceError, ValueError):
+    http_status = 400
+    grpc_code = "INVALID_ARGUMENT"
+
+
+class NotFound(ServiceError, KeyError):
+    http_status = 404
+    grpc_code = "NOT_FOUND"
+
+    def __str__(self) -> str:  # KeyError would repr() the message
+        return self.message
+
+
+class TooLarge(ServiceError):
+    http_status = 413
+    grpc_code = "RESOURCE_EXHAUSTED"
+
+
+class Unavailable(ServiceError):
+    """Retry later; ``retry_after`` seconds is a hint (REST ``Retry-After``)."""
+
+    http_status = 503
+    grpc_code = "UNAVAILABLE"
+
+    def __init__(self, message: str, retry_after: float = 1.0):
+        super().__init__(message)
+        self.retry_after = retry_after
+
+
+class DeadlineExceeded(ServiceError, TimeoutError):
+    http_status = 504
+    grpc_code = "DEADLINE_EXCEEDED"
+
+
+class Internal(ServiceError):
+    http_status = 500
+    grpc_code = "INTERNAL"
+
+
+ERRORS: tuple[type[ServiceError], ...] = (InvalidInput, NotFound, TooLarge, Unavailable, DeadlineExceeded, Internal)
+
+# HTTP status -> gRPC code name, for errors raised by the web framework itself (404 route, 405 method, ...).
+HTTP_TO_GRPC: dict[int, str] = {
+    400: "INVALID_ARGUMENT",
+    401: "UNAUTHENTICATED",
+    403: "PERMISSION_DENIED",
+    404: "NOT_FOUND",
+    405: "UNIMPLEMENTED",
+    409: "ALREADY_EXISTS",
+    413: "RESOURCE_EXHAUSTED",
+    415: "INVALID_ARGUMENT",
+    422: "INVALID_ARGUMENT",
+    429: "RESOURCE_EXHAUSTED",
+    499: "CANCELLED",
+    500: "INTERNAL",
+    501: "UNIMPLEMENTED",
+    503: "UNAVAILABLE",
+    504: "DEADLINE_EXCEEDED",
+}
+
+
+def grpc_code_for_status(status: int) -> str:
+    """gRPC code name for an HTTP status (``UNKNOWN`` when there is no clear one)."""
+    if status in HTTP_TO_GRPC:
+        return HTTP_TO_GRPC[status]
+    return "INVALID_ARGUMENT" if 400 <= status < 500 else "UNKNOWN"

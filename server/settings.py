@@ -1,0 +1,129 @@
+"""Service settings: one typed object, created at start-up and passed down.
+
+Every field is also an ``LCD_<NAME>`` environment variable (``LCD_PORT=9000``,
+``LCD_MAX_QUEUE_DELAY_MS=5``); ``lcd serve`` flags override the environment.
+With no configuration at all the service serves the bundled default model
+(``models/lcd-d256-untrained``) on 127.0.0.1:8000 (REST) and :50051 (gRPC).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+import lcd
+
+DEFAULT_MODEL = Path("models") / "lcd-d256-untrained"
+# server/ is mapped to lcd.server, so the repository root is one level above this file's folder.
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _cores() -> int:
+    """Cores this process may run on (CPU affinity, e.g. a container's cpuset), else os.cpu_count()."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def resolve_model_path(model: Path | None) -> Path:
+    """The bundle folder to load: ``model`` as given, else the default bundle.
+
+    The default (``models/lcd-d256-untrained``) is looked up against the current
+    directory first, then against the repository root of this installation, so
+    ``lcd serve`` works from a fresh clone whatever the working directory.
+    """
+    if model is not None:
+        return Path(model).expanduser()
+    for base in (Path.cwd(), REPO_ROOT):
+        if (base / DEFAULT_MODEL / "model.json").is_file():
+            return base / DEFAULT_MODEL
+    return Path.cwd() / DEFAULT_MODEL  # does not exist: the bundle loader says so
+
+
+class Settings(BaseSettings):
+    """All knobs of ``lcd serve``; env prefix ``LCD_``."""
+
+    model_config = SettingsConfigDict(env_prefix="LCD_", extra="forbid", validate_default=True)
+
+    # transports
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    grpc_port: int = Field(50051, ge=0, le=65535)
+    grpc_enabled: bool = True
+    max_request_bytes: int = Field(64 * 2**20, gt=0, description="REST body limit; larger bodies get 413")
+    grpc_max_receive_bytes: int = Field(64 * 2**20, gt=0)
+    log_level: str = "info"
+    access_log: bool = False
+
+    # model and data
+    model: Path | None = Field(None, description="bundle folder; default models/lcd-d256-untrained")
+    data_dir: Path = Path("lcd-data")
+    providers: Literal["auto", "cpu", "cuda"] = "auto"
+    warmup: bool = True
+
+    # thread budget: ORT intra-op threads + FAISS (OpenMP) threads <= threads
+    threads: int = Field(default_factory=lambda: _cores(), ge=1, description="cores this process may use (default: its CPU affinity)")
+    faiss_threads: int = Field(1, ge=1)
+
+    # micro-batching (Triton dynamic-batcher semantics, counted in patches)
+    max_batch_size: int = Field(256, ge=1)
+    # per-graph overrides, e.g. LCD_MAX_BATCH_SIZES='{"point_encoder": 4}': on CPUs where a graph
+    # gains nothing from batching (the benchmark shows it), smaller batches cut latency
+    max_batch_sizes: dict[str, int] = Field(default_factory=dict)
+    max_queue_delay_ms: float = Field(2.0, ge=0.0)
+    max_queue_size: int = Field(8192, ge=1, description="patches waiting per model before 503")
+    default_timeout_s: float = Field(30.0, gt=0.0, description="deadline of requests that bring none")
+    max_timeout_s: float = Field(600.0, gt=0.0)
+    drain_timeout_s: float = Field(10.0, ge=0.0)
+    retry_after_s: int = Field(1, ge=0)
+
+    # patch extraction / submaps
+    seed: int = 0
+    radius: float = Field(lcd.RADIUS, gt=0.0)
+    submap_voxel_size: float = Field(lcd.RADIUS, gt=0.0, description="keypoint grid of a stored submap (m)")
+    submap_max_keypoints: int = Field(2048, ge=1, description="voxel keypoints of a submap beyond this are subsampled (seeded)")
+    vlad_clusters: int = Field(64, ge=1)
+    search_grid_step_px: int = Field(32, ge=1)
+    search_patch_px: int = Field(64, ge=4)
+
+    @model_validator(mode="after")
+    def _check(self) -> "Settings":
+        graphs = ("patch_encoder", "patch_decoder", "point_encoder", "point_decoder")
+        bad = {k: v for k, v in self.max_batch_sizes.items() if k not in graphs or v < 1}
+        if bad:
+            raise ValueError(f"max_batch_sizes: {bad} — keys must be {', '.join(graphs)} and sizes >= 1")
+        if self.max_timeout_s < self.default_timeout_s:
+            raise ValueError(f"max_timeout_s ({self.max_timeout_s}) must be >= default_timeout_s ({self.default_timeout_s})")
+        return self
+
+    @classmethod
+    def from_overrides(cls, **overrides) -> "Settings":
+        """Settings from the environment, with the non-None ``overrides`` (CLI flags) on top."""
+        return cls(**{k: v for k, v in overrides.items() if v is not None})
+
+    @property
+    def model_path(self) -> Path:
+        """Resolved bundle folder (see :func:`resolve_model_path`)."""
+        return resolve_model_path(self.model)
+
+    @property
+    def ort_threads(self) -> int:
+        """ORT intra-op threads: what the budget leaves after FAISS (at least 1).
+
+        With ``threads == 1`` both get one thread; they never run at the same
+        time then because FAISS work runs on the same single compute thread.
+        """
+        return max(1, self.threads - self.faiss_threads)
+
+    def batch_size_for(self, graph: str) -> int:
+        """max_batch_size of one graph (its override, else the global one)."""
+        return self.max_batch_sizes.get(graph, self.max_batch_size)
+
+    @property
+    def max_queue_delay_s(self) -> float:
+        return self.max_queue_delay_ms / 1000.0

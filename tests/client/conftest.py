@@ -1,0 +1,112 @@
+"""Fixtures of the SDK tests: real ``lcd serve`` subprocesses on free loopback ports.
+
+``server`` runs the default settings; ``tight_server`` is built to misbehave on
+purpose: a 64-patch queue, a 400 ms batching delay (so a queued request waits
+long enough for a second one to find the queue full), no Retry-After wait, and
+1 MiB body / message limits. Both use the bundle of the server tests (the shipped
+default when present, else the stand-in) and :class:`ServerProcess` from there.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from server.conftest import DEFAULT_BUNDLE, ServerProcess
+from server.standin import make_standin_bundle
+
+TIGHT = {
+    "LCD_MAX_QUEUE_SIZE": "64",
+    "LCD_MAX_QUEUE_DELAY_MS": "400",
+    "LCD_RETRY_AFTER_S": "0",
+    "LCD_MAX_REQUEST_BYTES": str(2**20),
+    "LCD_GRPC_MAX_RECEIVE_BYTES": str(2**20),
+}
+
+
+@pytest.fixture(scope="session")
+def bundle_dir(tmp_path_factory) -> Path:
+    if (DEFAULT_BUNDLE / "model.json").is_file():
+        return DEFAULT_BUNDLE
+    return make_standin_bundle(tmp_path_factory.mktemp("sdk-bundle"))
+
+
+@pytest.fixture(scope="session")
+def card(bundle_dir) -> dict:
+    return json.loads((bundle_dir / "model.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def reference(bundle_dir, card):
+    """``reference(graph, batch)``: the bundle's ONNX graph run by onnxruntime directly."""
+    import onnxruntime as ort
+
+    sessions = {n: ort.InferenceSession(str(bundle_dir / e["path"]), providers=["CPUExecutionProvider"]) for n, e in card["files"].items()}
+
+    def run(name: str, batch: np.ndarray) -> np.ndarray:
+        entry = card["files"][name]
+        return sessions[name].run([entry["output"]], {entry["input"]: np.asarray(batch, np.float32)})[0]
+
+    return run
+
+
+def _start(bundle_dir: Path, root: Path, env: dict | None = None) -> ServerProcess:
+    return ServerProcess(bundle_dir, root / "data", root / "serve.log", env).wait_ready()
+
+
+@pytest.fixture(scope="session")
+def server(bundle_dir, tmp_path_factory):
+    srv = _start(bundle_dir, tmp_path_factory.mktemp("sdk-server"))
+    yield srv
+    assert srv.stop() == 0, srv.log()
+
+
+@pytest.fixture(scope="session")
+def tight_server(bundle_dir, tmp_path_factory):
+    srv = _start(bundle_dir, tmp_path_factory.mktemp("sdk-tight"), TIGHT)
+    yield srv
+    assert srv.stop() == 0, srv.log()
+
+
+@pytest.fixture(scope="session")
+def grpc_target(server) -> str:
+    return f"127.0.0.1:{server.grpc_port}"
+
+
+@pytest.fixture(scope="session")
+def http_client(server):
+    from lcd.client import LCDClient
+
+    with LCDClient(server.url, timeout=60.0) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
+def grpc_client(grpc_target):
+    from lcd.client import LCDGrpcClient
+
+    with LCDGrpcClient(grpc_target, timeout=60.0) as c:
+        yield c
+
+
+@pytest.fixture(params=["http", "grpc"])
+def sdk(request, http_client, grpc_client):
+    """Each SDK client in turn: the tests hold for both transports."""
+    return http_client if request.param == "http" else grpc_client
+
+
+@pytest.fixture(scope="session")
+def scene():
+    from lcd.synthetic import make_scene
+
+    return make_scene(seed=0, width=160, height=120, num_frames=4)
+
+
+@pytest.fixture(scope="session")
+def clouds(scene) -> list[np.ndarray]:
+    from lcd.patches import cloud_from_frame
+
+    return [cloud_from_frame(scene.frame(i), stride=2) for i in range(len(scene))]

@@ -1,0 +1,61 @@
+"""Helpers of the SDK and gRPC tests: metrics of a running server, polling, random patches."""
+
+from __future__ import annotations
+
+import re
+import time
+
+import httpx
+import numpy as np
+
+
+def metric(url: str, name: str, **labels) -> float:
+    """Sum of the Prometheus samples ``name{labels...}`` of a server (0 when absent)."""
+    text = httpx.get(url + "/metrics", timeout=10.0).text
+    total = 0.0
+    for line in text.splitlines():
+        m = re.match(r"^([a-zA-Z_:][\w:]*)(\{[^}]*\})?\s+(\S+)$", line)
+        if not m or m.group(1) != name:
+            continue
+        got = dict(re.findall(r'(\w+)="([^"]*)"', m.group(2) or ""))
+        if all(got.get(k) == str(v) for k, v in labels.items()):
+            total += float(m.group(3))
+    return total
+
+
+def wait_for(predicate, timeout: float = 10.0, what: str = "condition"):
+    """Poll ``predicate`` until it is truthy (ordering in tests, not a timing assertion)."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def image_patches(n: int, seed: int = 0, dtype=np.uint8) -> np.ndarray:
+    """(n, 64, 64, 3) random image patches, uint8 or float32 in [0, 1]."""
+    rng = np.random.default_rng(seed)
+    p = rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
+    return p if dtype == np.uint8 else (p.astype(np.float32) / 255.0).astype(np.float32)
+
+
+def point_patches(n: int, seed: int = 0) -> np.ndarray:
+    """(n, 1024, 6) float32 random point patches: xyz in [-1, 1], rgb in [0, 1]."""
+    rng = np.random.default_rng(seed)
+    p = np.empty((n, 1024, 6), np.float32)
+    p[..., :3] = rng.uniform(-1, 1, (n, 1024, 3))
+    p[..., 3:] = rng.uniform(0, 1, (n, 1024, 3))
+    return p
+
+
+def crop(cloud: np.ndarray, radius: float) -> np.ndarray:
+    """The points of a (M, 6) cloud within ``radius`` m of its middle point: a small, cheap submap.
+
+    Point patches cost ~14 ms each on the shipped model, and a submap describes one
+    patch per 0.15 m voxel; crop(clouds[1], 1.0) and crop(clouds[3], 1.0) give 70+
+    descriptors (the first submap of a store needs 64 to fit the VLAD dictionary).
+    """
+    centre = cloud[len(cloud) // 2, :3]
+    return np.ascontiguousarray(cloud[np.linalg.norm(cloud[:, :3] - centre, axis=1) < radius])
