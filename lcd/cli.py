@@ -19,7 +19,8 @@ def _dataset(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", required=True, type=Path, help="output .h5 file")
     b.add_argument("--pairs", type=int, required=True, help="number of correspondences to write")
     b.add_argument("--seed", type=int, default=0)
-    b.add_argument("--min-distance", type=float, default=0.5, help="minimum camera distance between frames i and j (m)")
+    b.add_argument("--min-distance", type=float, default=None, help="minimum camera distance between frames i and j (m; default: the preset's, 0.5)")
+    b.add_argument("--conf", default="default", choices=["default", "official"], help="sampling preset (lcd.training.build.confs)")
     b.add_argument("--frames", default=None, help="frame range to sample from, e.g. 0:450 (python slice, applies to every scan)")
     b.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     b.set_defaults(func=_run_dataset_build)
@@ -64,10 +65,13 @@ def _run_train(args: argparse.Namespace) -> None:
 
 def _export(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("export", help="export a checkpoint to four ONNX graphs + model.json")
-    p.add_argument("--checkpoint", required=True, type=Path)
+    p.add_argument("--checkpoint", type=Path, default=None, help='{"patchnet", "pointnet"} .pth (ours or official)')
     p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--name", default=None, help="model name in model.json")
+    p.add_argument("--name", default=None, help="model name in model.json (default: the --out folder name)")
     p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--untrained", action="store_true", help="export a seeded random-weight placeholder instead")
+    p.add_argument("--dim", type=int, default=256, help="descriptor size for --untrained")
+    p.add_argument("--seed", type=int, default=0, help="torch.manual_seed for --untrained")
     p.set_defaults(func=_run_export)
 
 
@@ -94,10 +98,84 @@ def _run_bench_train_step(args: argparse.Namespace) -> None:
     bench.main(args)
 
 
+def _serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="serve the descriptor service (REST + gRPC) on a model bundle")
+    # defaults are None so that unset flags leave the LCD_* environment / built-in defaults in charge
+    p.add_argument("--host", default=None, help="bind address (LCD_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="REST port (LCD_PORT, default 8000)")
+    p.add_argument("--grpc-port", type=int, default=None, help="gRPC port (LCD_GRPC_PORT, default 50051)")
+    p.add_argument("--model", type=Path, default=None, help="model bundle folder (LCD_MODEL, default models/lcd-d256-untrained)")
+    p.add_argument("--data-dir", type=Path, default=None, help="submap store folder (LCD_DATA_DIR, default ./lcd-data)")
+    p.set_defaults(func=_run_serve)
+
+
+def _run_serve(args: argparse.Namespace) -> None:
+    from lcd.server.app import main as serve_main
+    from lcd.server.settings import Settings
+
+    try:
+        settings = Settings.from_overrides(host=args.host, port=args.port, grpc_port=args.grpc_port, model=args.model, data_dir=args.data_dir)
+    except ValueError as exc:  # pydantic ValidationError: bad flag or LCD_* value
+        raise SystemExit(f"lcd serve: invalid settings: {exc}") from None
+    serve_main(settings)
+
+
+def _client(sub: argparse._SubParsersAction) -> None:
+    # client commands: talk to a running `lcd serve` through the SDK (lcd.client.cli)
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--server", default=None, help="http://host:8000 (REST) or grpc://host:50051 (LCD_SERVER, default http://127.0.0.1:8000)")
+        p.add_argument("--timeout", type=float, default=60.0, help="seconds per call")
+
+    d = sub.add_parser("describe", help="descriptors from a running server: image + keypoints, cloud (.ply / (M, 6) .npy) or patches .npy")
+    d.add_argument("input", type=Path, help="image (.png/.jpg), cloud (.ply or (M, 6) .npy), or patches .npy ((N, 64, 64, 3) or (N, 1024, 6))")
+    d.add_argument("--keypoints", type=Path, default=None, help="JSON [[x, y], ...] for an image, [[x, y, z], ...] for a cloud, or .npy")
+    d.add_argument("--depth", type=Path, default=None, help="16-bit depth PNG of the image (with --intrinsics)")
+    d.add_argument("--intrinsics", default=None, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
+    d.add_argument("--depth-scale", type=float, default=None, help="depth units per metre (server default 1000)")
+    d.add_argument("--patch-size", type=int, default=None, help="patch footprint in pixels, instead of depth")
+    d.add_argument("--voxel-size", type=float, default=None, help="cloud: one keypoint per voxel of this size (m), instead of --keypoints")
+    d.add_argument("--radius", type=float, default=None, help="cloud: patch radius in metres (default 0.15)")
+    d.add_argument("--out", type=Path, default=None, help=".npy (descriptors) or .npz (descriptors + valid / keypoints)")
+    common(d)
+    d.set_defaults(func=_run_client, client_command="describe")
+
+    m = sub.add_parser("match", help="match two descriptor arrays (.npy) on a running server")
+    m.add_argument("a", type=Path)
+    m.add_argument("b", type=Path)
+    m.add_argument("--no-mutual", dest="mutual", action="store_false", help="keep matches that are not mutual nearest neighbours")
+    m.add_argument("--ratio", type=float, default=None, help="Lowe's ratio test")
+    m.add_argument("--max-distance", type=float, default=None)
+    m.add_argument("--out", type=Path, default=None, help=".npy (matches) or .npz (matches + distances)")
+    common(m)
+    m.set_defaults(func=_run_client, client_command="match")
+
+    s = sub.add_parser("submaps", help="store, list and search 3D submaps on a running server")
+    ssub = s.add_subparsers(dest="submaps_command", required=True)
+    a = ssub.add_parser("add", help="store a submap from an (M, 6) .npy cloud")
+    a.add_argument("id")
+    a.add_argument("cloud", type=Path)
+    a.add_argument("--metadata", default=None, help="JSON object or a .json file")
+    ssub.add_parser("list", help="all stored submaps")
+    for name in ("get", "delete"):
+        ssub.add_parser(name, help=f"{name} one submap").add_argument("id")
+    q = ssub.add_parser("search", help="submaps most similar to an image (.png/.jpg or (H, W, 3) .npy)")
+    q.add_argument("image", type=Path)
+    q.add_argument("--k", type=int, default=5)
+    for p in ssub.choices.values():
+        common(p)
+    s.set_defaults(func=_run_client, client_command="submaps")
+
+
+def _run_client(args: argparse.Namespace) -> None:
+    from lcd.client import cli as client_cli
+
+    client_cli.main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lcd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_dataset, _train, _export, _bench):
+    for add in (_dataset, _train, _export, _bench, _serve, _client):
         add(sub)
     return parser
 

@@ -1,0 +1,121 @@
+"""Tests for lcd.training.train: a tiny run learns, checkpoints, resumes, runs under torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from lcd.training.data import DataError
+from lcd.training.models import load_official
+from lcd.training.train import confs, train
+
+
+def make_pairs_h5(path: Path, n: int, seed: int, codes: int = 4) -> Path:
+    """Official-format pairs whose image and point patch are both smooth functions of one latent code."""
+    world = np.random.default_rng(1234)  # the same "scene" for every file
+    basis = np.kron(world.normal(size=(codes, 8, 8, 3)), np.ones((1, 8, 8, 1)))  # (codes, 64, 64, 3)
+    template = world.uniform(-1, 1, size=(1024, 3))
+    displacement = world.normal(size=(codes, 1024, 3)) * 0.1
+    colour = world.normal(size=(codes, 3))
+    c = np.random.default_rng(seed).normal(size=(n, codes))
+    images = 1 / (1 + np.exp(-np.einsum("nk,khwc->nhwc", c, basis)))
+    xyz = np.clip(template + np.einsum("nk,kpc->npc", c, displacement), -1, 1)
+    rgb = 1 / (1 + np.exp(-(c @ colour)[:, None, :] - 0.5 * xyz))
+    with h5py.File(path, "w") as h5:
+        h5.create_dataset("points", data=np.concatenate([xyz, rgb], axis=2).astype(np.float32))
+        h5.create_dataset("images", data=images.astype(np.float32))
+    return path
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory) -> Path:
+    return make_pairs_h5(tmp_path_factory.mktemp("data") / "pairs.h5", 120, seed=0)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(pairs, tmp_path_factory) -> Path:
+    return train("tiny", [pairs], tmp_path_factory.mktemp("run"), max_steps=30, seed=0)
+
+
+class TestTrain:
+    def test_loss_falls(self, tiny_run):
+        curve = [c["loss"] for c in json.loads((tiny_run / "run.json").read_text())["train_curve"]]
+        assert len(curve) == 30 // confs["tiny"]["log_every"]
+        assert np.mean(curve[-2:]) < 0.75 * np.mean(curve[:2]), curve
+
+    def test_checkpoints_are_official_format(self, tiny_run):
+        for name in ("last.pth", "best.pth"):
+            ckpt = torch.load(tiny_run / name, weights_only=True)
+            assert set(ckpt) == {"patchnet", "pointnet"}
+            _, pointnet, dim = load_official(ckpt)
+            assert dim == confs["tiny"]["descriptor_dim"]
+
+    def test_run_record(self, tiny_run):
+        run = json.loads((tiny_run / "run.json").read_text())
+        assert run["steps"] == 30 and run["config"] == "tiny" and run["world_size"] == 1
+        assert run["train_pairs"] == 108 and run["val_pairs"] == 12  # seeded 10% split
+        metrics = run["metrics"]
+        assert 0.0 <= metrics["top1_2d3d"] <= 1.0 and 0.0 <= metrics["fpr95"] <= 1.0
+        assert metrics["pool"] == 12 and metrics["loss"] > 0
+        assert run["wall_time_s"] > 0 and run["best_metrics"]["step"] in {h["step"] for h in run["history"]}
+
+    def test_tensorboard_scalars(self, tiny_run):
+        from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+        events = EventAccumulator(str(tiny_run / "tb"))
+        events.Reload()
+        tags = set(events.Tags()["scalars"])
+        assert {"train/loss", "train/chamfer", "train/mse", "train/triplet", "val/top1_2d3d", "val/fpr95"} <= tags
+        assert [e.step for e in events.Scalars("train/loss")] == list(range(5, 31, 5))
+
+    def test_resume_matches_uninterrupted(self, pairs, tmp_path):
+        straight = train("tiny", [pairs], tmp_path / "straight", max_steps=4, seed=3)
+        resumed = tmp_path / "resumed"
+        train("tiny", [pairs], resumed, max_steps=2, seed=3)
+        train("tiny", [pairs], resumed, max_steps=4, seed=3, resume=True)
+        a = torch.load(straight / "last.pth", weights_only=True)
+        b = torch.load(resumed / "last.pth", weights_only=True)
+        for net in ("patchnet", "pointnet"):
+            for k in a[net]:
+                torch.testing.assert_close(a[net][k], b[net][k], atol=1e-6, rtol=1e-5, msg=f"{net}.{k}")
+        assert json.loads((resumed / "run.json").read_text())["steps"] == 4
+
+    def test_val_data_files(self, pairs, tmp_path):
+        val = make_pairs_h5(tmp_path / "val.h5", 20, seed=1)
+        out = train("tiny", [pairs], tmp_path / "run", max_steps=2, val_data=[val])
+        run = json.loads((out / "run.json").read_text())
+        assert run["train_pairs"] == 120 and run["val_pairs"] == 20 and run["metrics"]["pool"] == 20
+
+    def test_exception(self, tmp_path):
+        with pytest.raises(ValueError, match="unknown config 'd999'"):
+            train("d999", [], tmp_path)
+        bad = tmp_path / "bad.h5"
+        with h5py.File(bad, "w") as h5:
+            h5.create_dataset("points", data=np.zeros((4, 512, 6), np.float32))
+            h5.create_dataset("images", data=np.zeros((4, 64, 64, 3), np.float32))
+        with pytest.raises(DataError, match=r"points has shape \(4, 512, 6\), expected \(N, 1024, 6\)"):
+            train("tiny", [bad], tmp_path / "run")
+
+
+@pytest.mark.slow
+class TestTorchrun:
+    def test_two_processes(self, pairs, tmp_path):
+        out = tmp_path / "ddp"
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "-m", "lcd.cli", "train"]
+        cmd += ["--data", str(pairs), "--config", "tiny", "--out", str(out), "--max-steps", "3"]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        for rank in (0, 1):
+            assert f"[rank {rank}/2] training tiny" in proc.stderr and f"[rank {rank}/2] finished at step 3" in proc.stderr
+        run = json.loads((out / "run.json").read_text())
+        assert run["world_size"] == 2 and run["steps"] == 3
+        load_official(out / "last.pth")

@@ -1,0 +1,429 @@
+"""Train the LCD dual auto-encoder on official-format h5 pair files.
+
+``lcd train --data A.h5 [B.h5 ...] --config lcd-d256 --out runs/d256 [--max-steps K] [--resume]``
+
+The presets in :data:`confs` reproduce the official hkust-vgd/lcd settings (SGD,
+lr 1e-3, momentum 0.9, weight decay 5e-4, batch 64, margin 0.2, loss weights 1,
+100 epochs as in the released ``logs/LCD-D*/config.json``); ``tiny`` is for tests.
+
+The run folder receives::
+
+    last.pth, best.pth   {"patchnet": sd, "pointnet": sd}, the official format
+    last.state.pth       optimizer, step, epoch, RNG state (for --resume)
+    run.json             preset, data, steps, wall time, validation metrics
+    tb/                  TensorBoard scalars
+
+Validation (each epoch and at the last step): 2D->3D top-1 accuracy and FPR95 on
+a pool of at most ``val_pool`` held-out pairs (a seeded ``val_fraction`` split of
+``--data`` unless ``--val-data`` is given); ``best.pth`` has the best top-1.
+
+Launched by ``torchrun --nproc_per_node=K`` it trains with DistributedDataParallel
+(gloo): each rank takes ``batch_size / K`` pairs per step, so the global batch is
+the preset's; hardest negatives and BatchNorm statistics come from each rank's
+own sub-batch. Only rank 0 validates and writes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import random
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Sampler, Subset
+from tqdm import tqdm
+
+from lcd.training.data import PairDataset, split_indices
+from lcd.training.losses import lcd_loss
+from lcd.training.metrics import fpr95, top1_accuracy
+from lcd.training.models import build, load_official, state_dicts
+
+_official = {
+    "batch_size": 64,
+    "lr": 1e-3,
+    "momentum": 0.9,
+    "weight_decay": 5e-4,
+    "margin": 0.2,
+    "alpha": 1.0,  # photometric MSE
+    "beta": 1.0,  # Chamfer
+    "gamma": 1.0,  # triplet
+    "epochs": 100,
+    "val_fraction": 0.1,
+    "val_pool": 1024,
+    "log_every": 10,
+    "checkpoint_every": 1000,  # steps; also at every epoch end
+}
+
+confs: dict[str, dict[str, Any]] = {
+    "lcd-d256": {**_official, "descriptor_dim": 256},
+    "lcd-d128": {**_official, "descriptor_dim": 128},
+    "lcd-d64": {**_official, "descriptor_dim": 64},
+    # Same networks and losses, small batches and a larger step: for tests and smoke runs.
+    "tiny": {
+        **_official,
+        "descriptor_dim": 16,
+        "batch_size": 8,
+        "lr": 1e-2,
+        "epochs": 1000,
+        "val_pool": 64,
+        "log_every": 5,
+        "checkpoint_every": 50,
+    },
+}
+
+CHECKPOINT_LAST, CHECKPOINT_BEST, STATE, RUN = "last.pth", "best.pth", "last.state.pth", "run.json"
+
+
+def configure_cpu(threads: int | None = None) -> int:
+    """CPU levers for training: thread count and the glibc allocator. Returns the thread count.
+
+    glibc serves the large (>32 MB) activation buffers of a training step with
+    fresh ``mmap`` pages and unmaps them on free, so every step pays page faults on
+    gigabytes; keeping them on the heap (no mmap, no trimming) measured about
+    twice as fast here. The memory is kept for reuse, not returned to the OS.
+    """
+    threads = threads or len(os.sched_getaffinity(0))
+    torch.set_num_threads(threads)
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-4, 0)  # M_MMAP_MAX: no mmap'd chunks
+        libc.mallopt(-1, 2**31 - 1)  # M_TRIM_THRESHOLD: never give the heap top back
+    except (OSError, AttributeError):  # not glibc: nothing to tune
+        pass
+    return threads
+
+
+def resolve_conf(conf: str | dict[str, Any]) -> tuple[str, dict[str, Any]]:
+    if isinstance(conf, dict):
+        return conf.get("name", "custom"), {**_official, **conf}
+    if conf not in confs:
+        raise ValueError(f"unknown config {conf!r}; choose one of {sorted(confs)}")
+    return conf, dict(confs[conf])
+
+
+class _Distributed:
+    """Rank and world size, from torchrun's environment (one process otherwise)."""
+
+    def __init__(self):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.enabled = self.world > 1
+        if self.enabled and not dist.is_initialized():
+            dist.init_process_group("gloo")
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.enabled:
+            dist.barrier()
+
+    def close(self) -> None:
+        if self.enabled and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+class _EpochSampler(Sampler[int]):
+    """A seeded permutation per epoch, sharded over ranks, optionally skipping a prefix (resume)."""
+
+    def __init__(self, n: int, rank: int, world: int, seed: int):
+        self.n, self.rank, self.world, self.seed = n, rank, world, seed
+        self.epoch, self.skip = 0, 0
+        self.per_rank = n // world
+
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        self.epoch, self.skip = epoch, skip
+
+    def __iter__(self) -> Iterator[int]:
+        order = torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed + self.epoch)).tolist()
+        mine = order[self.rank : self.per_rank * self.world : self.world]
+        return iter(mine[self.skip :])
+
+    def __len__(self) -> int:
+        return self.per_rank - self.skip
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _rng_state() -> dict[str, Any]:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+
+
+@torch.no_grad()
+def evaluate(patchnet, pointnet, dataset, conf: dict[str, Any], seed: int = 0, batch_size: int = 128) -> dict[str, float]:
+    """Validation metrics on at most ``conf["val_pool"]`` pairs of ``dataset`` (seeded subset).
+
+    Returns ``{"top1_2d3d", "fpr95", "loss", "mse", "chamfer", "triplet", "pool"}``.
+    """
+    n = len(dataset)
+    pool = min(n, int(conf["val_pool"]))
+    if pool < 2:
+        raise ValueError(f"validation needs at least 2 pairs, got {n}")
+    index = np.sort(np.random.default_rng(seed).permutation(n)[:pool])
+    was = patchnet.training, pointnet.training
+    patchnet.eval(), pointnet.eval()
+    z2, z3, sums, count = [], [], {}, 0
+    for start in range(0, pool, batch_size):
+        items = [dataset[int(i)] for i in index[start : start + batch_size]]
+        points = torch.stack([p for p, _ in items])
+        images = torch.stack([im for _, im in items])
+        rec_im, z_im = patchnet(images)
+        rec_pt, z_pt = pointnet(points)
+        z2.append(z_im), z3.append(z_pt)
+        if len(items) >= 2:
+            losses = lcd_loss(images, rec_im, z_im, points, rec_pt, z_pt, conf["alpha"], conf["beta"], conf["gamma"], conf["margin"])
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * len(items)
+            count += len(items)
+    patchnet.train(was[0]), pointnet.train(was[1])
+    z2, z3 = torch.cat(z2), torch.cat(z3)
+    metrics = {"top1_2d3d": top1_accuracy(z2, z3), "fpr95": fpr95(z2, z3), "pool": pool}
+    metrics.update({k: v / count for k, v in sums.items()})
+    return metrics
+
+
+def _better(new: dict[str, float], best: dict[str, float] | None) -> bool:
+    if best is None:
+        return True
+    return (new["top1_2d3d"], -new["loss"]) > (best["top1_2d3d"], -best["loss"])
+
+
+def train(
+    conf: str | dict[str, Any],
+    data: Sequence[str | Path],
+    out: str | Path,
+    max_steps: int | None = None,
+    resume: bool = False,
+    seed: int = 0,
+    workers: int | None = None,
+    val_data: Sequence[str | Path] | None = None,
+    epochs: int | None = None,
+) -> Path:
+    """Train, checkpointing into ``out``; returns ``out``.
+
+    ``conf``: a name in :data:`confs` or a dict overriding the official values.
+    ``data``/``val_data``: official-format h5 files. ``max_steps`` stops early (after
+    validating and saving); ``resume`` continues from ``out/last.state.pth``.
+    """
+    name, conf = resolve_conf(conf)
+    if epochs is not None:
+        conf["epochs"] = int(epochs)
+    out = Path(out)
+    ddp = _Distributed()
+    try:
+        return _train(name, conf, [Path(d) for d in data], out, max_steps, resume, seed, workers, val_data, ddp)
+    finally:
+        ddp.close()
+
+
+def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, ddp: _Distributed) -> Path:
+    configure_cpu(max(1, len(os.sched_getaffinity(0)) // ddp.world))
+    _seed_everything(seed)
+    log = (lambda *a: print(*a, file=sys.stderr, flush=True)) if ddp.main else (lambda *a: None)
+    print(f"[rank {ddp.rank}/{ddp.world}] training {name} on {len(data)} file(s)", file=sys.stderr, flush=True)
+
+    full = PairDataset(data)
+    if val_data:
+        train_set, val_set = full, PairDataset(val_data)
+    else:
+        train_idx, val_idx = split_indices(len(full), conf["val_fraction"], seed)
+        train_set, val_set = Subset(full, train_idx.tolist()), Subset(full, val_idx.tolist())
+    batch = conf["batch_size"] // ddp.world
+    if batch < 2:
+        raise ValueError(f"batch_size {conf['batch_size']} over {ddp.world} ranks leaves {batch} pairs per rank; need >= 2")
+    if len(train_set) < batch * ddp.world:
+        raise ValueError(f"{len(train_set)} training pairs is fewer than one global batch of {batch * ddp.world}")
+    if workers is None:
+        workers = 0 if full.in_memory else min(4, len(os.sched_getaffinity(0)))
+    sampler = _EpochSampler(len(train_set), ddp.rank, ddp.world, seed)
+    loader = DataLoader(
+        train_set,
+        batch_size=batch,
+        sampler=sampler,
+        drop_last=True,  # BatchNorm and the in-batch negatives need full batches
+        num_workers=workers,
+        persistent_workers=False,
+    )
+    steps_per_epoch = len(sampler) // batch
+
+    patchnet, pointnet = build(conf["descriptor_dim"])
+    optimizer = torch.optim.SGD(
+        list(patchnet.parameters()) + list(pointnet.parameters()),
+        lr=conf["lr"],
+        momentum=conf["momentum"],
+        weight_decay=conf["weight_decay"],
+    )
+    step, epoch, skip, best, history, wall = 0, 0, 0, None, [], 0.0
+    curve, window = [], []  # curve: mean training loss per log_every steps
+    if resume and (out / STATE).is_file():
+        # Our own sidecar; it holds numpy/python RNG states, which weights_only refuses.
+        state = torch.load(out / STATE, map_location="cpu", weights_only=False)
+        for key in ("descriptor_dim", "batch_size"):
+            if state["conf"][key] != conf[key]:
+                raise ValueError(f"--resume: {out} was trained with {key}={state['conf'][key]}, this run asks for {conf[key]}")
+        p, q, _ = load_official(out / CHECKPOINT_LAST)
+        patchnet.load_state_dict(p.state_dict()), pointnet.load_state_dict(q.state_dict())
+        optimizer.load_state_dict(state["optimizer"])
+        step, epoch, skip = state["step"], state["epoch"], state["batch_in_epoch"]
+        best, history, wall, curve = state["best"], state["history"], state["wall_time_s"], state["curve"]
+        _set_rng_state(state["rng"])
+        log(f"resumed from {out / STATE}: step {step}, epoch {epoch}, batch {skip}")
+    elif resume:
+        log(f"--resume: no {out / STATE} yet, starting fresh")
+    patchnet.train(), pointnet.train()
+    if ddp.enabled:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        patchnet_t, pointnet_t = DDP(patchnet), DDP(pointnet)
+    else:
+        patchnet_t, pointnet_t = patchnet, pointnet
+
+    total = conf["epochs"] * steps_per_epoch
+    if max_steps is not None:
+        total = min(total, max_steps)
+    writer = None
+    if ddp.main:
+        out.mkdir(parents=True, exist_ok=True)
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"), purge_step=step if step else None)
+
+    def save(metrics: dict[str, float] | None, batch_in_epoch: int) -> None:
+        nonlocal best
+        if not ddp.main:
+            return
+        weights = state_dicts(patchnet, pointnet)
+        torch.save(weights, out / CHECKPOINT_LAST)
+        if metrics is not None and _better(metrics, best):
+            best = {**metrics, "step": step, "epoch": epoch}
+            torch.save(weights, out / CHECKPOINT_BEST)
+        torch.save(
+            {
+                "optimizer": optimizer.state_dict(),
+                "step": step,
+                "epoch": epoch,
+                "batch_in_epoch": batch_in_epoch,
+                "best": best,
+                "history": history,
+                "curve": curve,
+                "wall_time_s": wall,
+                "rng": _rng_state(),
+                "conf": conf,
+            },
+            out / STATE,
+        )
+        run = {
+            "config": name,
+            "conf": conf,
+            "data": [str(d) for d in data],
+            "val_data": [str(d) for d in val_data] if val_data else None,
+            "train_pairs": len(train_set),
+            "val_pairs": len(val_set),
+            "seed": seed,
+            "world_size": ddp.world,
+            "steps": step,
+            "epochs": epoch + batch_in_epoch / max(steps_per_epoch, 1),
+            "wall_time_s": round(wall, 3),
+            "metrics": history[-1] if history else {},
+            "best_metrics": best or {},
+            "history": history,
+            "train_curve": curve,
+        }
+        (out / RUN).write_text(json.dumps(run, indent=2) + "\n")
+
+    def validate_and_save(batch_in_epoch: int) -> None:
+        metrics = None
+        if ddp.main:
+            metrics = evaluate(patchnet, pointnet, val_set, conf, seed)
+            metrics.update({"step": step, "epoch": epoch})
+            history.append(metrics)
+            for k in ("top1_2d3d", "fpr95", "loss", "mse", "chamfer", "triplet"):
+                writer.add_scalar(f"val/{k}", metrics[k], step)
+            log(f"step {step} epoch {epoch}: val top1_2d3d {metrics['top1_2d3d']:.3f} fpr95 {metrics['fpr95']:.3f} loss {metrics['loss']:.4f}")
+        save(metrics, batch_in_epoch)
+        ddp.barrier()
+
+    bar = tqdm(total=total, initial=min(step, total), disable=not ddp.main, desc=name, unit="step", dynamic_ncols=True)
+    done = step >= total
+    while not done and epoch < conf["epochs"]:
+        sampler.set_epoch(epoch, skip * batch)
+        batch_in_epoch = skip
+        skip = 0
+        started = time.perf_counter()
+        for points, images in loader:
+            t0 = time.perf_counter()
+            rec_im, z_im = patchnet_t(images)
+            rec_pt, z_pt = pointnet_t(points)
+            losses = lcd_loss(images, rec_im, z_im, points, rec_pt, z_pt, conf["alpha"], conf["beta"], conf["gamma"], conf["margin"])
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            optimizer.step()
+            step += 1
+            batch_in_epoch += 1
+            now = time.perf_counter()
+            wall += now - started
+            started = now
+            if ddp.main:
+                window.append(losses["loss"].item())
+                bar.update(1)
+                bar.set_postfix(loss=f"{window[-1]:.4f}", refresh=False)
+                if step % conf["log_every"] == 0:
+                    curve.append({"step": step, "loss": sum(window) / len(window)})
+                    window = []
+                    for k, v in losses.items():
+                        writer.add_scalar(f"train/{k}", v.item(), step)
+                    writer.add_scalar("train/samples_per_s", batch * ddp.world / max(now - t0, 1e-9), step)
+                    writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
+            if step >= total:
+                done = True
+                break
+            if step % conf["checkpoint_every"] == 0:
+                save(None, batch_in_epoch)
+        if done and batch_in_epoch < steps_per_epoch:
+            validate_and_save(batch_in_epoch)
+            break
+        epoch += 1
+        validate_and_save(0)
+        done = done or step >= total
+    bar.close()
+    if writer is not None:
+        writer.close()
+    print(f"[rank {ddp.rank}/{ddp.world}] finished at step {step}", file=sys.stderr, flush=True)
+    return out
+
+
+def main(args: argparse.Namespace) -> None:
+    """CLI entry: ``lcd train``."""
+    out = train(
+        args.config,
+        args.data,
+        args.out,
+        max_steps=args.max_steps,
+        resume=args.resume,
+        seed=args.seed,
+        workers=args.workers,
+        val_data=args.val_data or None,
+        epochs=args.epochs,
+    )
+    if int(os.environ.get("RANK", "0")) == 0:
+        run = json.loads((out / RUN).read_text())
+        print(f"wrote {out}: {run['steps']} steps, best top1_2d3d {run['best_metrics'].get('top1_2d3d', float('nan')):.3f}")
