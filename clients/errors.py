@@ -2,52 +2,7 @@
 
 from __future__ import annotations
 
-# The server's error table (lcd.server.errors), seen from the client: gRPC status code
-# name <-> HTTP status. The SDK cannot import the server, so tests check this copy
-# against the server's table.
-GRPC_TO_HTTP = {
-    "OK": 200,
-    "INVALID_ARGUMENT": 400,
-    "NOT_FOUND": 404,
-    "RESOURCE_EXHAUSTED": 413,
-    "UNAVAILABLE": 503,
-    "DEADLINE_EXCEEDED": 504,
-    "INTERNAL": 500,
-    "UNKNOWN": 500,
-    "CANCELLED": 499,
-    "UNIMPLEMENTED": 501,
-    "FAILED_PRECONDITION": 400,
-    "OUT_OF_RANGE": 400,
-    "ALREADY_EXISTS": 409,
-    "PERMISSION_DENIED": 403,
-    "UNAUTHENTICATED": 401,
-    "ABORTED": 409,
-    "DATA_LOSS": 500,
-}
-HTTP_TO_GRPC = {
-    400: "INVALID_ARGUMENT",
-    401: "UNAUTHENTICATED",
-    403: "PERMISSION_DENIED",
-    404: "NOT_FOUND",
-    405: "UNIMPLEMENTED",
-    409: "ALREADY_EXISTS",
-    413: "RESOURCE_EXHAUSTED",
-    415: "INVALID_ARGUMENT",
-    422: "INVALID_ARGUMENT",
-    429: "RESOURCE_EXHAUSTED",
-    499: "CANCELLED",
-    500: "INTERNAL",
-    501: "UNIMPLEMENTED",
-    503: "UNAVAILABLE",
-    504: "DEADLINE_EXCEEDED",
-}
-
-
-def grpc_code_for_status(status: int) -> str:
-    """gRPC code name for an HTTP status, as the server maps it (``UNKNOWN`` when there is no clear one)."""
-    if status in HTTP_TO_GRPC:
-        return HTTP_TO_GRPC[status]
-    return "INVALID_ARGUMENT" if 400 <= status < 500 else "UNKNOWN"
+from lcd.status import GRPC_TO_HTTP, HTTP_TO_GRPC, grpc_code_for_status  # noqa: F401  (re-exported)
 
 
 class LCDError(Exception):

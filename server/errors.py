@@ -18,6 +18,9 @@ Internal           500   INTERNAL             a bug or a failed inference
 
 from __future__ import annotations
 
+# the HTTP <-> gRPC table for statuses the web framework raises itself (404 route, 405 method, ...)
+from lcd.status import HTTP_TO_GRPC, grpc_code_for_status  # noqa: F401  (re-exported)
+
 
 class ServiceError(Exception):
     """Base class: ``http_status``, ``grpc_code`` (StatusCode name) and ``message``."""
@@ -74,29 +77,3 @@ class Internal(ServiceError):
 
 
 ERRORS: tuple[type[ServiceError], ...] = (InvalidInput, NotFound, TooLarge, Unavailable, DeadlineExceeded, Internal)
-
-# HTTP status -> gRPC code name, for errors raised by the web framework itself (404 route, 405 method, ...).
-HTTP_TO_GRPC: dict[int, str] = {
-    400: "INVALID_ARGUMENT",
-    401: "UNAUTHENTICATED",
-    403: "PERMISSION_DENIED",
-    404: "NOT_FOUND",
-    405: "UNIMPLEMENTED",
-    409: "ALREADY_EXISTS",
-    413: "RESOURCE_EXHAUSTED",
-    415: "INVALID_ARGUMENT",
-    422: "INVALID_ARGUMENT",
-    429: "RESOURCE_EXHAUSTED",
-    499: "CANCELLED",
-    500: "INTERNAL",
-    501: "UNIMPLEMENTED",
-    503: "UNAVAILABLE",
-    504: "DEADLINE_EXCEEDED",
-}
-
-
-def grpc_code_for_status(status: int) -> str:
-    """gRPC code name for an HTTP status (``UNKNOWN`` when there is no clear one)."""
-    if status in HTTP_TO_GRPC:
-        return HTTP_TO_GRPC[status]
-    return "INVALID_ARGUMENT" if 400 <= status < 500 else "UNKNOWN"

@@ -27,6 +27,7 @@ import copy
 import hashlib
 import io
 import json
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -333,16 +334,7 @@ def main(args: argparse.Namespace) -> None:
     print(f"wrote {path.parent}: D={meta['descriptor_dim']} trained={meta['trained']} parity_max_abs_diff={meta['parity_max_abs_diff']}")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    p.add_argument("--checkpoint", type=Path, default=None, help='{"patchnet", "pointnet"} .pth (ours or official)')
-    p.add_argument("--out", required=True, type=Path)
-    p.add_argument("--name", default=None, help="model name in model.json (default: the --out folder name)")
-    p.add_argument("--opset", type=int, default=17)
-    p.add_argument("--untrained", action="store_true", help="export a seeded random-weight placeholder instead")
-    p.add_argument("--dim", type=int, default=256, help="descriptor size for --untrained")
-    p.add_argument("--seed", type=int, default=0, help="torch.manual_seed for --untrained")
-    return p
-
-
 if __name__ == "__main__":
-    main(add_arguments(argparse.ArgumentParser(prog="python -m lcd.training.export", description=__doc__.splitlines()[0])).parse_args())
+    from lcd.cli import main as cli_main
+
+    cli_main(["export", *sys.argv[1:]])  # same flags as `lcd export`
