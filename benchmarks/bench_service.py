@@ -1,11 +1,14 @@
 """Benchmark of the descriptor service; prints figures (not a test).
 
 1. In-process engine: patches/s and ms per batch of each graph at batch 1, 16, 256
-   (onnxruntime sessions exactly as the server creates them: same thread budget).
+   (onnxruntime sessions exactly as the server creates them: same thread budget,
+   same warm-up chunk tuning, so a batch runs as the server would run it; the
+   chosen chunk sizes are printed; ``--no-chunks`` measures whole batches).
 2. Served: a real ``lcd serve`` subprocess on free loopback ports; closed-loop clients
    (the async SDK, retries off) at concurrency 1, 8, 32 over REST and gRPC, each
    request carrying ``--request-patches`` point patches: throughput (patches/s) and
-   p50 / p99 request latency.
+   p50 / p99 request latency. The clients share the machine's cores with the
+   server, so the CPU each side used is printed too (% of one core).
 
     python benchmarks/bench_service.py [--model PATH] [--duration 8] [--request-patches 1]
 
@@ -50,7 +53,7 @@ def inputs_for(name: str, n: int, card: dict, rng: np.random.Generator) -> np.nd
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def bench_engine(model: Path, batches: list[int], min_seconds: float) -> dict:
+def bench_engine(model: Path, batches: list[int], min_seconds: float, chunks: bool = True) -> dict:
     """{graph: {batch: (patches/s, ms per batch)}} for the in-process engine."""
     from lcd.server.bundle import load_bundle
     from lcd.server.engine import Engine
@@ -58,9 +61,12 @@ def bench_engine(model: Path, batches: list[int], min_seconds: float) -> dict:
 
     settings = Settings(model=model)
     engine = Engine(load_bundle(model), settings)
+    if chunks and settings.chunk_tune_s > 0:
+        engine.tune_chunks(settings.chunk_tune_s, max_size=settings.max_batch_size)
     rng = np.random.default_rng(0)
     out = {}
-    print(f"\n== in-process engine ({engine.threads} ORT intra-op threads of {settings.threads} cores, {','.join(engine.providers)})")
+    print(f"\n== in-process engine ({engine.threads} ORT intra-op threads of {settings.threads} cores, {','.join(engine.providers)}), "
+          f"chunk sizes {engine.chunk_sizes if chunks else 'off (whole batches)'}")
     print(f"{'graph':<15}{'batch':>6}{'patches/s':>12}{'ms/batch':>11}")
     for name in GRAPH_INPUTS:
         out[name] = {}
@@ -125,12 +131,25 @@ async def closed_loop(make_client, x: np.ndarray, concurrency: int, duration: fl
             except Exception:  # counted, not hidden
                 errors += 1
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     await asyncio.gather(*(worker(c) for c in clients))
     elapsed = time.perf_counter() - t0
+    CPU["client"] = (time.process_time() - cpu0) / elapsed
     for c in clients:
         await c.close()
     return len(latencies) * len(x) / elapsed, latencies, errors
+
+
+CPU: dict[str, float] = {}  # the client's CPU of the last closed_loop, in cores
+
+
+def process_cpu(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` used so far (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
 
 
 def bench_served(model: Path, concurrencies: list[int], duration: float, request_patches: int, card: dict, env: dict[str, str]) -> dict:
@@ -146,13 +165,16 @@ def bench_served(model: Path, concurrencies: list[int], duration: float, request
                 "gRPC": lambda: AsyncLCDGrpcClient(f"127.0.0.1:{server.grpc_port}", timeout=60, retries=0),
             }
             print(f"\n== served point_encoder, {request_patches} patch(es) per request, {duration:.0f} s per point, server env {env or 'default (batch 256, delay 2 ms)'}")
-            print(f"{'transport':<10}{'conc':>5}{'patches/s':>12}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}")
+            print(f"{'transport':<10}{'conc':>5}{'patches/s':>12}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}{'client cpu':>12}{'server cpu':>12}")
             for name, make in transports.items():
                 for c in concurrencies:
+                    s0, t0 = process_cpu(server.proc.pid), time.perf_counter()
                     tput, lat, err = asyncio.run(closed_loop(make, x, c, duration))
+                    server_cpu = (process_cpu(server.proc.pid) - s0) / (time.perf_counter() - t0)  # includes warm-up calls: a slight overestimate
                     lat_ms = np.array(lat) * 1000 if lat else np.array([np.nan])
                     results[(name, c)] = (tput, float(np.percentile(lat_ms, 50)), float(np.percentile(lat_ms, 99)), err)
-                    print(f"{name:<10}{c:>5}{tput:>12.1f}{results[(name, c)][1]:>9.2f}{results[(name, c)][2]:>9.2f}{err:>8}")
+                    print(f"{name:<10}{c:>5}{tput:>12.1f}{results[(name, c)][1]:>9.2f}{results[(name, c)][2]:>9.2f}{err:>8}"
+                          f"{100 * CPU['client']:>11.0f}%{100 * server_cpu:>11.0f}%")
             with httpx.Client(base_url=server.url) as client:
                 text = client.get("/metrics").text
             count = _sample(text, 'lcd_inference_count_total{model="point_encoder"}')
@@ -181,6 +203,7 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256])
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--skip-served", action="store_true")
+    p.add_argument("--no-chunks", action="store_true", help="engine: run whole batches (no warm-up chunk tuning)")
     p.add_argument("--server-env", action="append", default=[], metavar="LCD_X=V", help="environment of the served process, e.g. LCD_MAX_BATCH_SIZES={\"point_encoder\":4}")
     args = p.parse_args()
     model = resolve_model_path(args.model)
@@ -188,7 +211,7 @@ def main() -> None:
 
     card = json.loads((model / "model.json").read_text())
     print(f"model {card['name']} (D={card['descriptor_dim']}, trained={card.get('trained')}) on {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
-    engine = bench_engine(model, args.batches, args.engine_seconds)
+    engine = bench_engine(model, args.batches, args.engine_seconds, chunks=not args.no_chunks)
     if args.skip_served:
         return
     env = dict(kv.split("=", 1) for kv in args.server_env)

@@ -5,6 +5,16 @@ one worker task forms batches:
 
 - a batch is cut when ``max_batch_size`` *patches* (rows, not requests) wait, or
   when the oldest waiting request has waited ``max_queue_delay``;
+- work-conserving (``dispatch_when_idle``, the default): while none of this
+  batcher's batches is running, what is queued is cut at once instead of waiting
+  ``max_queue_delay`` for company. Waiting then only idles the engine: the
+  requests that arrive while this batch runs are coalesced into the next one
+  anyway. While a batch runs (see pipelining below) the next one collects
+  requests for up to ``max_queue_delay`` as above, and is cut early when the
+  running batch finishes (with ``max_in_flight=1`` the worker only forms a batch
+  when nothing runs, so the delay never applies). With ``dispatch_when_idle=False`` every partial batch
+  waits the full delay (strict Triton behaviour; the tests' "tight" server uses
+  it to hold requests on purpose);
 - a request larger than the room left in a batch is split across batches; its
   rows are written back at their offsets, so each caller gets its rows in order;
 - the queue is bounded in patches: a request that does not fit is refused at
@@ -16,6 +26,13 @@ one worker task forms batches:
 
 The worker awaits the compute function (the engine's executor), so inference
 never blocks the event loop and the next batch fills while one runs.
+
+Pipelining (``max_in_flight``, default 1): with 2, the worker may cut the next
+batch while one runs, so it waits in the executor and the compute thread goes
+straight on to it instead of idling while the event loop delivers the last
+results and forms the next batch (on a 2-core machine the event loop is often
+busy with HTTP work exactly then). The cost: a batch waiting behind a running one
+was cut up to one execution earlier, so its deadline checks are that much older.
 """
 
 from __future__ import annotations
@@ -63,6 +80,9 @@ class Batcher:
         max_queue_size: most rows waiting (not yet handed to a batch).
         metrics: where to count; optional.
         retry_after: seconds suggested to refused callers.
+        dispatch_when_idle: cut a batch at once while none of this batcher's batches
+            runs (see the module docstring); False waits ``max_queue_delay`` regardless.
+        max_in_flight: batches handed to ``run`` and not finished, at most.
     """
 
     def __init__(
@@ -74,9 +94,12 @@ class Batcher:
         max_queue_size: int = 8192,
         metrics: Metrics | None = None,
         retry_after: float = 1.0,
+        dispatch_when_idle: bool = True,
+        max_in_flight: int = 1,
     ):
-        if max_batch_size < 1 or max_queue_size < 1 or max_queue_delay < 0:
-            raise ValueError(f"need max_batch_size >= 1, max_queue_size >= 1, max_queue_delay >= 0; got {max_batch_size}, {max_queue_size}, {max_queue_delay}")
+        if max_batch_size < 1 or max_queue_size < 1 or max_queue_delay < 0 or max_in_flight < 1:
+            raise ValueError(f"need max_batch_size >= 1, max_queue_size >= 1, max_queue_delay >= 0, max_in_flight >= 1; "
+                             f"got {max_batch_size}, {max_queue_size}, {max_queue_delay}, {max_in_flight}")
         self.name = name
         self._run = run
         self.max_batch_size = max_batch_size
@@ -84,6 +107,10 @@ class Batcher:
         self.max_queue_size = max_queue_size
         self.metrics = metrics
         self.retry_after = retry_after
+        self.dispatch_when_idle = dispatch_when_idle
+        self.max_in_flight = max_in_flight
+        self._slots = asyncio.Semaphore(max_in_flight)
+        self._running: set[asyncio.Task] = set()  # batches handed to run, not finished
         self._queue: deque[_Request] = deque()
         self._pending = 0  # rows queued and not yet taken
         self._wakeup = asyncio.Event()
@@ -166,6 +193,10 @@ class Batcher:
             except asyncio.CancelledError:
                 pass
             self._task = None
+        running = list(self._running)
+        for task in running:  # their requests fail with Unavailable (see _execute)
+            task.cancel()
+        await asyncio.gather(*running, return_exceptions=True)
         while self._queue:
             req = self._queue.popleft()
             if not req.future.done():
@@ -178,26 +209,48 @@ class Batcher:
     async def _worker(self) -> None:
         while True:
             try:
-                await self._wait_for_batch()
-                parts = self._take()
-                if parts:
-                    await self._execute(parts)
-                if not self._queue:
-                    self._idle.set()
+                await self._slots.acquire()  # at most max_in_flight batches handed to run
+                try:
+                    await self._wait_for_batch()
+                    parts = self._take()
+                except BaseException:
+                    self._slots.release()
+                    raise
+                if not parts:
+                    self._slots.release()
+                    self._check_idle()
+                    continue
+                task = asyncio.get_running_loop().create_task(self._execute(parts))
+                self._running.add(task)
+                task.add_done_callback(self._finished)
             except asyncio.CancelledError:
                 raise
             except Exception:  # a bug here must not kill the batcher
                 log.exception("%s: batcher worker error", self.name)
                 await asyncio.sleep(0.01)
 
-    async def _wait_for_batch(self) -> None:
-        """Return when a batch should be cut: full, or the oldest request waited long enough."""
-        while not self._queue:
+    def _finished(self, task: asyncio.Task) -> None:
+        self._running.discard(task)
+        self._slots.release()
+        self._wakeup.set()  # a batch waiting for company may go now (dispatch_when_idle)
+        if not task.cancelled() and task.exception() is not None:  # _execute handles errors; this is a bug
+            log.error("%s: batch task failed: %r", self.name, task.exception())
+        self._check_idle()
+
+    def _check_idle(self) -> None:
+        if not self._queue and not self._running:
             self._idle.set()
+
+    async def _wait_for_batch(self) -> None:
+        """Return when a batch should be cut: full, nothing running (see dispatch_when_idle), or the oldest request waited long enough."""
+        while not self._queue:
+            self._check_idle()
             self._wakeup.clear()
             await self._wakeup.wait()
         cut_at = self._queue[0].enqueued + self.max_queue_delay
         while self._pending < self.max_batch_size:
+            if self.dispatch_when_idle and not self._running:
+                return  # the submitters of this loop pass are all queued already: one batch
             remaining = cut_at - time.monotonic()
             if remaining <= 0:
                 return

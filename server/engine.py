@@ -9,12 +9,24 @@ awaits :meth:`Engine.arun`.
 Sessions: sequential execution, no spin-waiting (a spinning pool burns the cores
 the event loop needs for HTTP and base64 work between batches), CPU provider by
 default and CUDA when ``settings.providers`` allows it and onnxruntime has it.
+
+Chunking: :meth:`Engine.run` executes a batch as sub-batches of at most
+``chunk_sizes[graph]`` rows. On CPUs a bigger batch is not always faster per
+row: the point encoder's (N, 1024, 1024) activation leaves the cache, so 16 rows
+at once run slower per patch than 1 at a time. The batcher can then still
+coalesce up to ``max_batch_size`` patches (one queue hop, one wake-up) while
+execution stays at the graph's most efficient size. :meth:`Engine.tune_chunks`
+picks that size at warm-up by timing a few sizes within a small time budget
+(``settings.chunk_tune_s``); ``settings.chunk_sizes`` fixes it per graph. Rows
+are independent in all four graphs, so chunking changes no result beyond
+float rounding (<= 1e-5, tested).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -93,6 +105,9 @@ class Engine:
             if graph.input not in inputs or graph.output not in outputs:
                 raise EngineError(f"{name}: model.json names input {graph.input!r} / output {graph.output!r}, the graph has {inputs} / {outputs}")
             self.sessions[name] = sess
+        # rows per execution; 0 = the whole batch (until tune_chunks or settings say otherwise)
+        self.chunk_sizes: dict[str, int] = {name: settings.chunk_sizes.get(name, 0) for name in GRAPHS}
+        self._fixed_chunks = set(settings.chunk_sizes)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lcd-compute")
         log.info("engine: %s on %s, %d intra-op threads", bundle.name, ",".join(self.providers), self.threads)
 
@@ -104,9 +119,19 @@ class Engine:
         item_in, item_out = self.item_shapes[name]
         if batch.ndim != len(item_in) + 1 or batch.shape[1:] != item_in:
             raise ValueError(f"{name}: expected a batch of shape (N, {', '.join(map(str, item_in))}), got {batch.shape}")
-        graph = self.bundle.graphs[name]
         batch = np.ascontiguousarray(batch, dtype=np.float32)
+        n, chunk = len(batch), self.chunk_sizes[name]
+        if chunk <= 0 or n <= chunk:
+            return self._run_once(name, batch)
+        out = np.empty((n, *item_out), dtype=np.float32)
+        for a in range(0, n, chunk):
+            out[a : a + chunk] = self._run_once(name, batch[a : a + chunk])
+        return out
+
+    def _run_once(self, name: str, batch: np.ndarray) -> np.ndarray:
+        graph = self.bundle.graphs[name]
         (out,) = self.sessions[name].run([graph.output], {graph.input: batch})
+        item_out = self.item_shapes[name][1]
         if out.shape != (batch.shape[0], *item_out):
             raise RuntimeError(f"{name}: graph returned shape {out.shape}, expected {(batch.shape[0], *item_out)}")
         return np.asarray(out, dtype=np.float32)
@@ -115,15 +140,60 @@ class Engine:
         """:meth:`run` on the compute thread, awaited from the event loop."""
         return await asyncio.get_running_loop().run_in_executor(self.executor, self.run, name, batch)
 
+    def _example(self, name: str, n: int, rng: np.random.Generator) -> np.ndarray:
+        x = rng.random((n, *self.item_shapes[name][0]), dtype=np.float32)
+        if name.endswith("decoder"):
+            x /= np.linalg.norm(x, axis=1, keepdims=True)
+        return x
+
     def warmup(self, batch_sizes: tuple[int, ...] = (1, 16)) -> None:
         """Run every graph once per batch size so first requests do not pay allocation."""
         rng = np.random.default_rng(0)
-        for name, (item_in, _) in self.item_shapes.items():
+        for name in self.item_shapes:
             for n in batch_sizes:
-                x = rng.random((n, *item_in), dtype=np.float32)
-                if name.endswith("decoder"):
-                    x /= np.linalg.norm(x, axis=1, keepdims=True)
-                self.run(name, x)
+                self.run(name, self._example(name, n, rng))
+
+    def tune_chunks(self, budget_s: float = 1.0, sizes: tuple[int, ...] = (1, 2, 4, 8, 16, 32, 64, 128, 256), max_size: int = 256) -> dict[str, int]:
+        """Time each graph at growing batch sizes; its chunk size is the smallest near-fastest per row.
+
+        Args:
+            budget_s: seconds for all graphs together (split evenly). A graph first
+                grows the size until its share is half spent or a size is clearly
+                (> 25%) slower per row than the best so far (larger ones only get
+                worse), then re-times the sizes it reached round-robin with the rest
+                of its share: the minimum per size over rounds is robust to a
+                neighbour's burst, which a one-shot timing on a shared machine is not.
+            sizes: candidate sizes, increasing; those above ``max_size`` are skipped.
+        Returns and sets ``chunk_sizes``: the smallest size within 5% of the fastest per
+        row (smaller chunks also mean lower latency). Graphs fixed by
+        ``settings.chunk_sizes`` keep theirs.
+        """
+        rng = np.random.default_rng(0)
+        tunable = [g for g in self.item_shapes if g not in self._fixed_chunks]
+        share = budget_s / max(1, len(tunable))
+        for name in tunable:
+            t_start = time.perf_counter()
+            xs: dict[int, np.ndarray] = {}
+            per_row: dict[int, float] = {}
+
+            def time_one(n: int) -> None:
+                t0 = time.perf_counter()
+                self._run_once(name, xs[n])
+                per_row[n] = min(per_row.get(n, float("inf")), (time.perf_counter() - t0) / n)
+
+            for n in (s for s in sizes if s <= max_size):
+                xs[n] = self._example(name, n, rng)
+                self._run_once(name, xs[n])  # the first run at a size allocates: not timed
+                time_one(n)
+                if per_row[n] > 1.25 * min(per_row.values()) or time.perf_counter() - t_start > share / 2:
+                    break
+            while time.perf_counter() - t_start < share:
+                for n in xs:
+                    time_one(n)
+            fastest = min(per_row.values())
+            self.chunk_sizes[name] = min(n for n, t in per_row.items() if t <= 1.05 * fastest)
+        log.info("engine: chunk sizes %s", self.chunk_sizes)
+        return dict(self.chunk_sizes)
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)

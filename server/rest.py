@@ -7,6 +7,11 @@ errors (bad JSON, unknown fields, bad NDArray) become 400 INVALID_ARGUMENT the
 same way. Bodies over ``settings.max_request_bytes`` get 413 before any parsing.
 A client deadline travels in the ``X-Request-Timeout`` header (seconds).
 
+The describe routes (the hot path) reply with a :func:`_describe_reply` they
+encoded themselves: the same JSON as their ``response_model`` (which still
+documents them in OpenAPI), without FastAPI validating the reply model and
+walking it again through its JSON encoder on every request.
+
 NDArray in JSON: ``{"dtype", "shape", "b64"}`` (little-endian, C order; see
 :mod:`lcd.arrays`), or nested lists for small arrays.
 """
@@ -190,6 +195,16 @@ def _parse_json(model: type[BaseModel], raw: bytes) -> BaseModel:
         return model.model_validate_json(raw)
     except ValidationError as exc:
         raise InvalidInput(_validation_message(exc.errors(include_url=False))) from None
+
+
+def _describe_reply(model: str, descriptors: np.ndarray, **extra: Any) -> Response:
+    """``{"model", "descriptors": NDArray, **extra}`` as JSON; ``extra`` values that are
+    None are left out (``response_model_exclude_none``), arrays become NDArrays."""
+    body = {"model": model, "descriptors": arrays.encode(descriptors)}
+    for key, value in extra.items():
+        if value is not None:
+            body[key] = arrays.encode(value) if isinstance(value, np.ndarray) else value
+    return Response(json.dumps(body, separators=(",", ":")).encode(), media_type="application/json")
 
 
 def _deadline(request: Request) -> float | None:
@@ -437,12 +452,12 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
                 if extra:
                     raise InvalidInput(f"{extra} only go with 'image', not with 'patches'")
                 descriptors = await service.describe_image_patches(body.patches, deadline)
-                return {"model": service.model_name, "descriptors": descriptors}
+                return _describe_reply(service.model_name, descriptors)
             req = body.model_dump(exclude={"patches"})
         if req["keypoints"] is None:
             raise InvalidInput("'keypoints' [[x, y], ...] are required with an image")
         descriptors, valid = await service.describe_image(deadline=deadline, **req)
-        return {"model": service.model_name, "descriptors": descriptors, "valid": valid.tolist()}
+        return _describe_reply(service.model_name, descriptors, valid=valid.tolist())
 
     @app.post(
         "/describe/points",
@@ -473,9 +488,9 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
             extra = [k for k in ("keypoints", "voxel_size", "radius") if getattr(body, k) is not None]
             if extra:
                 raise InvalidInput(f"{extra} only go with 'cloud', not with 'patches'")
-            return {"model": service.model_name, "descriptors": await service.describe_point_patches(body.patches, deadline)}
+            return _describe_reply(service.model_name, await service.describe_point_patches(body.patches, deadline))
         descriptors, keypoints = await service.describe_cloud(body.cloud, body.keypoints, body.voxel_size, body.radius, deadline)
-        return {"model": service.model_name, "descriptors": descriptors, "keypoints": keypoints}
+        return _describe_reply(service.model_name, descriptors, keypoints=keypoints)
 
     @app.post("/match", response_model=MatchResponse)
     async def match(body: MatchRequest, request: Request):

@@ -261,7 +261,8 @@ class Service:
         self.bundle, self.engine, self.store = await asyncio.to_thread(self._load)
         self._store_lock = asyncio.Lock()
         for name in self.engine.sessions:
-            b = Batcher(name, partial(self.engine.arun, name), s.batch_size_for(name), s.max_queue_delay_s, s.max_queue_size, self.metrics, s.retry_after_s)
+            b = Batcher(name, partial(self.engine.arun, name), s.batch_size_for(name), s.max_queue_delay_s, s.max_queue_size, self.metrics, s.retry_after_s,
+                        dispatch_when_idle=s.dispatch_when_idle, max_in_flight=s.max_batches_in_flight)
             b.start()
             self.batchers[name] = b
         self.metrics.submaps.set(len(self.store))
@@ -275,6 +276,8 @@ class Service:
         engine = Engine(bundle, s)
         if s.warmup:
             engine.warmup((1, min(16, s.max_batch_size)))
+            if s.chunk_tune_s > 0:
+                engine.tune_chunks(s.chunk_tune_s, max_size=s.max_batch_size)
         model_id = {"model": bundle.name, "point_encoder_sha256": bundle.graphs["point_encoder"].sha256}
         store = SubmapStore(s.data_dir, bundle.descriptor_dim, model_id, s.vlad_clusters, s.seed)
         return bundle, engine, store

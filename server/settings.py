@@ -76,7 +76,21 @@ class Settings(BaseSettings):
     # gains nothing from batching (the benchmark shows it), smaller batches cut latency
     max_batch_sizes: dict[str, int] = Field(default_factory=dict)
     max_queue_delay_ms: float = Field(2.0, ge=0.0)
+    # work-conserving: while none of a graph's batches runs, its queued requests are cut at
+    # once instead of waiting max_queue_delay for company; the delay applies to the batch
+    # formed while one runs (see lcd.server.batcher). false = strict Triton behaviour,
+    # every partial batch waits the full delay
+    dispatch_when_idle: bool = True
+    # batches handed to the compute thread and not finished, per graph: 2 = the next batch
+    # waits in the executor while one runs, so the compute thread never idles while the
+    # event loop delivers results (see lcd.server.batcher)
+    max_batches_in_flight: int = Field(2, ge=1)
     max_queue_size: int = Field(8192, ge=1, description="patches waiting per model before 503")
+    # engine chunking (see lcd.server.engine): rows per ONNX execution, per graph; graphs not
+    # listed are tuned at warm-up by timing a few sizes within chunk_tune_s seconds in all
+    # (0 = no tuning: run each batch whole)
+    chunk_sizes: dict[str, int] = Field(default_factory=dict)
+    chunk_tune_s: float = Field(1.0, ge=0.0)
     default_timeout_s: float = Field(30.0, gt=0.0, description="deadline of requests that bring none")
     max_timeout_s: float = Field(600.0, gt=0.0)
     drain_timeout_s: float = Field(10.0, ge=0.0)
@@ -94,9 +108,10 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _check(self) -> "Settings":
         graphs = ("patch_encoder", "patch_decoder", "point_encoder", "point_decoder")
-        bad = {k: v for k, v in self.max_batch_sizes.items() if k not in graphs or v < 1}
-        if bad:
-            raise ValueError(f"max_batch_sizes: {bad} — keys must be {', '.join(graphs)} and sizes >= 1")
+        for field in ("max_batch_sizes", "chunk_sizes"):
+            bad = {k: v for k, v in getattr(self, field).items() if k not in graphs or v < 1}
+            if bad:
+                raise ValueError(f"{field}: {bad} — keys must be {', '.join(graphs)} and sizes >= 1")
         if self.max_timeout_s < self.default_timeout_s:
             raise ValueError(f"max_timeout_s ({self.max_timeout_s}) must be >= default_timeout_s ({self.default_timeout_s})")
         return self

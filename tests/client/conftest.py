@@ -1,7 +1,7 @@
 """Fixtures of the SDK tests: real ``lcd serve`` subprocesses on free loopback ports.
 
 ``server`` runs the default settings; ``tight_server`` is built to misbehave on
-purpose: a 64-patch queue, a 400 ms batching delay (so a queued request waits
+purpose: a 64-patch queue, a 400 ms batching delay applied even when idle (so a queued request waits
 long enough for a second one to find the queue full), no Retry-After wait, and
 1 MiB body / message limits. Both use the bundle of the server tests (the shipped
 default when present, else the stand-in) and :class:`ServerProcess` from there.
@@ -21,6 +21,7 @@ from server.standin import make_standin_bundle
 TIGHT = {
     "LCD_MAX_QUEUE_SIZE": "64",
     "LCD_MAX_QUEUE_DELAY_MS": "400",
+    "LCD_DISPATCH_WHEN_IDLE": "false",  # strict delay: an idle server still holds a request 400 ms
     "LCD_RETRY_AFTER_S": "0",
     "LCD_MAX_REQUEST_BYTES": str(2**20),
     "LCD_GRPC_MAX_RECEIVE_BYTES": str(2**20),

@@ -83,7 +83,7 @@ class TestSubmit:
     def test_delay_cuts_a_partial_batch(self):
         async def main():
             compute = Compute()
-            b = Batcher("m", compute, max_batch_size=256, max_queue_delay=0.005)
+            b = Batcher("m", compute, max_batch_size=256, max_queue_delay=0.005, dispatch_when_idle=False)
             b.start()
             out = await b.submit(rows(3), later())
             await b.close()
@@ -91,6 +91,108 @@ class TestSubmit:
 
         compute, out = run(main())
         assert compute.sizes == [3] and out.shape == (3, 3)
+
+    def test_idle_batcher_runs_a_lone_request_without_the_delay(self):
+        async def main():
+            compute = Compute()
+            b = Batcher("m", compute, max_batch_size=256, max_queue_delay=3600.0)  # only idle dispatch can cut
+            b.start()
+            out = await asyncio.wait_for(b.submit(rows(3), later()), 30.0)
+            await b.close()
+            return compute, out
+
+        compute, out = run(main())
+        assert compute.sizes == [3]
+        np.testing.assert_array_equal(out, rows(3) * 2 + 1)
+
+    def test_strict_mode_holds_a_lone_request_for_the_delay(self):
+        async def main():
+            b = Batcher("m", Compute(), max_batch_size=256, max_queue_delay=3600.0, dispatch_when_idle=False)
+            b.start()
+            try:
+                with pytest.raises(DeadlineExceeded):  # still waiting for company when its deadline passes
+                    await b.submit(rows(3), time.monotonic() + 0.05)
+            finally:
+                await b.close()
+
+        run(main())
+
+    def test_requests_arriving_while_busy_coalesce(self):
+        async def main():
+            gate = asyncio.Event()
+            compute = Compute(gate)
+            b = Batcher("m", compute, max_batch_size=6, max_queue_delay=3600.0)
+            b.start()
+            first = asyncio.create_task(b.submit(rows(1), later()))
+            await compute.started.wait()  # ran at once (idle); the next ones queue behind it
+            rest = [asyncio.create_task(b.submit(rows(2, 10 * i), later())) for i in range(1, 4)]
+            await asyncio.sleep(0)
+            gate.set()
+            outs = await asyncio.gather(first, *rest)
+            await b.close()
+            return compute, outs
+
+        compute, outs = run(main())
+        assert compute.sizes == [1, 6]  # one full batch of the three queued requests
+        assert [o[0, 0] for o in outs] == [1.0] + [10 * i * 2 + 1 for i in range(1, 4)]
+
+    def test_pipelined_batches_wait_behind_a_running_one(self):
+        async def main():
+            gate = asyncio.Event()
+            compute = Compute(gate)
+            b = Batcher("m", compute, max_batch_size=4, max_queue_delay=0.0, max_in_flight=2)
+            b.start()
+            first = asyncio.create_task(b.submit(rows(4), later()))
+            await compute.started.wait()
+            second = asyncio.create_task(b.submit(rows(3, 10), later()))
+            third = asyncio.create_task(b.submit(rows(2, 20), later()))
+            while len(compute.batches) < 2:  # the second batch is handed over while the first runs
+                await asyncio.sleep(0.001)
+            held = (len(compute.batches), b.pending)
+            gate.set()
+            outs = await asyncio.gather(first, second, third)
+            await b.close()
+            return compute, held, outs
+
+        compute, held, outs = run(main())
+        assert held == (2, 1)  # 4 running, 4 handed over (3 + 1 of the third), 1 row still queued
+        assert compute.sizes == [4, 4, 1]
+        for o, x in zip(outs, [rows(4), rows(3, 10), rows(2, 20)]):
+            np.testing.assert_array_equal(o, x * 2 + 1)
+
+    def test_waiting_batch_is_cut_when_the_running_one_finishes(self):
+        async def main():
+            gate = asyncio.Event()
+            compute = Compute(gate)
+            b = Batcher("m", compute, max_batch_size=256, max_queue_delay=3600.0, max_in_flight=2)
+            b.start()
+            first = asyncio.create_task(b.submit(rows(1), later()))
+            await compute.started.wait()
+            second = asyncio.create_task(b.submit(rows(2, 10), later()))  # waits for company: a batch runs
+            await asyncio.sleep(0.01)
+            waited = len(compute.batches)
+            gate.set()
+            outs = await asyncio.wait_for(asyncio.gather(first, second), 30.0)  # not the hour-long delay
+            await b.close()
+            return compute, waited, outs
+
+        compute, waited, (o1, o2) = run(main())
+        assert waited == 1 and compute.sizes == [1, 2]
+        np.testing.assert_array_equal(o2, rows(2, 10) * 2 + 1)
+
+    def test_close_fails_pipelined_batches_with_unavailable(self):
+        async def main():
+            compute = Compute(asyncio.Event())  # never released
+            b = Batcher("m", compute, max_batch_size=2, max_queue_delay=0.0, max_in_flight=2)
+            b.start()
+            tasks = [asyncio.create_task(b.submit(rows(2, 10 * i), later())) for i in range(2)]
+            while len(compute.batches) < 2:
+                await asyncio.sleep(0.001)
+            await b.close()
+            return await asyncio.gather(*tasks, return_exceptions=True)
+
+        results = run(main())
+        assert all(isinstance(r, Unavailable) for r in results)
 
     def test_empty_request_is_invalid(self):
         async def main():

@@ -37,6 +37,30 @@ class TestRun:
             engine.run("patch_encoder", np.zeros((1, 32, 32, 3), np.float32))
 
 
+class TestChunking:
+    def test_chunked_run_equals_onnxruntime(self, bundle_dir, reference, card):
+        e = Engine(load_bundle(bundle_dir), Settings(threads=2, faiss_threads=1, chunk_sizes={"point_encoder": 4}))
+        try:
+            x = np.random.default_rng(7).random((11, card["num_points"], 6), dtype=np.float32)  # 4 + 4 + 3 rows
+            assert e.chunk_sizes["point_encoder"] == 4
+            assert np.abs(e.run("point_encoder", x) - reference("point_encoder", x)).max() <= 1e-5
+        finally:
+            e.close()
+
+    def test_tune_picks_a_candidate_size_and_keeps_fixed_ones(self, bundle_dir):
+        e = Engine(load_bundle(bundle_dir), Settings(threads=2, faiss_threads=1, chunk_sizes={"patch_decoder": 3}))
+        try:
+            chosen = e.tune_chunks(budget_s=0.2, sizes=(1, 2, 4), max_size=2)
+            assert chosen["patch_decoder"] == 3
+            assert all(chosen[g] in (1, 2) for g in ("patch_encoder", "point_encoder", "point_decoder"))
+            assert e.chunk_sizes == chosen
+        finally:
+            e.close()
+
+    def test_untuned_engine_runs_whole_batches(self, engine):
+        assert set(engine.chunk_sizes.values()) == {0}
+
+
 class TestThreadBudget:
     def test_ort_plus_faiss_within_threads(self):
         for threads in (2, 4, 16):

@@ -30,6 +30,7 @@ TOL = 1e-5
 TIGHT = {
     "LCD_MAX_QUEUE_SIZE": "64",
     "LCD_MAX_QUEUE_DELAY_MS": "400",
+    "LCD_DISPATCH_WHEN_IDLE": "false",  # strict delay: an idle server still holds a request 400 ms
     "LCD_RETRY_AFTER_S": "0",
     "LCD_GRPC_MAX_RECEIVE_BYTES": str(2**20),
 }

@@ -45,6 +45,15 @@ class TestSettings:
         with pytest.raises(ValidationError, match="max_batch_sizes"):
             Settings(max_batch_sizes={"pointnet": 4})
 
+    def test_chunk_sizes_and_idle_dispatch(self, monkeypatch):
+        assert Settings().dispatch_when_idle is True and Settings().chunk_sizes == {}
+        monkeypatch.setenv("LCD_CHUNK_SIZES", '{"point_encoder": 1}')
+        monkeypatch.setenv("LCD_DISPATCH_WHEN_IDLE", "false")
+        s = Settings()
+        assert s.chunk_sizes == {"point_encoder": 1} and s.dispatch_when_idle is False
+        with pytest.raises(ValidationError, match="chunk_sizes"):
+            Settings(chunk_sizes={"point_encoder": 0})
+
     def test_unknown_setting_is_refused(self):
         with pytest.raises(ValidationError):
             Settings(max_batch=3)
