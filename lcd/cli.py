@@ -172,10 +172,59 @@ def _run_client(args: argparse.Namespace) -> None:
     client_cli.main(args)
 
 
+def _eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="the paper's evaluations on an RGB-D scan: tables, JSON and PNG plots")
+    esub = p.add_subparsers(dest="eval_command", required=True)
+    m = esub.add_parser("matching", help="2D-3D patch matching: top-1 accuracy at pool sizes, FPR95, precision-recall")
+    m.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    m.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    m.add_argument("--baseline-model", default=None, help="untrained bundle of the same architecture (default models/lcd-d256-untrained; 'none' to skip)")
+    m.add_argument("--out", type=Path, default=Path("eval"), help="output folder for matching.json and matching_pr.png")
+    m.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")
+    m.add_argument("--pairs", type=int, default=2048, help="correspondences to sample")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--pool-sizes", type=int, nargs="+", default=[256, 1024])
+    m.add_argument("--pools", type=int, default=10, help="random pools averaged per pool size")
+    m.add_argument("--workers", type=int, default=None, help="dataset-builder processes (default: all cores)")
+    m.set_defaults(func=_run_eval_matching)
+    im = esub.add_parser("image-matching", help="LCD 2D vs SIFT vs ORB descriptors on SIFT keypoints of frame pairs")
+    im.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    im.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    im.add_argument("--out", type=Path, default=Path("eval"), help="output folder for image_matching.json and image_matching.png")
+    im.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")
+    im.add_argument("--gaps", type=int, nargs="+", default=[10, 20, 30], help="frame differences of the pairs")
+    im.add_argument("--pairs-per-gap", type=int, default=10)
+    im.add_argument("--max-keypoints", type=int, default=1000, help="SIFT keypoints per frame (strongest)")
+    im.add_argument("--threshold", type=float, default=3.0, help="reprojection error (px) of a correct match")
+    im.add_argument("--extra-thresholds", type=float, nargs="*", default=[5.0, 10.0], help="also report precision at these errors (px)")
+    im.set_defaults(func=_run_eval_image_matching)
+
+
+def _run_eval_matching(args: argparse.Namespace) -> None:
+    from lcd.training import eval_matching
+    from lcd.training.evaluate import DEFAULT_BASELINE
+
+    if args.baseline_model is None:
+        args.baseline_model = DEFAULT_BASELINE
+    try:
+        eval_matching.main(args)
+    except ValueError as exc:  # bad scan, bundle or options: say what, without a traceback
+        raise SystemExit(f"lcd eval matching: {exc}") from None
+
+
+def _run_eval_image_matching(args: argparse.Namespace) -> None:
+    from lcd.training import eval_image_matching
+
+    try:
+        eval_image_matching.main(args)
+    except ValueError as exc:
+        raise SystemExit(f"lcd eval image-matching: {exc}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lcd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_dataset, _train, _export, _bench, _serve, _client):
+    for add in (_dataset, _train, _export, _bench, _serve, _client, _eval):
         add(sub)
     return parser
 
