@@ -33,7 +33,7 @@ from lcd.matching import match_descriptors
 from lcd.patches import image_boxes, image_patches
 from lcd.scans import Frame, open_scan
 from lcd.training.build import parse_frames
-from lcd.training.evaluate import EvalError, OnnxEncoders, format_table, frames_str, pyplot, write_json
+from lcd.training.evaluate import EvalError, OnnxEncoders, format_table, frames_str, pyplot, save_figure, write_json
 
 confs = {
     "default": {
@@ -309,12 +309,7 @@ def plot_precision(result: dict, path: str | Path) -> Path:
     ax.set(xlabel="frame gap", ylabel="match precision", ylim=(0, 1.02), xticks=[int(g) for g in gaps], title="mutual NN matches: precision at reprojection thresholds")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))  # outside: the lines fill the axes
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(args: argparse.Namespace) -> dict:

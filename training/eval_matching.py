@@ -30,7 +30,7 @@ import numpy as np
 
 from lcd.metrics import fpr95, pooled_top1, precision_recall
 from lcd.training.build import BuildConf, build_dataset, parse_frames
-from lcd.training.evaluate import DEFAULT_BASELINE, EvalError, OnnxEncoders, format_table, frames_str, pyplot, subsample_curve, write_json
+from lcd.training.evaluate import DEFAULT_BASELINE, EvalError, OnnxEncoders, format_table, frames_str, pyplot, save_figure, subsample_curve, write_json
 
 Describer = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -214,12 +214,7 @@ def plot_pr(result: dict, path: str | Path) -> Path:
         ax.set(xlabel="recall", ylabel="precision", xlim=(0, 1), ylim=(0, 1.02), title=f"2D->3D NN matches, pools of {p}")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(args: argparse.Namespace) -> dict:
