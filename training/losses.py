@@ -14,6 +14,14 @@ matrix has the 3D descriptors as rows (anchors) and the 2D descriptors as
 columns; the positive is the diagonal, the hardest negative is the closest
 *other* 2D descriptor in the batch, and the loss is the batch mean of
 ``relu(d_pos - d_neg + margin)``.
+
+Two departures, off in the official presets, on in ``release-d256`` (see
+``training/train.py``): ``mining="all"`` averages ``relu(d_pos - d_neg + margin)``
+over every in-batch negative whose term is positive ("batch all", Hermans et al.
+2017) instead of taking the hardest one -- from a random start the hardest
+negative pulls every descriptor to one point (the loss then sits at the margin);
+``symmetric=True`` adds the same term with the 2D descriptors as anchors, the
+direction that 2D->3D retrieval uses.
 """
 
 from __future__ import annotations
@@ -98,6 +106,37 @@ def hardest_triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, margin: f
     return F.relu(d_pos - d_neg + margin).mean()
 
 
+def batch_all_triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, margin: float = DEFAULT_MARGIN) -> torch.Tensor:
+    """Triplet loss over all in-batch negatives. ``anchor, positive: (B, D)``, ``B >= 2``.
+
+    The mean of ``relu(d(a_i, p_i) - d(a_i, p_j) + margin)`` over the pairs
+    ``j != i`` where it is positive (0 when none is), squared L2.
+    """
+    _check_same("batch_all_triplet_loss", anchor, positive, 2)
+    if anchor.shape[0] < 2:
+        raise ValueError(f"batch_all_triplet_loss: need a batch of at least 2 pairs for negatives, got {anchor.shape[0]}")
+    d = pairwise_squared_distances(anchor, positive)
+    terms = F.relu(d.diagonal().unsqueeze(1) - d + margin)
+    terms = terms.masked_fill(torch.eye(d.shape[0], dtype=torch.bool, device=d.device), 0.0)
+    active = (terms > 0).sum()
+    return terms.sum() / active.clamp(min=1)
+
+
+MINING = {"hardest": hardest_triplet_loss, "all": batch_all_triplet_loss}
+
+
+def triplet_loss(
+    z_point: torch.Tensor, z_patch: torch.Tensor, margin: float = DEFAULT_MARGIN, mining: str = "hardest", symmetric: bool = False
+) -> torch.Tensor:
+    """The LCD triplet term. ``z_point, z_patch: (B, D)``; 3D anchors, plus 2D anchors when ``symmetric`` (averaged)."""
+    if mining not in MINING:
+        raise ValueError(f"unknown triplet mining {mining!r}; choose one of {sorted(MINING)}")
+    loss = MINING[mining](z_point, z_patch, margin)
+    if symmetric:
+        loss = 0.5 * (loss + MINING[mining](z_patch, z_point, margin))
+    return loss
+
+
 def lcd_loss(
     patches: torch.Tensor,
     patches_rec: torch.Tensor,
@@ -110,6 +149,8 @@ def lcd_loss(
     gamma: float = 1.0,
     margin: float = DEFAULT_MARGIN,
     chamfer=chamfer_loss,
+    mining: str = "hardest",
+    symmetric: bool = False,
 ) -> dict[str, torch.Tensor]:
     """The full LCD objective.
 
@@ -120,5 +161,5 @@ def lcd_loss(
     """
     mse = photometric_loss(patches, patches_rec)
     cd = chamfer(points, points_rec)
-    triplet = hardest_triplet_loss(z_point, z_patch, margin)
+    triplet = triplet_loss(z_point, z_patch, margin, mining, symmetric)
     return {"loss": alpha * mse + beta * cd + gamma * triplet, "mse": mse, "chamfer": cd, "triplet": triplet}

@@ -42,7 +42,7 @@ from torch.utils.data import DataLoader, Sampler, Subset
 from tqdm import tqdm
 
 from lcd.training.data import PairDataset, split_indices
-from lcd.training.losses import lcd_loss
+from lcd.training.losses import MINING, lcd_loss
 from lcd.training.metrics import fpr95, top1_accuracy
 from lcd.training.models import build, load_official, state_dicts
 
@@ -55,6 +55,9 @@ _official = {
     "alpha": 1.0,  # photometric MSE
     "beta": 1.0,  # Chamfer
     "gamma": 1.0,  # triplet
+    "optimizer": "sgd",
+    "mining": "hardest",  # lcd.training.losses.MINING
+    "symmetric": False,  # also 2D anchors in the triplet term
     "epochs": 100,
     "val_fraction": 0.1,
     "val_pool": 1024,
@@ -66,6 +69,20 @@ confs: dict[str, dict[str, Any]] = {
     "lcd-d256": {**_official, "descriptor_dim": 256},
     "lcd-d128": {**_official, "descriptor_dim": 128},
     "lcd-d64": {**_official, "descriptor_dim": 64},
+    # The shipped model's recipe (models/lcd-d256/README.md): the official networks,
+    # losses and batch, but Adam and batch-all symmetric triplets, which leave the
+    # collapse that the official hardest-negative SGD start falls into on our data
+    # within the steps a CPU gets. A documented departure from the paper.
+    "release-d256": {
+        **_official,
+        "descriptor_dim": 256,
+        "optimizer": "adam",
+        "lr": 1e-3,
+        "weight_decay": 0.0,
+        "mining": "all",
+        "symmetric": True,
+        "val_pool": 512,
+    },
     # Same networks and losses, small batches and a larger step: for tests and smoke runs.
     "tiny": {
         **_official,
@@ -101,12 +118,48 @@ def configure_cpu(threads: int | None = None) -> int:
     return threads
 
 
-def resolve_conf(conf: str | dict[str, Any]) -> tuple[str, dict[str, Any]]:
+def resolve_conf(conf: str | dict[str, Any], overrides: dict[str, Any] | None = None) -> tuple[str, dict[str, Any]]:
+    """``(name, settings)`` of a preset name or a dict over the official settings, then ``overrides``."""
     if isinstance(conf, dict):
-        return conf.get("name", "custom"), {**_official, **conf}
-    if conf not in confs:
+        name, merged = conf.get("name", "custom"), {**_official, **conf}
+    elif conf not in confs:
         raise ValueError(f"unknown config {conf!r}; choose one of {sorted(confs)}")
-    return conf, dict(confs[conf])
+    else:
+        name, merged = conf, dict(confs[conf])
+    for key, value in (overrides or {}).items():
+        if key not in _official and key != "descriptor_dim":
+            raise ValueError(f"unknown setting {key!r}; settings are {sorted(set(_official) | {'descriptor_dim'})}")
+        merged[key] = value
+    if merged["optimizer"] not in OPTIMIZERS:
+        raise ValueError(f"unknown optimizer {merged['optimizer']!r}; choose one of {sorted(OPTIMIZERS)}")
+    if merged["mining"] not in MINING:
+        raise ValueError(f"unknown triplet mining {merged['mining']!r}; choose one of {sorted(MINING)}")
+    return name, merged
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["lr=0.01", "mining=all"]`` -> ``{"lr": 0.01, "mining": "all"}`` (values read as JSON when they parse)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    return out
+
+
+def _sgd(params, conf):
+    return torch.optim.SGD(params, lr=conf["lr"], momentum=conf["momentum"], weight_decay=conf["weight_decay"])
+
+
+def _adam(params, conf):
+    return torch.optim.Adam(params, lr=conf["lr"], weight_decay=conf["weight_decay"])
+
+
+OPTIMIZERS = {"sgd": _sgd, "adam": _adam}
 
 
 class _Distributed:
@@ -190,7 +243,7 @@ def evaluate(patchnet, pointnet, dataset, conf: dict[str, Any], seed: int = 0, b
         rec_pt, z_pt = pointnet(points)
         z2.append(z_im), z3.append(z_pt)
         if len(items) >= 2:
-            losses = lcd_loss(images, rec_im, z_im, points, rec_pt, z_pt, conf["alpha"], conf["beta"], conf["gamma"], conf["margin"])
+            losses = _losses(conf, images, rec_im, z_im, points, rec_pt, z_pt)
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(items)
             count += len(items)
@@ -199,6 +252,14 @@ def evaluate(patchnet, pointnet, dataset, conf: dict[str, Any], seed: int = 0, b
     metrics = {"top1_2d3d": top1_accuracy(z2, z3), "fpr95": fpr95(z2, z3), "pool": pool}
     metrics.update({k: v / count for k, v in sums.items()})
     return metrics
+
+
+def _losses(conf: dict[str, Any], images, rec_im, z_im, points, rec_pt, z_pt) -> dict[str, torch.Tensor]:
+    return lcd_loss(
+        images, rec_im, z_im, points, rec_pt, z_pt,
+        conf["alpha"], conf["beta"], conf["gamma"], conf["margin"],
+        mining=conf["mining"], symmetric=conf["symmetric"],
+    )  # fmt: skip
 
 
 def _better(new: dict[str, float], best: dict[str, float] | None) -> bool:
@@ -217,14 +278,16 @@ def train(
     workers: int | None = None,
     val_data: Sequence[str | Path] | None = None,
     epochs: int | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> Path:
     """Train, checkpointing into ``out``; returns ``out``.
 
-    ``conf``: a name in :data:`confs` or a dict overriding the official values.
+    ``conf``: a name in :data:`confs` or a dict overriding the official values;
+    ``overrides``: settings on top of it (``lcd train --set lr=0.01``).
     ``data``/``val_data``: official-format h5 files. ``max_steps`` stops early (after
     validating and saving); ``resume`` continues from ``out/last.state.pth``.
     """
-    name, conf = resolve_conf(conf)
+    name, conf = resolve_conf(conf, overrides)
     if epochs is not None:
         conf["epochs"] = int(epochs)
     out = Path(out)
@@ -266,20 +329,15 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
     steps_per_epoch = len(sampler) // batch
 
     patchnet, pointnet = build(conf["descriptor_dim"])
-    optimizer = torch.optim.SGD(
-        list(patchnet.parameters()) + list(pointnet.parameters()),
-        lr=conf["lr"],
-        momentum=conf["momentum"],
-        weight_decay=conf["weight_decay"],
-    )
+    optimizer = OPTIMIZERS[conf["optimizer"]](list(patchnet.parameters()) + list(pointnet.parameters()), conf)
     step, epoch, skip, best, history, wall = 0, 0, 0, None, [], 0.0
     curve, window = [], []  # curve: mean training loss per log_every steps
     if resume and (out / STATE).is_file():
         # Our own sidecar; it holds numpy/python RNG states, which weights_only refuses.
         state = torch.load(out / STATE, map_location="cpu", weights_only=False)
-        for key in ("descriptor_dim", "batch_size"):
-            if state["conf"][key] != conf[key]:
-                raise ValueError(f"--resume: {out} was trained with {key}={state['conf'][key]}, this run asks for {conf[key]}")
+        for key in ("descriptor_dim", "batch_size", "optimizer"):
+            if state["conf"].get(key, _official.get(key)) != conf[key]:
+                raise ValueError(f"--resume: {out} was trained with {key}={state['conf'].get(key)}, this run asks for {conf[key]}")
         p, q, _ = load_official(out / CHECKPOINT_LAST)
         patchnet.load_state_dict(p.state_dict()), pointnet.load_state_dict(q.state_dict())
         optimizer.load_state_dict(state["optimizer"])
@@ -373,7 +431,7 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
             t0 = time.perf_counter()
             rec_im, z_im = patchnet_t(images)
             rec_pt, z_pt = pointnet_t(points)
-            losses = lcd_loss(images, rec_im, z_im, points, rec_pt, z_pt, conf["alpha"], conf["beta"], conf["gamma"], conf["margin"])
+            losses = _losses(conf, images, rec_im, z_im, points, rec_pt, z_pt)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimizer.step()
@@ -423,6 +481,7 @@ def main(args: argparse.Namespace) -> None:
         workers=args.workers,
         val_data=args.val_data or None,
         epochs=args.epochs,
+        overrides=parse_overrides(args.set),
     )
     if int(os.environ.get("RANK", "0")) == 0:
         run = json.loads((out / RUN).read_text())

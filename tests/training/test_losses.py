@@ -7,11 +7,13 @@ import torch
 
 from lcd.training.bench import reference_chamfer_loss, reference_triplet_loss
 from lcd.training.losses import (
+    batch_all_triplet_loss,
     chamfer_loss,
     hardest_triplet_loss,
     lcd_loss,
     nearest_neighbours,
     photometric_loss,
+    triplet_loss,
 )
 
 
@@ -127,6 +129,67 @@ class TestHardestTripletLoss:
             hardest_triplet_loss(torch.rand(1, 8), torch.rand(1, 8))
         with pytest.raises(ValueError, match=r"\(4, 8\) and \(4, 7\)"):
             hardest_triplet_loss(torch.rand(4, 8), torch.rand(4, 7))
+
+
+def brute_batch_all(a, p, margin):
+    terms = []
+    for i in range(a.shape[0]):
+        d_pos = ((a[i] - p[i]) ** 2).sum()
+        for j in range(a.shape[0]):
+            if j != i:
+                t = torch.clamp(d_pos - ((a[i] - p[j]) ** 2).sum() + margin, min=0)
+                if t > 0:
+                    terms.append(t)
+    return torch.stack(terms).mean() if terms else torch.zeros((), dtype=a.dtype)
+
+
+class TestBatchAllTripletLoss:
+    def test_brute_force_value_and_gradient(self):
+        torch.manual_seed(2)
+        a = torch.nn.functional.normalize(torch.randn(9, 8, dtype=torch.float64), dim=1)
+        p = torch.nn.functional.normalize(a + 0.7 * torch.randn(9, 8, dtype=torch.float64), dim=1)
+        value, (ga, gp) = _grads(lambda x, y: batch_all_triplet_loss(x, y, 0.2), a, p)
+        ref_value, (ra, rp) = _grads(lambda x, y: brute_batch_all(x, y, 0.2), a, p)
+        assert value > 0
+        torch.testing.assert_close(value, ref_value)
+        torch.testing.assert_close(ga, ra)
+        torch.testing.assert_close(gp, rp)
+
+    def test_zero_when_separated_and_margin_when_collapsed(self):
+        eye = torch.eye(4)
+        assert batch_all_triplet_loss(eye, eye).item() == 0.0
+        same = torch.ones(4, 3)
+        assert batch_all_triplet_loss(same, same, margin=0.3).item() == pytest.approx(0.3)
+
+    def test_collapsed_start_gets_a_spreading_gradient(self):
+        # Near-collapsed descriptors: the hardest negative's gradient is dominated by one
+        # neighbour, batch-all averages over every violating negative.
+        torch.manual_seed(3)
+        base = torch.nn.functional.normalize(torch.ones(16, 8) + 0.01 * torch.randn(16, 8), dim=1)
+        value, (ga, _) = _grads(lambda x, y: batch_all_triplet_loss(x, y, 0.2), base, base.clone())
+        assert value > 0.19 and ga.abs().sum() > 0
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="at least 2"):
+            batch_all_triplet_loss(torch.rand(1, 8), torch.rand(1, 8))
+
+
+class TestTripletLoss:
+    def test_official_default_is_hardest_3d_anchors(self):
+        torch.manual_seed(4)
+        z3, z2 = torch.randn(8, 16), torch.randn(8, 16)
+        assert triplet_loss(z3, z2) == hardest_triplet_loss(z3, z2)
+
+    def test_symmetric_averages_both_anchor_domains(self):
+        torch.manual_seed(5)
+        z3, z2 = torch.randn(8, 16), torch.randn(8, 16)
+        both = triplet_loss(z3, z2, 0.2, "all", symmetric=True)
+        torch.testing.assert_close(both, 0.5 * (batch_all_triplet_loss(z3, z2) + batch_all_triplet_loss(z2, z3)))
+        assert triplet_loss(z3, z2, 0.2, "hardest", True) != hardest_triplet_loss(z3, z2)
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="unknown triplet mining 'semi'"):
+            triplet_loss(torch.rand(4, 8), torch.rand(4, 8), mining="semi")
 
 
 class TestLcdLoss:

@@ -15,7 +15,7 @@ import torch
 
 from lcd.training.data import DataError
 from lcd.training.models import load_official
-from lcd.training.train import confs, train
+from lcd.training.train import confs, parse_overrides, resolve_conf, train
 
 
 def make_pairs_h5(path: Path, n: int, seed: int, codes: int = 4) -> Path:
@@ -103,6 +103,41 @@ class TestTrain:
             h5.create_dataset("images", data=np.zeros((4, 64, 64, 3), np.float32))
         with pytest.raises(DataError, match=r"points has shape \(4, 512, 6\), expected \(N, 1024, 6\)"):
             train("tiny", [bad], tmp_path / "run")
+
+
+class TestResolveConf:
+    def test_official_presets_keep_the_official_recipe(self):
+        for name in ("lcd-d256", "lcd-d128", "lcd-d64"):
+            _, conf = resolve_conf(name)
+            assert (conf["optimizer"], conf["lr"], conf["mining"], conf["symmetric"]) == ("sgd", 1e-3, "hardest", False)
+
+    def test_release_preset_departures(self):
+        _, conf = resolve_conf("release-d256")
+        assert (conf["optimizer"], conf["mining"], conf["symmetric"], conf["descriptor_dim"]) == ("adam", "all", True, 256)
+        assert (conf["batch_size"], conf["margin"]) == (64, 0.2)  # the official batch and margin
+
+    def test_overrides(self):
+        _, conf = resolve_conf("tiny", parse_overrides(["lr=0.05", "mining=all", "symmetric=true"]))
+        assert (conf["lr"], conf["mining"], conf["symmetric"]) == (0.05, "all", True)
+
+    def test_other_recipe_trains(self, pairs, tmp_path):
+        out = train("tiny", [pairs], tmp_path / "adam", max_steps=3, overrides={"optimizer": "adam", "mining": "all", "symmetric": True})
+        assert json.loads((out / "run.json").read_text())["steps"] == 3
+
+    def test_resume_refuses_another_optimizer(self, pairs, tmp_path):
+        train("tiny", [pairs], tmp_path / "r", max_steps=1)
+        with pytest.raises(ValueError, match="optimizer=sgd, this run asks for adam"):
+            train("tiny", [pairs], tmp_path / "r", max_steps=2, resume=True, overrides={"optimizer": "adam"})
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="unknown setting 'lrr'"):
+            resolve_conf("tiny", {"lrr": 1})
+        with pytest.raises(ValueError, match="unknown optimizer 'rmsprop'"):
+            resolve_conf("tiny", {"optimizer": "rmsprop"})
+        with pytest.raises(ValueError, match="unknown triplet mining 'semi'"):
+            resolve_conf("tiny", {"mining": "semi"})
+        with pytest.raises(ValueError, match="KEY=VALUE"):
+            parse_overrides(["lr"])
 
 
 @pytest.mark.slow
