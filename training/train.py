@@ -341,6 +341,8 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
         p, q, _ = load_official(out / CHECKPOINT_LAST)
         patchnet.load_state_dict(p.state_dict()), pointnet.load_state_dict(q.state_dict())
         optimizer.load_state_dict(state["optimizer"])
+        for group in optimizer.param_groups:  # this run's lr (e.g. --set lr=1e-4 to decay a resumed run)
+            group["lr"] = conf["lr"]
         step, epoch, skip = state["step"], state["epoch"], state["batch_in_epoch"]
         best, history, wall, curve = state["best"], state["history"], state["wall_time_s"], state["curve"]
         _set_rng_state(state["rng"])

@@ -124,6 +124,12 @@ class TestResolveConf:
         out = train("tiny", [pairs], tmp_path / "adam", max_steps=3, overrides={"optimizer": "adam", "mining": "all", "symmetric": True})
         assert json.loads((out / "run.json").read_text())["steps"] == 3
 
+    def test_resume_takes_this_runs_lr(self, pairs, tmp_path):
+        train("tiny", [pairs], tmp_path / "d", max_steps=1)
+        train("tiny", [pairs], tmp_path / "d", max_steps=2, resume=True, overrides={"lr": 1e-4})
+        state = torch.load(tmp_path / "d" / "last.state.pth", weights_only=False)
+        assert state["optimizer"]["param_groups"][0]["lr"] == 1e-4 and state["step"] == 2
+
     def test_resume_refuses_another_optimizer(self, pairs, tmp_path):
         train("tiny", [pairs], tmp_path / "r", max_steps=1)
         with pytest.raises(ValueError, match="optimizer=sgd, this run asks for adam"):
