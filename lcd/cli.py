@@ -46,7 +46,8 @@ def _run_dataset_sheet(args: argparse.Namespace) -> None:
 def _train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the LCD dual auto-encoder")
     p.add_argument("--data", nargs="+", required=True, type=Path, help="official-format h5 files")
-    p.add_argument("--config", default="lcd-d256", help="preset: lcd-d256, lcd-d128, lcd-d64, tiny")
+    p.add_argument("--config", default="lcd-d256", help="preset: lcd-d256, lcd-d128, lcd-d64 (official), release-d256 (shipped model), tiny")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override preset settings, e.g. lr=0.01 mining=all")
     p.add_argument("--out", required=True, type=Path, help="run folder (checkpoints, TensorBoard logs)")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--epochs", type=int, default=None)
@@ -81,6 +82,26 @@ def _run_export(args: argparse.Namespace) -> None:
     export.main(args)
 
 
+def _quantize(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("quantize", help="int8 encoders (static QDQ) of a bundle, calibrated on training pairs")
+    p.add_argument("--model", required=True, type=Path, help="fp32 bundle folder")
+    p.add_argument("--calibration", required=True, nargs="+", type=Path, help="official-format h5 pairs (training split)")
+    p.add_argument("--out", required=True, type=Path, help="new bundle folder (decoders are referenced, not copied)")
+    p.add_argument("--count", type=int, default=512, help="calibration rows per encoder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--name", default=None, help="model name (default: the --out folder name)")
+    p.set_defaults(func=_run_quantize)
+
+
+def _run_quantize(args: argparse.Namespace) -> None:
+    from lcd.training import quantize
+
+    try:
+        quantize.main(args)
+    except ValueError as exc:
+        raise SystemExit(f"lcd quantize: {exc}") from None
+
+
 def _bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="benchmarks that print measured figures")
     bsub = p.add_subparsers(dest="bench_command", required=True)
@@ -90,6 +111,24 @@ def _bench(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--config", default="lcd-d256")
     t.add_argument("--reference", action="store_true", help="also time the reference (official-style) loss math")
     t.set_defaults(func=_run_bench_train_step)
+    e = bsub.add_parser("encoders", help="ONNX encoder throughput of model bundles (rows/s)")
+    e.add_argument("--model", required=True, nargs="+", type=Path, help="bundle folders, e.g. models/lcd-d256 models/lcd-d256-int8")
+    e.add_argument("--batch", type=int, default=64)
+    e.add_argument("--repeats", type=int, default=10)
+    e.add_argument("--threads", type=int, default=None, help="intra-op threads (default: onnxruntime's)")
+    e.set_defaults(func=_run_bench_encoders)
+
+
+def _run_bench_encoders(args: argparse.Namespace) -> None:
+    from lcd.training.quantize import encoder_throughput
+
+    print(f"{'model':<28} {'patch_encoder rows/s':>22} {'point_encoder rows/s':>22}   (batch {args.batch}, {args.repeats} calls)")
+    for model in args.model:
+        try:
+            r = encoder_throughput(model, args.batch, args.repeats, args.threads)
+        except ValueError as exc:
+            raise SystemExit(f"lcd bench encoders: {exc}") from None
+        print(f"{model.name:<28} {r['patch_encoder']:>22.1f} {r['point_encoder']:>22.1f}")
 
 
 def _run_bench_train_step(args: argparse.Namespace) -> None:
@@ -104,7 +143,7 @@ def _serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default=None, help="bind address (LCD_HOST, default 127.0.0.1)")
     p.add_argument("--port", type=int, default=None, help="REST port (LCD_PORT, default 8000)")
     p.add_argument("--grpc-port", type=int, default=None, help="gRPC port (LCD_GRPC_PORT, default 50051)")
-    p.add_argument("--model", type=Path, default=None, help="model bundle folder (LCD_MODEL, default models/lcd-d256-untrained)")
+    p.add_argument("--model", type=Path, default=None, help="model bundle folder (LCD_MODEL, default models/lcd-d256)")
     p.add_argument("--data-dir", type=Path, default=None, help="submap store folder (LCD_DATA_DIR, default ./lcd-data)")
     p.set_defaults(func=_run_serve)
 
@@ -165,6 +204,31 @@ def _client(sub: argparse._SubParsersAction) -> None:
         common(p)
     s.set_defaults(func=_run_client, client_command="submaps")
 
+    lo = sub.add_parser("localize", help="camera pose of an image in a stored submap or a cloud, from a running server")
+    lo.add_argument("image", type=Path, help="image (.png/.jpg) or (H, W, 3) uint8 .npy")
+    lo.add_argument("--submap", default=None, help="id of a stored submap")
+    lo.add_argument("--cloud", type=Path, default=None, help="the map as a .ply or (M, 6) .npy, instead of --submap")
+    lo.add_argument("--intrinsics", required=True, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
+    lo.add_argument("--depth", type=Path, default=None, help="16-bit depth PNG of the image: 2D patch footprints from depth")
+    lo.add_argument("--depth-scale", type=float, default=None, help="depth units per metre (server default 1000)")
+    lo.add_argument("--max-keypoints", type=int, default=None, help="SIFT keypoints (server default 1024)")
+    lo.add_argument("--patch-size", type=int, default=None, help="2D patch footprint in pixels (server default 64)")
+    lo.add_argument("--ratio", type=float, default=None, help="Lowe's ratio of the matches (server default 0.9)")
+    lo.add_argument("--reprojection-px", type=float, default=None, help="RANSAC inlier threshold (server default 8)")
+    lo.add_argument("--out", type=Path, default=None, help=".npz: pose (when found), uv, xyz, inliers")
+    common(lo)
+    lo.set_defaults(func=_run_client, client_command="localize")
+
+    cd = sub.add_parser("complete-depth", help="dense depth of an image from sparse depth samples, from a running server")
+    cd.add_argument("image", type=Path, help="image (.png/.jpg) or (H, W, 3) uint8 .npy")
+    cd.add_argument("--samples", required=True, type=Path, help=".npz with uv (S, 2) and z (S,), or [u, v, z] rows (.npy / JSON)")
+    cd.add_argument("--intrinsics", required=True, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
+    cd.add_argument("--grid", type=int, default=None, help="grid x grid patches (server default 50)")
+    cd.add_argument("--pose", type=Path, default=None, help="(4, 4) camera-to-world .npy / JSON: the decoded patches are in map axes")
+    cd.add_argument("--out", type=Path, default=None, help=".npy (float32 metres), .npz, or .png (16-bit millimetres)")
+    common(cd)
+    cd.set_defaults(func=_run_client, client_command="complete-depth")
+
 
 def _run_client(args: argparse.Namespace) -> None:
     from lcd.client import cli as client_cli
@@ -198,6 +262,134 @@ def _eval(sub: argparse._SubParsersAction) -> None:
     im.add_argument("--threshold", type=float, default=3.0, help="reprojection error (px) of a correct match")
     im.add_argument("--extra-thresholds", type=float, nargs="*", default=[5.0, 10.0], help="also report precision at these errors (px)")
     im.set_defaults(func=_run_eval_image_matching)
+    for add in (_eval_registration, _eval_place_recognition, _eval_localization, _eval_depth):
+        add(esub)
+
+
+# Each evaluation's parser block below belongs to its own module (lcd.training.eval_*).
+def _eval_registration(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval registration`` (lcd.training.eval_registration)."""
+    r = esub.add_parser("registration", help="3DMatch-style fragment registration: LCD 3D vs FPFH descriptors through RANSAC")
+    r.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    r.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    r.add_argument("--baseline-model", default=None, help="untrained bundle of the same architecture (default models/lcd-d256-untrained; 'none' to skip)")
+    r.add_argument("--out", type=Path, default=Path("eval"), help="output folder for registration.json and registration.png")
+    r.add_argument("--frames", default=None, help="frame range, e.g. 0:600 (python slice)")
+    r.add_argument("--fragment-frames", type=int, default=50, help="consecutive frames per fragment")
+    r.add_argument("--frame-stride", type=int, default=5, help="fuse every n-th frame of a fragment")
+    r.add_argument("--depth-stride", type=int, default=2, help="fuse every n-th depth row and column")
+    r.add_argument("--voxel", type=float, default=0.05, help="keypoint / FPFH voxel (m); radii and the RANSAC threshold scale with it")
+    r.add_argument("--max-keypoints", type=int, default=1000, help="keypoints per fragment (seeded random subset of the voxel cloud)")
+    r.add_argument("--min-overlap", type=float, default=0.3, help="fragment pairs evaluated: overlap at least this")
+    r.add_argument("--max-iterations", type=int, default=100_000, help="RANSAC hypotheses per pair at most")
+    r.add_argument("--no-mutual", dest="mutual", action="store_false", help="RANSAC on all nearest-neighbour matches, not only mutual ones")
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(func=_run_eval_registration)
+
+
+def _run_eval_registration(args: argparse.Namespace) -> None:
+    from lcd.training import eval_registration
+    from lcd.training.evaluate import DEFAULT_BASELINE
+
+    if args.baseline_model is None:
+        args.baseline_model = DEFAULT_BASELINE
+    try:
+        eval_registration.main(args)
+    except ValueError as exc:  # bad scan, bundle or options: say what, without a traceback
+        raise SystemExit(f"lcd eval registration: {exc}") from None
+
+
+def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval place-recognition`` (lcd.training.eval_place)."""
+    p = esub.add_parser("place-recognition", help="2D-3D place recognition: query images vs fused 3D submaps (VLAD + FAISS), recall@N")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for place_recognition.json and place_recognition.png")
+    p.add_argument("--frames", default=None, help="frame range, e.g. 0:300 (python slice)")
+    p.add_argument("--submap-frames", dest="submap_frames", type=int, default=None, help="consecutive frames per submap (default 100)")
+    p.add_argument("--submap-stride", dest="submap_stride", type=int, default=None, help="frames between submap starts (default 50: each frame in two submaps)")
+    p.add_argument("--query-every", dest="query_every", type=int, default=None, help="every N-th frame is a held-out query (default 10)")
+    p.add_argument("--query-offset", dest="query_offset", type=int, default=None, help="position of the query inside each run of N frames (default 5)")
+    p.add_argument("--noise", type=float, default=None, help="std of the Gaussian noise on [0, 1] query colours for the noisy run (default 0.1)")
+    p.add_argument("--voxel-size", dest="voxel_size", type=float, default=None, help="submap keypoint grid in m (default 0.15, the service's)")
+    p.add_argument("--max-keypoints", dest="max_keypoints", type=int, default=None, help="keypoints per submap (default 2048, the service's)")
+    p.add_argument("--cloud-stride", dest="cloud_stride", type=int, default=None, help="back-project every N-th pixel (default 4)")
+    p.add_argument("--cloud-voxel", dest="cloud_voxel", type=float, default=None, help="voxel size of the fused clouds in m (default 0.01)")
+    p.add_argument("--clusters", type=int, default=None, help="VLAD dictionary words (default 64, the service's)")
+    p.add_argument("--grid-step", dest="grid_step", type=int, default=None, help="query patch grid step in px (default 32, the service's)")
+    p.add_argument("--patch-size", dest="patch_size", type=int, default=None, help="query patch side in px (default 64, the service's)")
+    p.add_argument("--max-n", dest="max_n", type=int, default=None, help="largest N of recall@N (default 25, capped at the number of submaps)")
+    p.add_argument("--position-m", dest="position_m", type=float, default=None, help="a submap is a hit with a frame this close to the query (default 0.5 m)")
+    p.add_argument("--angle-deg", dest="angle_deg", type=float, default=None, help="... and at most this rotation away (default 30 degrees)")
+    p.add_argument("--max-depth", dest="max_depth", type=float, default=None, help="depth beyond this (m) is left out of the submap clouds (default 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its own)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=_run_eval_place_recognition)
+
+
+def _run_eval_place_recognition(args: argparse.Namespace) -> None:
+    from lcd.training import eval_place
+
+    try:
+        eval_place.main(args)
+    except ValueError as exc:  # bad scan, bundle or options: say what, without a traceback
+        raise SystemExit(f"lcd eval place-recognition: {exc}") from None
+
+
+def _eval_localization(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval localization`` (lcd.training.eval_localization)."""
+    p = esub.add_parser("localization", help="camera localization of query images against 3D maps of other frames (PnP + RANSAC)")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for localization.json and localization_cdf.png")
+    p.add_argument("--frames", default=None, help="frame range of queries and maps, e.g. 500:600 (python slice)")
+    p.add_argument("--queries", type=int, default=10, help="query frames, evenly spaced over the range")
+    p.add_argument("--map-frames", type=int, default=50, help="window of consecutive frames around a query that its map comes from")
+    p.add_argument("--exclude", type=int, default=10, help="the query's neighbours within this many frames stay out of its map")
+    p.add_argument("--map-stride", type=int, default=3, help="every n-th frame of the window goes into the map")
+    p.add_argument("--keypoint-voxel", type=float, default=0.05, help="spacing of the map's 3D keypoints (m)")
+    p.add_argument("--max-keypoints", type=int, default=1024, help="query SIFT keypoints (strongest)")
+    p.add_argument("--ratio", type=float, default=0.9, help="Lowe's ratio test of the matches (0: off)")
+    p.add_argument("--reprojection", type=float, default=8.0, help="RANSAC inlier threshold (px)")
+    p.add_argument("--no-baselines", action="store_true", help="skip the sift-map and oracle baselines")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_run_eval_localization)
+
+
+def _run_eval_localization(args: argparse.Namespace) -> None:
+    from lcd.training import eval_localization
+
+    try:
+        eval_localization.main(args)
+    except ValueError as exc:
+        raise SystemExit(f"lcd eval localization: {exc}") from None
+
+
+def _eval_depth(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval depth`` (lcd.training.eval_depth)."""
+    p = esub.add_parser("depth", help="sparse-to-dense depth: LCD 2D -> 3D patch reconstruction vs nearest / linear interpolation")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for depth.json and depth_frame.png")
+    p.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")
+    p.add_argument("--queries", type=int, default=10, help="frames, evenly spaced over the range")
+    p.add_argument("--samples", type=int, default=2048, help="sparse depth samples per frame (random pixels with depth)")
+    p.add_argument("--grid", type=int, default=50, help="patch centres: a grid x grid grid")
+    p.add_argument("--fill-px", type=float, default=3.0, help="fill holes of the patch methods within this distance of a pixel with depth (0: off)")
+    p.add_argument("--no-oracle", action="store_true", help="skip the ground-truth-patch sanity bound")
+    p.add_argument("--plot-frame", type=int, default=None, help="frame of the PNG (default: the first query)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_run_eval_depth)
+
+
+def _run_eval_depth(args: argparse.Namespace) -> None:
+    from lcd.training import eval_depth
+
+    try:
+        eval_depth.main(args)
+    except ValueError as exc:
+        raise SystemExit(f"lcd eval depth: {exc}") from None
 
 
 def _run_eval_matching(args: argparse.Namespace) -> None:
@@ -224,7 +416,7 @@ def _run_eval_image_matching(args: argparse.Namespace) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lcd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_dataset, _train, _export, _bench, _serve, _client, _eval):
+    for add in (_dataset, _train, _export, _quantize, _bench, _serve, _client, _eval):
         add(sub)
     return parser
 

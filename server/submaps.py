@@ -6,12 +6,31 @@ Layout of ``data_dir``::
     dictionary.npy      (C, D) float32 VLAD dictionary (C = 64 words)
     submaps/<id>.npz    descriptors (K, D) float32, keypoints (K, 3) float32, record (JSON)
 
-The FAISS index (``IndexIDMap2(IndexFlatIP)`` over the VLAD vectors) is derived
-state: it is rebuilt from the stored descriptors at start-up, so the files above
-are the only thing that must survive a crash. Every write is atomic: a temp file
-in the same folder, fsync, ``os.replace``, fsync of the folder; a call returns
-(and the API acknowledges) only after that, so a crash mid-write leaves either
-the old file or the new one, never a torn one.
+The FAISS index is derived state: it is rebuilt from the stored descriptors at
+start-up, so the files above are the only thing that must survive a crash. Every
+write is atomic: a temp file in the same folder, fsync, ``os.replace``, fsync of
+the folder; a call returns (and the API acknowledges) only after that, so a crash
+mid-write leaves either the old file or the new one, never a torn one.
+
+Index choice (:class:`VladIndex`, chosen by the store from its size whenever it
+(re)builds): below ``ivf_threshold`` submaps (default 100k) exact inner product
+(``IndexIDMap2(IndexFlatIP)`` over the C*D-dimensional VLADs, 16384-D for the
+release model); from there on the VLADs are PCA-reduced (default 256-D, fitted on
+at most ``pca_train`` of them) and searched by an ``IndexIVFFlat`` with
+nlist = 4 sqrt(N) lists and ``nprobe`` probes. The switch happens inside the
+``add`` that reaches the threshold; it drops back to exact search below half the
+threshold (hysteresis, so a store at the boundary does not rebuild on every
+call), and an IVF index is re-trained when the store has doubled since it was
+trained. A rebuild reads the vectors from the exact index (switching up) or
+recomputes them from the submap files (otherwise); the new index replaces the old
+one only once it is complete, and the files are never touched, so no submap is
+lost. ``index_info`` says which index is in use.
+
+PCA: FAISS's ``PCAMatrix`` goes through the n x n Gram matrix when n < d (a d x d
+covariance otherwise), then builds the full d x n matrix of all n directions; it took
+minutes for 4096 16384-D vectors on two (busy) cores. :func:`fit_pca` does the Gram
+eigendecomposition in numpy on at most ``pca_train`` (2048) vectors and keeps only
+the r retained directions.
 
 Dictionary rule (deterministic and explicit): the dictionary is fitted ONCE, by
 FAISS k-means (seed ``settings.seed``), on the point descriptors of the first
@@ -31,7 +50,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import faiss
 import numpy as np
@@ -100,6 +119,223 @@ def check_id(submap_id: Any) -> str:
     return submap_id
 
 
+# --------------------------------------------------------------------------- the index
+index_confs = {
+    # exact up to 100k submaps (at 16384-D that is 6.5 GB of float32 VLADs); beyond, PCA-256 + IVF.
+    # pca_train: vectors the PCA is fitted on (8x its output size); train_per_list: IVF k-means
+    # points per list (faiss warns below 39); kmeans_iter: its iterations; nlist = lists_per_sqrt * sqrt(N)
+    "default": {"ivf_threshold": 100_000, "pca_dim": 256, "nprobe": 128, "pca_train": 2048, "lists_per_sqrt": 4.0, "train_per_list": 40, "kmeans_iter": 10},
+}
+MIN_IVF_THRESHOLD = 16  # below this an IVF index has too few vectors to fit a PCA and lists on
+BUILD_CHUNK = 256  # vectors per add while (re)building
+
+
+def fit_pca(x: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and top principal directions of a sample, through its n x n Gram matrix.
+
+    x: (n, d) float32 with n >= 2; with n a few thousand and d = 16384 the Gram matrix
+    (n^2 d) is far cheaper than the d x d covariance (n d^2), and its eigenvectors v give
+    the directions X^T v / sqrt(w). Returns mean (d,) float32 and components (d, r) float32
+    with orthonormal columns, r = min(dim, d, n - 1) less directions of (numerically) zero variance.
+    """
+    x = np.asarray(x, np.float32)
+    if x.ndim != 2 or len(x) < 2 or dim < 1:
+        raise ValueError(f"fit_pca needs (n >= 2, d) vectors and dim >= 1, got {x.shape} and dim={dim}")
+    n, d = x.shape
+    r = min(dim, d, n - 1)
+    mean = x.mean(axis=0)
+    xc = x - mean
+    w, v = np.linalg.eigh((xc @ xc.T).astype(np.float64))
+    w, v = w[::-1][:r], v[:, ::-1][:, :r]
+    keep = w > max(float(w[0]), 0.0) * 1e-9 if w[0] > 0 else np.zeros(len(w), bool)
+    if not keep.any():
+        raise ValueError(f"fit_pca: the {n} sample vectors have no variance")
+    comps = xc.T @ (v[:, keep] / np.sqrt(w[keep])).astype(np.float32)
+    return mean.astype(np.float32), np.ascontiguousarray(comps, dtype=np.float32)
+
+
+def choose_kind(n: int, current: str | None, threshold: int) -> str:
+    """The index kind for n submaps: "ivf" from ``threshold`` on, and while an IVF index
+    exists down to ``threshold // 2`` (hysteresis); "flat" otherwise."""
+    if n >= threshold or (current == "ivf" and n >= threshold // 2):
+        return "ivf"
+    return "flat"
+
+
+class FlatIndex:
+    """Exact inner product over the full VLADs (``IndexIDMap2(IndexFlatIP)``).
+
+    dim: the VLAD size C * D. Labels are int64 ids chosen by the caller.
+    """
+
+    kind = "flat"
+
+    def __init__(self, dim: int):
+        self.dim = dim
+        self.built_size = 0
+        self._index = faiss.IndexIDMap2(faiss.IndexFlatIP(dim))
+
+    @property
+    def ntotal(self) -> int:
+        return int(self._index.ntotal)
+
+    def add(self, labels: np.ndarray, x: np.ndarray) -> None:
+        """labels: (B,) int64; x: (B, dim) float32 unit VLADs."""
+        self._index.add_with_ids(np.ascontiguousarray(x, np.float32), np.asarray(labels, np.int64))
+
+    def remove(self, labels: np.ndarray) -> None:
+        self._index.remove_ids(np.asarray(labels, np.int64))
+
+    def search(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """x: (Q, dim) -> scores (Q, k') float32 inner products and labels (Q, k') int64, k' = min(k, ntotal)."""
+        return self._index.search(np.ascontiguousarray(x, np.float32), min(k, self.ntotal))
+
+    def chunks(self, rng: np.random.Generator, size: int = BUILD_CHUNK) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Every stored (labels, vectors), copied out in chunks, in a random order (so the first
+        vectors a builder sees are a fair sample); the index must not change meanwhile."""
+        n = self.ntotal
+        if n == 0:
+            return
+        inner = faiss.downcast_index(self._index.index)
+        xb = faiss.rev_swig_ptr(inner.get_xb(), n * self.dim).reshape(n, self.dim)
+        ids = faiss.vector_to_array(self._index.id_map)
+        order = rng.permutation(n)
+        for s in range(0, n, size):
+            pick = np.sort(order[s : s + size])
+            yield ids[pick].copy(), xb[pick].copy()
+
+    def info(self) -> dict:
+        return {"kind": self.kind, "size": self.ntotal, "dim": self.dim}
+
+
+class IvfIndex:
+    """PCA-reduced VLADs in an ``IndexIVFFlat``: approximate inner-product search.
+
+    For unit vectors x . y = 1 - |x - y|^2 / 2, so the lists hold the reduced vectors
+    under L2 (which, unlike an inner product after centring, ranks the same as the
+    inner product of the PCA-projected vectors) and ``search`` reports
+    1 - |P(x - y)|^2 / 2: the VLAD inner product, over-estimated by the variance the
+    PCA drops (exact for the retained directions).
+
+    dim: the VLAD size; mean (dim,), components (dim, r) from :func:`fit_pca`.
+    """
+
+    kind = "ivf"
+
+    def __init__(self, dim: int, mean: np.ndarray, components: np.ndarray, nlist: int, nprobe: int, seed: int = 0, kmeans_iter: int = 10):
+        self.dim = dim
+        self.components = components
+        self.bias = (mean @ components).astype(np.float32)
+        self.reduced_dim = components.shape[1]
+        self.nlist = nlist
+        self.built_size = 0
+        self.quantizer = faiss.IndexFlatL2(self.reduced_dim)  # kept referenced: the IVF index points at it
+        self._index = faiss.IndexIVFFlat(self.quantizer, self.reduced_dim, nlist, faiss.METRIC_L2)
+        self._index.cp.seed = seed
+        self._index.cp.niter = kmeans_iter
+        self._index.cp.min_points_per_centroid = 1  # small trees are a choice here, not a mistake to warn about
+        self._index.nprobe = min(nprobe, nlist)
+
+    @property
+    def ntotal(self) -> int:
+        return int(self._index.ntotal)
+
+    @property
+    def nprobe(self) -> int:
+        """Lists visited per search (at most nlist)."""
+        return int(self._index.nprobe)
+
+    @nprobe.setter
+    def nprobe(self, value: int) -> None:
+        if value < 1:
+            raise ValueError(f"nprobe must be >= 1, got {value}")
+        self._index.nprobe = min(int(value), self.nlist)
+
+    def reduce(self, x: np.ndarray) -> np.ndarray:
+        """(B, dim) VLADs -> (B, r) float32 PCA coordinates."""
+        return np.ascontiguousarray(np.asarray(x, np.float32) @ self.components - self.bias)
+
+    def train(self, y: np.ndarray) -> None:
+        """Fit the lists' centroids on reduced vectors y (n, r), n >= nlist."""
+        self._index.train(np.ascontiguousarray(y, np.float32))
+        self._index.set_direct_map_type(faiss.DirectMap.Hashtable)  # remove_ids without scanning every list
+
+    def add_reduced(self, labels: np.ndarray, y: np.ndarray) -> None:
+        self._index.add_with_ids(np.ascontiguousarray(y, np.float32), np.asarray(labels, np.int64))
+
+    def add(self, labels: np.ndarray, x: np.ndarray) -> None:
+        self.add_reduced(labels, self.reduce(x))
+
+    def remove(self, labels: np.ndarray) -> None:
+        self._index.remove_ids(np.asarray(labels, np.int64))
+
+    def search(self, x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """x: (Q, dim) -> scores (Q, k') float32 (see the class docstring) and labels (Q, k') int64, -1 past the hits."""
+        dist, labels = self._index.search(self.reduce(x), min(k, self.ntotal))
+        return (1.0 - dist / 2.0).astype(np.float32), labels
+
+    def info(self) -> dict:
+        return {"kind": self.kind, "size": self.ntotal, "dim": self.dim, "reduced_dim": self.reduced_dim, "nlist": self.nlist, "nprobe": self.nprobe, "trained_on": self.built_size}
+
+
+def build_index(kind: str, dim: int, chunks: Iterable[tuple[np.ndarray, np.ndarray]], conf: dict | None = None, seed: int = 0) -> FlatIndex | IvfIndex:
+    """A new index of ``kind`` ("flat" or "ivf") over the (labels (B,), vectors (B, dim)) chunks.
+
+    IVF: the PCA is fitted on the first ``pca_train`` vectors (stream them in a random
+    order), every vector is reduced, the lists are trained on a seeded sample of
+    ``train_per_list`` * nlist of them, nlist = ``lists_per_sqrt`` * sqrt(N). With fewer
+    than ``MIN_IVF_THRESHOLD`` vectors in all it builds a flat index instead.
+    """
+    conf = {**index_confs["default"], **(conf or {})}
+    if kind not in ("flat", "ivf"):
+        raise ValueError(f"index kind must be 'flat' or 'ivf', got {kind!r}")
+    if kind == "flat":
+        index = FlatIndex(dim)
+        for labels, x in chunks:
+            index.add(labels, x)
+        index.built_size = index.ntotal
+        return index
+    head: list[np.ndarray] = []
+    head_labels: list[np.ndarray] = []
+    reduced: list[np.ndarray] = []
+    all_labels: list[np.ndarray] = []
+    pca = None
+
+    def fit(x_head: list[np.ndarray], labels_head: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        mean, comps = fit_pca(np.concatenate(x_head)[: conf["pca_train"]], conf["pca_dim"])
+        bias = mean @ comps
+        reduced.extend(h @ comps - bias for h in x_head)
+        all_labels.extend(labels_head)
+        return mean, comps, bias
+
+    for labels, x in chunks:
+        if pca is None:
+            head.append(np.asarray(x, np.float32))
+            head_labels.append(np.asarray(labels, np.int64))
+            if sum(len(h) for h in head) >= conf["pca_train"]:
+                pca = fit(head, head_labels)
+                head, head_labels = [], []
+        else:
+            reduced.append(np.asarray(x, np.float32) @ pca[1] - pca[2])
+            all_labels.append(np.asarray(labels, np.int64))
+    if pca is None:
+        if sum(len(h) for h in head) < MIN_IVF_THRESHOLD:  # too few to reduce and cluster: exact search is the right index anyway
+            return build_index("flat", dim, zip(head_labels, head))
+        pca = fit(head, head_labels)
+    y = np.concatenate(reduced).astype(np.float32)
+    labels = np.concatenate(all_labels)
+    n = len(y)
+    nlist = int(np.clip(round(conf["lists_per_sqrt"] * np.sqrt(n)), 1, n))
+    index = IvfIndex(dim, pca[0], pca[1], nlist, conf["nprobe"], seed, conf["kmeans_iter"])
+    rng = np.random.default_rng(seed)
+    train = np.sort(rng.choice(n, min(n, conf["train_per_list"] * nlist), replace=False))
+    index.train(y[train])
+    for s in range(0, n, 65536):
+        index.add_reduced(labels[s : s + 65536], y[s : s + 65536])
+    index.built_size = n
+    return index
+
+
 class SubmapStore:
     """Submaps of one data folder, searchable by VLAD inner product.
 
@@ -112,24 +348,56 @@ class SubmapStore:
         descriptor_dim: D of the served model.
         model_id: identifies the served model ({"model": name, "point_encoder_sha256": ...}).
         clusters: dictionary size C.
-        seed: k-means seed.
+        seed: k-means, PCA and IVF seed.
+        ivf_threshold: submaps from which the index is PCA + IVF instead of exact (>= 16).
+        pca_dim, nprobe, pca_train: the IVF index's reduced size, lists probed per search and
+            PCA sample size (``index_confs["default"]`` when None).
     """
 
-    def __init__(self, root: str | Path, descriptor_dim: int, model_id: dict[str, str], clusters: int = 64, seed: int = 0):
+    def __init__(
+        self,
+        root: str | Path,
+        descriptor_dim: int,
+        model_id: dict[str, str],
+        clusters: int = 64,
+        seed: int = 0,
+        *,
+        ivf_threshold: int | None = None,
+        pca_dim: int | None = None,
+        nprobe: int | None = None,
+        pca_train: int | None = None,
+    ):
         self.root = Path(root)
         self.dim = descriptor_dim
         self.clusters = clusters
         self.seed = seed
         self.model_id = model_id
+        given = {"ivf_threshold": ivf_threshold, "pca_dim": pca_dim, "nprobe": nprobe, "pca_train": pca_train}
+        self.index_conf = {**index_confs["default"], **{k: int(v) for k, v in given.items() if v is not None}}
+        minima = {"ivf_threshold": MIN_IVF_THRESHOLD, "pca_dim": 1, "nprobe": 1, "pca_train": 2}
+        bad = {k: self.index_conf[k] for k, m in minima.items() if self.index_conf[k] < m}
+        if bad:
+            raise ValueError(f"submap index settings {bad} too small; minima: {minima}")
         self._lock = threading.Lock()
         self._records: dict[str, dict] = {}
         self._labels: dict[str, int] = {}
         self._ids: dict[int, str] = {}
         self._next_label = 0
         self.centers: np.ndarray | None = None
-        self.index = faiss.IndexIDMap2(faiss.IndexFlatIP(clusters * descriptor_dim))
+        self.index: FlatIndex | IvfIndex = FlatIndex(self.vlad_dim)
         (self.root / "submaps").mkdir(parents=True, exist_ok=True)
         self._open()
+
+    @property
+    def vlad_dim(self) -> int:
+        """Size C * D of one VLAD vector."""
+        return self.clusters * self.dim
+
+    @property
+    def index_info(self) -> dict:
+        """Which index is in use: {"kind": "flat"|"ivf", "size", "dim", "threshold"[, "reduced_dim", "nlist", "nprobe", "trained_on"]}."""
+        index = self.index
+        return {**index.info(), "threshold": self.index_conf["ivf_threshold"]}
 
     # -- start-up ----------------------------------------------------------------------
     def _open(self) -> None:
@@ -150,16 +418,77 @@ class SubmapStore:
             self.centers = centers.astype(np.float32)
         for leftover in self.root.rglob(".*.tmp"):  # a crash mid-write; never acknowledged
             leftover.unlink(missing_ok=True)
-        for path in sorted((self.root / "submaps").glob("*.npz")):
+        paths = sorted((self.root / "submaps").glob("*.npz"))
+        kind = choose_kind(len(paths), None, self.index_conf["ivf_threshold"])
+        # read in a seeded random order: an IVF build fits its PCA on the first vectors it sees
+        order = np.random.default_rng(self.seed).permutation(len(paths))
+        self.index = build_index(kind, self.vlad_dim, self._load(paths[i] for i in order), self.index_conf, self.seed)
+        log.info("submaps: %d loaded from %s (%s index)", len(self._records), self.root, self.index.kind)
+
+    def _load(self, paths: Iterable[Path]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Register the records of ``paths`` and yield (labels, VLADs) chunks for the index builder."""
+        labels, vectors = [], []
+        for path in paths:
             try:
                 record, descriptors, _ = self._read(path)
             except Exception as exc:  # atomic writes make this a foreign or damaged file
                 log.error("submaps: skipping unreadable %s (%s)", path, exc)
                 continue
             if self.centers is None:
-                raise StoreError(f"{path} exists but {dict_path} does not; the folder was not written by this service")
-            self._index(record, descriptors)
-        log.info("submaps: %d loaded from %s", len(self._records), self.root)
+                raise StoreError(f"{path} exists but {self.root / 'dictionary.npy'} does not; the folder was not written by this service")
+            label = self._next_label
+            self._next_label += 1
+            with self._lock:
+                self._records[record["id"]] = record
+                self._labels[record["id"]] = label
+                self._ids[label] = record["id"]
+            labels.append(label)
+            vectors.append(vlad(descriptors, self.centers))
+            if len(labels) == BUILD_CHUNK:
+                yield np.array(labels, np.int64), np.stack(vectors)
+                labels, vectors = [], []
+        if labels:
+            yield np.array(labels, np.int64), np.stack(vectors)
+
+    def _stored_vectors(self, rng: np.random.Generator) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(labels, VLADs) of every indexed submap recomputed from its file, in a random order."""
+        with self._lock:
+            items = sorted(self._labels.items())
+        labels, vectors = [], []
+        for k in rng.permutation(len(items)):
+            sid, label = items[k]
+            try:
+                _, descriptors, _ = self._read(self._path(sid))
+            except Exception as exc:
+                log.error("submaps: %r left out of the rebuilt index: its file is unreadable (%s)", sid, exc)
+                continue
+            labels.append(label)
+            vectors.append(vlad(descriptors, self.centers))
+            if len(labels) == BUILD_CHUNK:
+                yield np.array(labels, np.int64), np.stack(vectors)
+                labels, vectors = [], []
+        if labels:
+            yield np.array(labels, np.int64), np.stack(vectors)
+
+    def _maybe_rebuild(self) -> None:
+        """Switch the index kind when the size calls for it, or re-train an IVF index that has doubled."""
+        n = len(self._records)
+        current = self.index
+        kind = choose_kind(n, current.kind, self.index_conf["ivf_threshold"])
+        regrow = kind == current.kind == "ivf" and n >= 2 * current.built_size
+        if kind == current.kind and not regrow:
+            return
+        t0 = time.monotonic()
+        rng = np.random.default_rng(self.seed + n)
+        # the exact index holds every full VLAD; a reduced one does not, so recompute them from the files
+        chunks = current.chunks(rng) if current.kind == "flat" else self._stored_vectors(rng)
+        try:
+            new = build_index(kind, self.vlad_dim, chunks, self.index_conf, self.seed)
+        except Exception:  # the old index is complete and correct: keep serving with it
+            log.exception("submaps: rebuilding the %s index as %s failed; keeping the %s index", current.kind, kind, current.kind)
+            return
+        self.index = new
+        log.info("submaps: %s index -> %s index over %d submaps in %.1f s", current.kind, new.kind, new.ntotal, time.monotonic() - t0)
 
     @staticmethod
     def _read(path: Path) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -179,8 +508,8 @@ class SubmapStore:
             if old is not None:
                 del self._ids[old]
         if old is not None:
-            self.index.remove_ids(np.array([old], np.int64))
-        self.index.add_with_ids(v, np.array([label], np.int64))
+            self.index.remove(np.array([old], np.int64))
+        self.index.add(np.array([label], np.int64), v)
         with self._lock:
             self._records[record["id"]] = record
             self._labels[record["id"]] = label
@@ -228,6 +557,7 @@ class SubmapStore:
 
         atomic_write(self._path(submap_id), write)
         self._index(record, descriptors.astype(np.float32))
+        self._maybe_rebuild()
         return record
 
     def remove(self, submap_id: str) -> None:
@@ -239,7 +569,8 @@ class SubmapStore:
             label = self._labels.pop(submap_id)
             del self._records[submap_id]
             del self._ids[label]
-        self.index.remove_ids(np.array([label], np.int64))
+        self.index.remove(np.array([label], np.int64))
+        self._maybe_rebuild()
 
     def get(self, submap_id: str) -> dict:
         """The record of a submap. Raises NotFound."""
@@ -248,6 +579,16 @@ class SubmapStore:
         if record is None:
             raise NotFound(f"no submap with id {submap_id!r}")
         return record
+
+    def arrays(self, submap_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """Stored descriptors (K, D) float32 and keypoints (K, 3) float32 of a submap (read
+        from its file: they are not kept in memory). Raises NotFound."""
+        record = self.get(submap_id)
+        try:
+            _, descriptors, keypoints = self._read(self._path(record["id"]))
+        except FileNotFoundError:  # deleted since get()
+            raise NotFound(f"no submap with id {submap_id!r}") from None
+        return descriptors, keypoints
 
     def list(self) -> list[dict]:
         """All records, sorted by id."""
@@ -258,12 +599,14 @@ class SubmapStore:
         """Submaps nearest to the VLAD of ``descriptors`` (Q, D), best first.
 
         Returns [{"id", "score", "metadata"}] with at most ``k`` entries (none
-        when the store is empty). score: inner product of the two VLADs, in [-1, 1].
+        when the store is empty). score: inner product of the two VLADs, in [-1, 1]
+        (exact with the flat index; with the IVF index, that of their PCA projections,
+        see :class:`IvfIndex`).
         """
         if self.centers is None or self.index.ntotal == 0 or len(descriptors) == 0:
             return []
         v = vlad(descriptors, self.centers)[None, :]
-        scores, labels = self.index.search(v, min(k, self.index.ntotal))
+        scores, labels = self.index.search(v, k)
         hits = []
         with self._lock:
             for score, label in zip(scores[0], labels[0]):

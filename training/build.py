@@ -306,8 +306,10 @@ def build_dataset(
     try:
         if workers > 1:
             # An executor, not mp.Pool: a worker that dies raises BrokenProcessPool instead of
-            # being respawned forever. fork starts in milliseconds and works from any __main__.
-            method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+            # being respawned forever. Not fork: a child forked from a process whose OpenCV,
+            # OpenMP or BLAS thread pools are running can deadlock in them (seen in
+            # cv2.setNumThreads); forkserver children come from a fresh, single-threaded process.
+            method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
             pool = ProcessPoolExecutor(workers, mp.get_context(method), _init_worker, (scan_paths, frames, conf))
             results = pool.map(_run_chunk, tasks)  # ordered, like Pool.imap
         else:

@@ -141,3 +141,19 @@ def subsample_curve(x: np.ndarray, y: np.ndarray, points: int = 200) -> tuple[li
         return x.tolist(), y.tolist()
     idx = np.unique(np.linspace(0, len(x) - 1, points).round().astype(int))
     return x[idx].tolist(), y[idx].tolist()
+
+
+def voxel_downsample(cloud: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean xyz and rgb of the points in each occupied voxel: cloud (M, 6) -> (K, 6) float32.
+
+    :func:`lcd.registration.voxel_downsample` (Open3D's definition) on coloured clouds.
+    """
+    from lcd.registration import voxel_downsample as voxel_mean
+
+    cloud = np.asarray(cloud)
+    if cloud.ndim != 2 or cloud.shape[1] != 6:
+        raise EvalError(f"cloud must have shape (M, 6), got {cloud.shape}")
+    if not voxel > 0:
+        raise EvalError(f"voxel size must be > 0, got {voxel}")
+    return voxel_mean(cloud, voxel).astype(np.float32)
+

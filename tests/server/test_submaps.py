@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lcd.server.errors import InvalidInput, NotFound
-from lcd.server.submaps import StoreError, SubmapStore, atomic_write, check_id, train_dictionary
+from lcd.server.submaps import StoreError, SubmapStore, atomic_write, build_index, check_id, fit_pca, train_dictionary
 from lcd.vlad import vlad
 
 D = 16
@@ -135,3 +135,158 @@ class TestRemove:
         s.remove("a")
         assert not (tmp_path / "submaps" / "a.npz").exists()
         assert [h["id"] for h in s.search(a, k=5)] == ["b"] and s.index.ntotal == 1
+
+
+# ----------------------------------------------------------------------------- index choice
+@pytest.fixture
+def one_faiss_thread():
+    """FAISS on one OpenMP thread, as the service runs it (faiss_threads = 1): on busy cores its
+    thread team spins and a one-vector add can take 100x longer."""
+    import faiss
+
+    before = faiss.omp_get_max_threads()
+    faiss.omp_set_num_threads(1)
+    yield
+    faiss.omp_set_num_threads(before)
+
+
+PLACES = 8
+
+
+def place_views(seed: int, n: int, k: int = 40) -> list[tuple[int, np.ndarray]]:
+    """n descriptor sets of k descriptors, each a noisy view of one of PLACES prototype sets (clustered VLADs)."""
+    rng = np.random.default_rng(seed)
+    protos = [rng.standard_normal((k, D)).astype(np.float32) for _ in range(PLACES)]
+    out = []
+    for i in range(n):
+        x = protos[i % PLACES] + 0.3 * rng.standard_normal((k, D)).astype(np.float32)
+        out.append((i % PLACES, x / np.linalg.norm(x, axis=1, keepdims=True)))
+    return out
+
+
+def ivf_store(root, threshold: int = 24) -> SubmapStore:
+    return SubmapStore(root, D, MODEL, clusters=8, seed=0, ivf_threshold=threshold, pca_dim=24, nprobe=4)
+
+
+def fill(s: SubmapStore, views) -> dict[str, np.ndarray]:
+    sets = {}
+    for i, (place, desc) in enumerate(views):
+        sets[f"s{i:03d}"] = desc
+        add(s, f"s{i:03d}", desc, {"place": place})
+    return sets
+
+
+class TestIndexChoice:
+    def test_small_store_is_exact(self, tmp_path):
+        info = store(tmp_path).index_info
+        assert info["kind"] == "flat" and info["threshold"] == 100_000 and info["dim"] == 8 * D
+
+    def test_switches_at_the_threshold_and_keeps_every_submap(self, tmp_path, one_faiss_thread):
+        s = ivf_store(tmp_path)
+        kinds = []
+        for i, (place, desc) in enumerate(place_views(0, 30)):
+            add(s, f"s{i:03d}", desc, {"place": place})
+            kinds.append(s.index_info["kind"])
+        assert kinds == ["flat"] * 23 + ["ivf"] * 7
+        info = s.index_info  # the PCA was fitted on the 24 vectors present at the switch: 23 directions
+        assert info["size"] == len(s) == 30 and info["reduced_dim"] == 23 and info["nlist"] == round(4 * np.sqrt(24)) and info["nprobe"] == 4
+        assert len(list((tmp_path / "submaps").glob("*.npz"))) == 30
+
+    def test_ivf_ranks_like_exact_search_on_clustered_data(self, tmp_path, one_faiss_thread):
+        views = place_views(1, 40)
+        exact, ivf = store(tmp_path / "exact"), ivf_store(tmp_path / "ivf")
+        fill(exact, views)
+        fill(ivf, views)
+        assert exact.index_info["kind"] == "flat" and ivf.index_info["kind"] == "ivf"
+        overlap, same_place = [], []
+        for place, q in place_views(1, 40 + 2 * PLACES)[40:]:  # fresh views of the same places
+            he, hi = exact.search(q, k=5), ivf.search(q, k=5)
+            overlap.append(len({h["id"] for h in he} & {h["id"] for h in hi}) / 5)
+            same_place.append(hi[0]["metadata"]["place"] == he[0]["metadata"]["place"] == place)
+            # the reduced score keeps only the retained directions of |x - y|^2: never below the VLAD inner product
+            full = {h["id"]: h["score"] for h in exact.search(q, k=40)}
+            assert all(h["score"] >= full[h["id"]] - 1e-5 for h in hi)
+        assert np.mean(overlap) >= 0.8 and all(same_place)
+
+    def test_reopen_rebuilds_ivf_from_the_files(self, tmp_path, one_faiss_thread):
+        s = ivf_store(tmp_path)
+        sets = fill(s, place_views(3, 30))
+        records = s.list()
+        again, twice = ivf_store(tmp_path), ivf_store(tmp_path)
+        assert again.index_info["kind"] == "ivf" and again.list() == records and again.index.ntotal == 30
+        for sid, desc in sets.items():  # every stored submap is found from its own descriptors
+            assert again.search(desc, k=1)[0]["id"] == sid
+        q = sets["s007"]
+        assert again.search(q, k=10) == twice.search(q, k=10)  # the rebuild is deterministic
+        # a reopen with the default threshold serves the same files exactly
+        assert store(tmp_path).index_info["kind"] == "flat" and len(store(tmp_path)) == 30
+
+    def test_remove_and_replace_while_ivf(self, tmp_path, one_faiss_thread):
+        s = ivf_store(tmp_path)
+        sets = fill(s, place_views(4, 30))
+        for sid in ("s000", "s001", "s002"):
+            s.remove(sid)
+        new = place_views(5, 1)[0][1]
+        add(s, "s010", new, {"replaced": True})
+        assert s.index_info["kind"] == "ivf" and len(s) == s.index.ntotal == 27
+        hits = s.search(new, k=27)
+        assert hits[0]["id"] == "s010" and hits[0]["metadata"] == {"replaced": True}
+        assert {h["id"] for h in hits}.isdisjoint({"s000", "s001", "s002"}) and len({h["id"] for h in hits}) == len(hits)
+        assert s.search(sets["s020"], k=1)[0]["id"] == "s020"
+
+    def test_drops_back_to_exact_below_half_the_threshold(self, tmp_path, one_faiss_thread):
+        s = ivf_store(tmp_path)
+        sets = fill(s, place_views(6, 24))
+        kinds = []
+        for i in range(14):  # 24 -> 10 submaps; the hysteresis keeps IVF down to 12
+            s.remove(f"s{i:03d}")
+            kinds.append(s.index_info["kind"])
+        assert kinds == ["ivf"] * 12 + ["flat"] * 2
+        q = sets["s020"]
+        hits = s.search(q, k=3)
+        assert hits[0]["id"] == "s020" and hits[1]["score"] == pytest.approx(float(vlad(q, s.centers) @ vlad(sets[hits[1]["id"]], s.centers)), abs=1e-5)
+
+    def test_retrains_when_the_store_doubles(self, tmp_path, one_faiss_thread):
+        s = ivf_store(tmp_path, threshold=16)
+        views = place_views(7, 33)
+        for i, (place, desc) in enumerate(views):
+            add(s, f"s{i:03d}", desc)
+            if i + 1 == 31:
+                assert s.index_info["trained_on"] == 16 and s.index_info["nlist"] == 16
+        assert s.index_info["trained_on"] == 32 and s.index_info["nlist"] == round(4 * np.sqrt(32)) and s.index.ntotal == 33
+
+    def test_bad_settings(self, tmp_path):
+        with pytest.raises(ValueError, match="ivf_threshold"):
+            SubmapStore(tmp_path, D, MODEL, clusters=8, ivf_threshold=4)
+
+
+class TestFitPca:
+    def test_orthonormal_top_directions(self):
+        rng = np.random.default_rng(0)
+        x = (rng.standard_normal((300, 40)) * np.linspace(5, 0.1, 40)).astype(np.float32)
+        mean, comps = fit_pca(x, 6)
+        np.testing.assert_allclose(comps.T @ comps, np.eye(6), atol=1e-4)
+        _, _, vt = np.linalg.svd(x - x.mean(0), full_matrices=False)
+        # the same subspace as the top-6 right singular vectors
+        np.testing.assert_allclose(np.abs(comps.T @ vt[:6].T), np.eye(6), atol=1e-3)
+        np.testing.assert_allclose(mean, x.mean(0), atol=1e-5)
+
+    def test_fewer_vectors_than_dimensions(self):
+        x = np.random.default_rng(1).standard_normal((10, 500)).astype(np.float32)
+        _, comps = fit_pca(x, 64)
+        assert comps.shape == (500, 9)  # 10 centred vectors span 9 directions
+
+    def test_exception(self):
+        with pytest.raises(ValueError, match="n >= 2"):
+            fit_pca(np.zeros((1, 5), np.float32), 2)
+
+
+class TestBuildIndex:
+    def test_too_few_vectors_for_ivf_build_exact(self):
+        x = unit(np.random.default_rng(0), 5, 32)
+        index = build_index("ivf", 32, [(np.arange(5), x)])
+        assert index.kind == "flat" and index.ntotal == 5
+
+    def test_unknown_kind(self):
+        with pytest.raises(ValueError, match="'flat' or 'ivf'"):
+            build_index("hnsw", 32, [])

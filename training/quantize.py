@@ -1,0 +1,164 @@
+"""int8 encoders: onnxruntime static QDQ quantization of a bundle's two encoders.
+
+``lcd quantize --model models/lcd-d256 --calibration train.h5 --out models/lcd-d256-int8``
+
+The two encoders (the graphs the service runs per request) are quantized with
+``onnxruntime.quantization.quantize_static`` in QDQ format: weights int8 per output
+channel, activations int8 with min/max ranges calibrated on training patches
+(never validation ones). Only the heavy ops (Conv, Gemm, MatMul) are quantized; the
+final L2 normalisation stays float. The decoders are referenced from the source
+bundle, not copied (``files.*.path`` may be relative, e.g. ``../lcd-d256/x.onnx``),
+so the int8 bundle adds only its encoders to the repository.
+
+The written ``model.json`` is the source's with ``name``, ``quantization`` and the
+new files' sha256s; the service loads it like any bundle (``--model``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from lcd.server.bundle import GRAPHS, load_bundle, sha256_file
+
+ENCODERS = {"patch_encoder": "images", "point_encoder": "points"}  # graph -> h5 dataset
+QUANTIZED_OPS = ["Conv", "Gemm", "MatMul"]
+
+
+class QuantizeError(ValueError):
+    """Quantization cannot run on these inputs."""
+
+
+def calibration_batches(h5_paths: Sequence[str | Path], dataset: str, count: int, batch: int = 32, seed: int = 0) -> list[np.ndarray]:
+    """``count`` seeded random rows of ``dataset`` ("images" (N, 64, 64, 3) or "points" (N, 1024, 6)) in batches."""
+    import h5py
+
+    rows = []
+    for path in h5_paths:
+        with h5py.File(path, "r") as h5:
+            if dataset not in h5:
+                raise QuantizeError(f"{path}: no {dataset!r} dataset (expected an official-format pairs file)")
+            rows.append(len(h5[dataset]))
+    total = sum(rows)
+    if total < 1:
+        raise QuantizeError("calibration files hold no pairs")
+    pick = np.sort(np.random.default_rng(seed).choice(total, size=min(count, total), replace=False))
+    out, start = [], 0
+    for path, n in zip(h5_paths, rows):
+        local = pick[(pick >= start) & (pick < start + n)] - start
+        if len(local):
+            with h5py.File(path, "r") as h5:
+                out.append(np.asarray(h5[dataset][np.sort(local)], dtype=np.float32))
+        start += n
+    data = np.concatenate(out)
+    return [data[s : s + batch] for s in range(0, len(data), batch)]
+
+
+class _Reader:
+    """onnxruntime CalibrationDataReader over in-memory batches."""
+
+    def __init__(self, input_name: str, batches: list[np.ndarray]):
+        self.input_name = input_name
+        self._it: Iterator[np.ndarray] = iter(batches)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        x = next(self._it, None)
+        return None if x is None else {self.input_name: x}
+
+
+def quantize_bundle(
+    model: str | Path,
+    calibration: Sequence[str | Path],
+    out: str | Path,
+    count: int = 512,
+    seed: int = 0,
+    name: str | None = None,
+) -> Path:
+    """Write an int8-encoder bundle to ``out``; returns ``out``.
+
+    model: fp32 bundle folder; calibration: official-format h5 pair files (training
+    split); count: calibration rows per encoder.
+    """
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    src = load_bundle(model)
+    if not calibration:
+        raise QuantizeError("give at least one calibration h5 file")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    card: dict[str, Any] = json.loads((src.root / "model.json").read_text())
+    card["name"] = name or out.name
+    card["description"] = card.get("description", "") + " Encoders quantized to int8 (static QDQ, onnxruntime)."
+    files = card["files"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for graph, dataset in ENCODERS.items():
+            g = src.graphs[graph]
+            pre = Path(tmp) / f"{graph}.pre.onnx"
+            quant_pre_process(str(g.path), str(pre), skip_symbolic_shape=True)
+            target = out / f"{graph}.int8.onnx"
+            quantize_static(
+                str(pre),
+                str(target),
+                _Reader(g.input, calibration_batches(calibration, dataset, count, seed=seed)),
+                quant_format=QuantFormat.QDQ,
+                per_channel=True,
+                activation_type=QuantType.QInt8,
+                weight_type=QuantType.QInt8,
+                calibrate_method=CalibrationMethod.MinMax,
+                op_types_to_quantize=QUANTIZED_OPS,
+            )
+            files[graph] = {**files[graph], "path": target.name, "sha256": sha256_file(target)}
+    for graph in GRAPHS:
+        if graph in ENCODERS:
+            continue
+        # the fp32 decoder of the source bundle, by a path relative to the new folder
+        rel = os.path.relpath(src.graphs[graph].path, out.resolve())
+        files[graph] = {**files[graph], "path": rel}
+    card["quantization"] = {
+        "method": "onnxruntime quantize_static, QDQ, per-channel int8 weights, int8 activations (MinMax)",
+        "ops": QUANTIZED_OPS,
+        "calibration": {"files": [Path(p).name for p in calibration], "rows_per_encoder": count, "seed": seed},
+        "source": src.name,
+        "source_sha256": {k: v.sha256 for k, v in src.graphs.items()},
+    }
+    (out / "model.json").write_text(json.dumps(card, indent=2) + "\n")
+    load_bundle(out)  # every path and sha256 resolves
+    return out
+
+
+def main(args) -> None:
+    """CLI entry: ``lcd quantize``."""
+    out = quantize_bundle(args.model, args.calibration, args.out, count=args.count, seed=args.seed, name=args.name)
+    print(f"wrote {out}")
+
+
+def encoder_throughput(model: str | Path, batch: int = 64, repeats: int = 10, threads: int | None = None, seed: int = 0) -> dict[str, float]:
+    """Rows per second of each encoder of a bundle on random inputs (onnxruntime CPU).
+
+    Returns ``{"patch_encoder": rows/s, "point_encoder": rows/s}`` over ``repeats``
+    timed calls of ``batch`` rows after one untimed warm-up call.
+    """
+    import time
+
+    from lcd.training.evaluate import OnnxEncoders
+
+    enc = OnnxEncoders(model, batch=batch, threads=threads)
+    rng = np.random.default_rng(seed)
+    inputs = {
+        "patch_encoder": (enc.patches, rng.random((batch, enc.bundle.patch_size, enc.bundle.patch_size, 3), dtype=np.float32)),
+        "point_encoder": (enc.points, rng.uniform(-1, 1, (batch, enc.bundle.num_points, 6)).astype(np.float32)),
+    }
+    out = {}
+    for graph, (fn, x) in inputs.items():
+        fn(x)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            fn(x)
+        out[graph] = batch * repeats / (time.perf_counter() - t0)
+    return out
