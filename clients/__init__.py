@@ -6,6 +6,8 @@
     rpc = LCDGrpcClient("localhost:50051")         # gRPC, same methods
     descriptors = rpc.describe_points(patches=patches)            # (N, 1024, 6) -> (N, D)
     matches, distances = http.match(descriptors_2d, descriptors)
+    loc = rpc.localize(image, intrinsics, submap_id="room-1")   # Localization: success, pose (4, 4), inliers
+    depth = http.complete_depth(image, uv, z, intrinsics)       # (H, W) float32, 0 = unknown
 
 ``AsyncLCDClient`` / ``AsyncLCDGrpcClient`` are the asyncio variants. Every failure
 is an :class:`LCDError` with the HTTP ``status``, the gRPC ``code`` and the server's
@@ -15,9 +17,10 @@ is an :class:`LCDError` with the HTTP ``status``, the gRPC ``code`` and the serv
 from .errors import LCDError
 from .grpc_client import AsyncLCDGrpcClient, LCDGrpcClient
 from .http import AsyncLCDClient, LCDClient
+from .results import Localization
 from .retry import Retry
 
-__all__ = ["AsyncLCDClient", "AsyncLCDGrpcClient", "LCDClient", "LCDError", "LCDGrpcClient", "Retry", "connect"]
+__all__ = ["AsyncLCDClient", "AsyncLCDGrpcClient", "LCDClient", "LCDError", "LCDGrpcClient", "Localization", "Retry", "connect"]
 
 
 def connect(server: str, **kwargs) -> LCDClient | LCDGrpcClient:

@@ -7,6 +7,8 @@
     lcd match a.npy b.npy --ratio 0.9 --out matches.npz
     lcd submaps add room-1 room1.ply --metadata '{"floor": 1}'   |   list   |   get ID   |   delete ID
     lcd submaps search query.png --k 5
+    lcd localize query.png --submap room-1 --intrinsics '{"fx": 525, "fy": 525, "cx": 319.5, "cy": 239.5}' --out pose.npz
+    lcd complete-depth query.png --samples samples.npz --intrinsics K.json --grid 50 --out depth.png
 
 ``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC.
 Results print as JSON on stdout; ``--out`` writes arrays (.npy: the descriptors / matches,
@@ -135,7 +137,67 @@ def submaps(args: argparse.Namespace) -> None:
     print(json.dumps(result))
 
 
-COMMANDS = {"describe": describe, "match": match, "submaps": submaps}
+def _image_arg(path: Path) -> Any:
+    """An image file as a path (sent as it is), or an (H, W, 3) uint8 .npy as an array."""
+    path = Path(path)
+    return np.load(path) if path.suffix == ".npy" else path
+
+
+def localize(args: argparse.Namespace) -> None:
+    """``lcd localize IMAGE --submap ID | --cloud C --intrinsics K``: the camera pose of an image in a map."""
+    if (args.submap is None) == (args.cloud is None):
+        raise SystemExit("lcd localize: give --submap ID (a stored submap) or --cloud (.ply or (M, 6) .npy), not both")
+    intrinsics = _json_arg(args.intrinsics, "--intrinsics")
+    if args.out is not None and Path(args.out).suffix != ".npz":
+        raise SystemExit("lcd localize: --out must be a .npz (pose when found, uv, xyz, inliers)")
+    cloud = None if args.cloud is None else (np.load(args.cloud) if Path(args.cloud).suffix == ".npy" else Path(args.cloud))
+    with _client(args) as client:
+        loc = client.localize(_image_arg(args.image), intrinsics, submap_id=args.submap, cloud=cloud, depth=args.depth, depth_scale=args.depth_scale,
+                              max_keypoints=args.max_keypoints, patch_size=args.patch_size, ratio=args.ratio, reprojection_px=args.reprojection_px)
+    summary = {"success": loc.success, "reason": loc.reason, "pose": None if loc.pose is None else loc.pose.tolist(), "num_inliers": loc.num_inliers,
+               "num_matches": loc.num_matches, "num_keypoints": loc.num_keypoints, "num_points": loc.num_points}
+    result = {"uv": loc.uv, "xyz": loc.xyz, "inliers": loc.inliers}
+    if loc.pose is not None:
+        result = {"pose": loc.pose, **result}
+    _write(args.out, result, summary)
+
+
+def _samples(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Depth samples: a .npz with uv (S, 2) and z (S,), or (S, 3) rows [u, v, z] in .npy / JSON."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        with np.load(path) as f:
+            if not {"uv", "z"} <= set(f.files):
+                raise SystemExit(f"lcd complete-depth: {path} needs arrays 'uv' (S, 2) and 'z' (S,), has {f.files}")
+            return f["uv"].astype(np.float32), f["z"].astype(np.float32)
+    rows = _load_array(path, "--samples")
+    if rows.ndim != 2 or rows.shape[1] != 3:
+        raise SystemExit(f"lcd complete-depth: --samples rows must be [u, v, z] (S, 3), got shape {rows.shape}")
+    return rows[:, :2].astype(np.float32), rows[:, 2].astype(np.float32)
+
+
+def complete_depth(args: argparse.Namespace) -> None:
+    """``lcd complete-depth IMAGE --samples S --intrinsics K``: dense depth from sparse samples."""
+    from . import inputs
+
+    uv, z = _samples(args.samples)
+    intrinsics = _json_arg(args.intrinsics, "--intrinsics")
+    pose = None if args.pose is None else _load_array(args.pose, "--pose")
+    with _client(args) as client:
+        depth = client.complete_depth(_image_arg(args.image), uv, z, intrinsics, grid=args.grid, pose=pose)
+    summary: dict[str, Any] = {"shape": list(depth.shape), "known": round(float((depth > 0).mean()), 6),
+                               "min": float(depth[depth > 0].min()) if depth.any() else 0.0, "max": float(depth.max())}
+    if args.out is not None and Path(args.out).suffix.lower() == ".png":  # 16-bit millimetres, as RGB-D datasets store depth
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(inputs.encode_png(np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)))
+        summary["out"] = str(out)
+        print(json.dumps(summary))
+        return
+    _write(args.out, {"depth": depth}, summary)
+
+
+COMMANDS = {"describe": describe, "match": match, "submaps": submaps, "localize": localize, "complete-depth": complete_depth}
 
 
 def main(args: argparse.Namespace) -> None:

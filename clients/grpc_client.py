@@ -28,6 +28,7 @@ from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 
 from . import inputs, retry
 from .errors import LCDError
+from .results import Localization
 
 SERVICE_NAME = "lcd.v1.LCD"
 _HEALTH_CHECK = "/grpc.health.v1.Health/Check"
@@ -195,6 +196,59 @@ def _hits(reply: lcd_pb2.SearchSubmapsReply) -> list[dict]:
     return [{"id": h.id, "score": float(h.score), "metadata": json.loads(h.metadata_json or "{}")} for h in reply.hits]
 
 
+def _localize_request(image, intrinsics, submap_id, cloud, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px) -> lcd_pb2.LocalizeRequest:
+    if (submap_id is None) == (cloud is None):
+        raise ValueError("localize needs exactly one of submap_id= (a stored submap) or cloud= ((M, 6) array, PLY bytes or path)")
+    if intrinsics is None:
+        raise ValueError("localize needs the image's intrinsics= (fx, fy, cx, cy)")
+    request = lcd_pb2.LocalizeRequest(intrinsics=lcd_pb2.Intrinsics(**inputs.intrinsics_dict(intrinsics)))
+    if inputs.is_encoded(image):
+        request.image = inputs.read_bytes(image, "image")
+    else:
+        request.image_array.CopyFrom(to_tensor(inputs.image_array(image)))
+    if submap_id is not None:
+        request.submap_id = str(submap_id)
+    elif inputs.is_encoded(cloud):
+        request.cloud_ply = inputs.read_bytes(cloud, "cloud")
+    else:
+        request.cloud.CopyFrom(to_tensor(cloud))
+    if depth is not None:
+        if inputs.is_encoded(depth):
+            request.depth_png = inputs.read_bytes(depth, "depth")
+        else:
+            request.depth.CopyFrom(to_tensor(depth))
+    for name, value, kind in (("depth_scale", depth_scale, float), ("max_keypoints", max_keypoints, int), ("patch_size", patch_size, int),
+                              ("ratio", ratio, float), ("reprojection_px", reprojection_px, float)):
+        if value is not None:
+            setattr(request, name, kind(value))
+    return request
+
+
+def _localization(reply: lcd_pb2.LocalizeReply) -> Localization:
+    return Localization(
+        success=bool(reply.success), reason=reply.reason, pose=from_tensor(reply.pose) if reply.HasField("pose") else None,
+        num_inliers=int(reply.num_inliers), num_matches=int(reply.num_matches), num_keypoints=int(reply.num_keypoints),
+        num_points=int(reply.num_points), uv=from_tensor(reply.uv), xyz=from_tensor(reply.xyz),
+        inliers=from_tensor(reply.inliers).astype(bool).reshape(-1), model=reply.model,
+    )
+
+
+def _depth_request(image, sparse_uv, sparse_z, intrinsics, grid, pose) -> lcd_pb2.CompleteDepthRequest:
+    if intrinsics is None:
+        raise ValueError("complete_depth needs the image's intrinsics= (fx, fy, cx, cy)")
+    request = lcd_pb2.CompleteDepthRequest(sparse_uv=to_tensor(sparse_uv), sparse_z=to_tensor(sparse_z),
+                                           intrinsics=lcd_pb2.Intrinsics(**inputs.intrinsics_dict(intrinsics)))
+    if inputs.is_encoded(image):
+        request.image = inputs.read_bytes(image, "image")
+    else:
+        request.image_array.CopyFrom(to_tensor(inputs.image_array(image)))
+    if grid is not None:
+        request.grid = int(grid)
+    if pose is not None:
+        request.pose.CopyFrom(to_tensor(np.asarray(pose, np.float64)))
+    return request
+
+
 def _target(url: str) -> str:
     for scheme in ("grpc://", "http://"):
         if url.startswith(scheme):
@@ -359,6 +413,17 @@ class LCDGrpcClient(_Base):
         [{"id", "score", "metadata"}]. patch_size / grid_step: the image grid (server defaults)."""
         return _hits(self._call("SearchSubmaps", _search_request(image, k, patch_size, grid_step), timeout))
 
+    def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, depth=None, depth_scale: float | None = None,
+                 max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
+                 reprojection_px: float | None = None, timeout=None) -> Localization:
+        """The camera pose of an image in a stored submap or a given cloud; see :meth:`lcd.client.LCDClient.localize`."""
+        request = _localize_request(image, intrinsics, submap_id, cloud, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px)
+        return _localization(self._call("Localize", request, timeout))
+
+    def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None) -> np.ndarray:
+        """Dense (H, W) float32 depth (0 = unknown) from sparse samples; see :meth:`lcd.client.LCDClient.complete_depth`."""
+        return from_tensor(self._call("CompleteDepth", _depth_request(image, sparse_uv, sparse_z, intrinsics, grid, pose), timeout).depth)
+
     def model_card(self, timeout=None) -> dict:
         """The served model's card (model.json)."""
         return json.loads(self._call("GetModel", lcd_pb2.GetModelRequest(), timeout).card_json)
@@ -488,6 +553,17 @@ class AsyncLCDGrpcClient(_Base):
 
     async def search_submaps(self, image, k: int = 5, patch_size: int | None = None, grid_step: int | None = None, timeout=None) -> list[dict]:
         return _hits(await self._call("SearchSubmaps", _search_request(image, k, patch_size, grid_step), timeout))
+
+    async def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, depth=None, depth_scale: float | None = None,
+                       max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
+                       reprojection_px: float | None = None, timeout=None) -> Localization:
+        """See :meth:`LCDGrpcClient.localize`."""
+        request = _localize_request(image, intrinsics, submap_id, cloud, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px)
+        return _localization(await self._call("Localize", request, timeout))
+
+    async def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None) -> np.ndarray:
+        """See :meth:`LCDGrpcClient.complete_depth`."""
+        return from_tensor((await self._call("CompleteDepth", _depth_request(image, sparse_uv, sparse_z, intrinsics, grid, pose), timeout)).depth)
 
     async def model_card(self, timeout=None) -> dict:
         return json.loads((await self._call("GetModel", lcd_pb2.GetModelRequest(), timeout)).card_json)

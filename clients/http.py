@@ -6,6 +6,8 @@ Mirrors :mod:`lcd.client.grpc_client` method for method; both raise :class:`LCDE
     with LCDClient("http://localhost:8000") as client:
         d = client.describe_image(patches=patches)                 # (N, 64, 64, 3) -> (N, D)
         d, valid = client.describe_image(image="scene.png", keypoints=kp, patch_size=32)
+        loc = client.localize("query.png", intrinsics, submap_id="room-1")   # loc.success, loc.pose (4, 4)
+        depth = client.complete_depth("query.png", uv, z, intrinsics)        # (H, W) float32
 
 Arrays travel as JSON NDArrays (:mod:`lcd.arrays`); encoded images and PLY files as
 multipart uploads. Each call's ``timeout`` is sent as ``X-Request-Timeout`` (the
@@ -27,6 +29,7 @@ from lcd import arrays
 
 from . import inputs, retry
 from .errors import LCDError
+from .results import Localization
 
 TIMEOUT_HEADER = "X-Request-Timeout"
 TIMEOUT_GRACE = 1.0  # seconds the client waits beyond the server-side deadline
@@ -177,6 +180,71 @@ def _search_req(image, k: int, patch_size: int | None, grid_step: int | None) ->
     return _Req("POST", "/submaps/search", files={"image": ("image", encoded, "application/octet-stream")}, data=data)
 
 
+def _localize_req(image, intrinsics, submap_id, cloud, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px) -> _Req:
+    if (submap_id is None) == (cloud is None):
+        raise ValueError("localize needs exactly one of submap_id= (a stored submap) or cloud= ((M, 6) array, PLY bytes or path)")
+    if intrinsics is None:
+        raise ValueError("localize needs the image's intrinsics= (fx, fy, cx, cy)")
+    options = {name: v for name, v in (("max_keypoints", max_keypoints), ("patch_size", patch_size), ("ratio", ratio),
+                                       ("reprojection_px", reprojection_px), ("depth_scale", depth_scale)) if v is not None}
+    options = {k: (int(v) if k in ("max_keypoints", "patch_size") else float(v)) for k, v in options.items()}
+    if not any(inputs.is_encoded(v) for v in (image, cloud, depth)):  # arrays only: one JSON body
+        body: dict[str, Any] = {"image": _encode(inputs.image_array(image)), "intrinsics": inputs.intrinsics_dict(intrinsics), **options}
+        if submap_id is not None:
+            body["submap_id"] = str(submap_id)
+        else:
+            body["cloud"] = _encode(cloud)
+        if depth is not None:
+            body["depth"] = _encode(depth)
+        return _Req("POST", "/localize", body)
+    # a file somewhere: multipart, the arrays encoded as files too (PNG, PLY, 16-bit PNG)
+    files = {"image": ("image", inputs.image_png(image), "application/octet-stream")}
+    data = {"intrinsics": json.dumps(inputs.intrinsics_dict(intrinsics))}
+    if submap_id is not None:
+        data["submap_id"] = str(submap_id)
+    else:
+        ply = inputs.read_bytes(cloud, "cloud") if inputs.is_encoded(cloud) else inputs.encode_ply(inputs.as_array(cloud, "cloud"))
+        files["cloud"] = ("cloud.ply", ply, "application/octet-stream")
+    if depth is not None:
+        depth_bytes, scale = inputs.depth_png(depth, options.get("depth_scale"))
+        files["depth"] = ("depth.png", depth_bytes, "image/png")
+        if scale is not None:
+            options["depth_scale"] = scale
+    data.update({k: repr(v) if isinstance(v, float) else str(v) for k, v in options.items()})
+    return _Req("POST", "/localize", files=files, data=data)
+
+
+def _localization(body: dict) -> Localization:
+    pose = body.get("pose")
+    return Localization(
+        success=bool(body["success"]), reason=str(body["reason"]), pose=None if pose is None else np.asarray(pose, np.float64),
+        num_inliers=int(body["num_inliers"]), num_matches=int(body["num_matches"]), num_keypoints=int(body["num_keypoints"]),
+        num_points=int(body["num_points"]), uv=_decode(body["uv"]), xyz=_decode(body["xyz"]),
+        inliers=np.asarray(body["inliers"], dtype=bool).reshape(-1), model=str(body.get("model", "")),
+    )
+
+
+def _depth_req(image, sparse_uv, sparse_z, intrinsics, grid, pose) -> _Req:
+    if intrinsics is None:
+        raise ValueError("complete_depth needs the image's intrinsics= (fx, fy, cx, cy)")
+    uv, z = inputs.as_array(sparse_uv, "sparse_uv"), inputs.as_array(sparse_z, "sparse_z")
+    if not inputs.is_encoded(image):
+        body: dict[str, Any] = {"image": _encode(inputs.image_array(image)), "sparse_uv": _encode(uv), "sparse_z": _encode(z),
+                                "intrinsics": inputs.intrinsics_dict(intrinsics)}
+        if grid is not None:
+            body["grid"] = int(grid)
+        if pose is not None:
+            body["pose"] = _encode(np.asarray(pose, np.float64))
+        return _Req("POST", "/depth/complete", body)
+    data = {"sparse_uv": json.dumps(np.asarray(uv, np.float64).tolist()), "sparse_z": json.dumps(np.asarray(z, np.float64).tolist()),
+            "intrinsics": json.dumps(inputs.intrinsics_dict(intrinsics))}
+    if grid is not None:
+        data["grid"] = str(int(grid))
+    if pose is not None:
+        data["pose"] = json.dumps(np.asarray(pose, np.float64).tolist())
+    return _Req("POST", "/depth/complete", files={"image": ("image", inputs.read_bytes(image, "image"), "application/octet-stream")}, data=data)
+
+
 class _Base:
     def __init__(self, url: str, timeout: float | None, retries: int | retry.Retry, headers: dict | None):
         if not url.startswith(("http://", "https://")):
@@ -307,6 +375,38 @@ class LCDClient(_Base):
         [{"id", "score", "metadata"}]. patch_size / grid_step: the image grid (server defaults)."""
         return self._json(_search_req(image, k, patch_size, grid_step), timeout)
 
+    def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, depth=None, depth_scale: float | None = None,
+                 max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
+                 reprojection_px: float | None = None, timeout=None) -> Localization:
+        """The camera pose of an image in a stored submap or a given cloud (2D-3D matches + PnP RANSAC).
+
+        Args:
+            image: (H, W, 3) uint8 RGB, encoded PNG/JPEG bytes, or a file path.
+            intrinsics: dict or object with fx, fy, cx, cy (width, height).
+            submap_id: a stored submap; or
+            cloud: (M, 6) float32 xyz metres + rgb in [0, 1], PLY bytes or a path.
+            depth: optional (H, W) depth of the image (float metres / uint16 raw, or 16-bit PNG):
+                the 2D patch footprint from depth instead of a fixed patch_size.
+            max_keypoints, patch_size, ratio, reprojection_px: server defaults when None.
+        Returns:
+            :class:`~lcd.client.results.Localization` (``success=False`` with a ``reason`` when no pose is found).
+        """
+        req = _localize_req(image, intrinsics, submap_id, cloud, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px)
+        return _localization(self._json(req, timeout))
+
+    def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None) -> np.ndarray:
+        """Dense depth of an image from sparse samples, through the model's 3D decoder.
+
+        Args:
+            image: (H, W, 3) uint8 RGB, encoded PNG/JPEG bytes, or a file path.
+            sparse_uv: (S, 2) pixel (x, y); sparse_z: (S,) metres > 0.
+            intrinsics: dict or object with fx, fy, cx, cy.
+            grid: the patch grid (server default); pose: optional (4, 4) camera-to-world.
+        Returns:
+            (H, W) float32 metres, 0 where unknown.
+        """
+        return _decode(self._json(_depth_req(image, sparse_uv, sparse_z, intrinsics, grid, pose), timeout)["depth"])
+
     def model_card(self, timeout=None) -> dict:
         """The served model's card (model.json)."""
         return self._json(_Req("GET", "/models"), timeout)
@@ -402,6 +502,17 @@ class AsyncLCDClient(_Base):
 
     async def search_submaps(self, image, k: int = 5, patch_size: int | None = None, grid_step: int | None = None, timeout=None) -> list[dict]:
         return await self._json(_search_req(image, k, patch_size, grid_step), timeout)
+
+    async def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, depth=None, depth_scale: float | None = None,
+                       max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
+                       reprojection_px: float | None = None, timeout=None) -> Localization:
+        """See :meth:`LCDClient.localize`."""
+        req = _localize_req(image, intrinsics, submap_id, cloud, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px)
+        return _localization(await self._json(req, timeout))
+
+    async def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None) -> np.ndarray:
+        """See :meth:`LCDClient.complete_depth`."""
+        return _decode((await self._json(_depth_req(image, sparse_uv, sparse_z, intrinsics, grid, pose), timeout))["depth"])
 
     async def model_card(self, timeout=None) -> dict:
         return await self._json(_Req("GET", "/models"), timeout)

@@ -46,6 +46,22 @@ def encode_png(array: np.ndarray, level: int = 1) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw, level)) + chunk(b"IEND", b"")
 
 
+def encode_ply(cloud: np.ndarray) -> bytes:
+    """A binary little-endian PLY file of a (M, 6) cloud: float x, y, z (metres) and float
+    red, green, blue in [0, 1] (the server keeps float colours as they are)."""
+    c = np.asarray(cloud)
+    if c.ndim != 2 or c.shape[1] != 6 or c.dtype.kind not in "fiu":
+        raise ValueError(f"cloud must be a (M, 6) numeric array (xyz + rgb in [0, 1]), got {c.shape} {c.dtype}")
+    props = "".join(f"property float {n}\n" for n in ("x", "y", "z", "red", "green", "blue"))
+    header = f"ply\nformat binary_little_endian 1.0\nelement vertex {len(c)}\n{props}end_header\n"
+    return header.encode("ascii") + np.ascontiguousarray(c, dtype="<f4").tobytes()
+
+
+def is_encoded(value: Any) -> bool:
+    """True for encoded bytes or a file path (what :func:`read_bytes` reads), False for arrays and lists."""
+    return isinstance(value, (bytes, bytearray, memoryview, str, os.PathLike))
+
+
 def read_bytes(value: Any, name: str) -> bytes | None:
     """``bytes`` as given, a path's file contents, or None when ``value`` is an array."""
     if isinstance(value, (bytes, bytearray, memoryview)):

@@ -310,6 +310,52 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         )
 
     @_unary
+    async def Localize(self, request: lcd_pb2.LocalizeRequest, context) -> lcd_pb2.LocalizeReply:
+        which = request.WhichOneof("image_input")
+        if which is None:
+            raise InvalidInput("Localize needs image or image_array")
+        image = request.image if which == "image" else from_tensor(request.image_array, "image_array")
+        which_map = request.WhichOneof("map")
+        submap_id = request.submap_id if which_map == "submap_id" else None
+        cloud = None
+        if which_map == "cloud":
+            cloud = from_tensor(request.cloud, "cloud")
+        elif which_map == "cloud_ply":
+            cloud = request.cloud_ply
+        which_depth = request.WhichOneof("depth_input")
+        depth = request.depth_png if which_depth == "depth_png" else (from_tensor(request.depth, "depth") if which_depth == "depth" else None)
+        kwargs = {"depth_scale": request.depth_scale} if request.HasField("depth_scale") else {}
+        result = await self.service.localize(
+            image, _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None, submap_id=submap_id, cloud=cloud,
+            max_keypoints=_optional(request, "max_keypoints"), patch_size=_optional(request, "patch_size"), ratio=_optional(request, "ratio"),
+            reprojection_px=_optional(request, "reprojection_px"), depth=depth, deadline=_deadline(context), **kwargs,
+        )
+        reply = lcd_pb2.LocalizeReply(
+            model=self._model, success=bool(result["success"]), reason=str(result["reason"]),
+            num_keypoints=int(result["num_keypoints"]), num_points=int(result["num_points"]), num_matches=int(result["num_matches"]),
+            num_inliers=int(result["num_inliers"]), uv=to_tensor(result["uv"]), xyz=to_tensor(result["xyz"]), inliers=to_tensor(result["inliers"]),
+        )
+        if result["pose"] is not None:
+            reply.pose.CopyFrom(to_tensor(result["pose"]))
+        return reply
+
+    @_unary
+    async def CompleteDepth(self, request: lcd_pb2.CompleteDepthRequest, context) -> lcd_pb2.CompleteDepthReply:
+        which = request.WhichOneof("image_input")
+        if which is None:
+            raise InvalidInput("CompleteDepth needs image or image_array")
+        image = request.image if which == "image" else from_tensor(request.image_array, "image_array")
+        for field in ("sparse_uv", "sparse_z"):
+            if not request.HasField(field):
+                raise InvalidInput(f"CompleteDepth needs {field}")
+        depth = await self.service.complete_depth(
+            image, from_tensor(request.sparse_uv, "sparse_uv"), from_tensor(request.sparse_z, "sparse_z"),
+            _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None, grid=_optional(request, "grid"),
+            pose=from_tensor(request.pose, "pose") if request.HasField("pose") else None, deadline=_deadline(context),
+        )
+        return lcd_pb2.CompleteDepthReply(model=self._model, depth=to_tensor(depth))
+
+    @_unary
     async def GetModel(self, request: lcd_pb2.GetModelRequest, context) -> lcd_pb2.ModelCard:
         card = self.service.card
         return lcd_pb2.ModelCard(

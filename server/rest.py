@@ -147,6 +147,7 @@ class Submap(BaseModel):
 
 class SubmapList(BaseModel):
     submaps: list[Submap]
+    index: dict[str, Any] = Field(description="the search index the store chose from its size: kind flat (exact) or ivf (PCA + IVF)")
 
 
 class Deleted(BaseModel):
@@ -165,6 +166,54 @@ class SearchHit(BaseModel):
     id: str
     score: float
     metadata: dict[str, Any]
+
+
+IntrinsicsField = dict[str, float] | list[float] | list[list[float]]
+
+
+class LocalizeRequest(_Strict):
+    """``image`` + ``intrinsics`` + exactly one of ``submap_id`` or ``cloud``."""
+
+    image: NDArray = Field(description="(H, W, 3) uint8 RGB")
+    intrinsics: IntrinsicsField = Field(description="{fx, fy, cx, cy}, [fx, fy, cx, cy] or 3x3")
+    submap_id: str | None = Field(None, description="a stored submap to localize in")
+    cloud: NDArray | None = Field(None, description="(M, 6) xyz metres + rgb in [0, 1], instead of submap_id")
+    depth: NDArray | None = Field(None, description="(H, W) float32 metres or uint16 raw units: the 2D patch footprint from depth, instead of patch_size")
+    depth_scale: float = Field(1000.0, description="raw depth units per metre")
+    max_keypoints: int | None = Field(None, description="SIFT keypoints of the image (server default 1024)")
+    patch_size: int | None = Field(None, description="2D patch footprint in pixels (server default 64)")
+    ratio: float | None = Field(None, description="Lowe's ratio of the 2D-3D matches, (0, 1] (server default 0.9)")
+    reprojection_px: float | None = Field(None, description="RANSAC inlier threshold in pixels (server default 8)")
+
+
+class LocalizeResponse(_Strict):
+    """A localization that finds no pose is a 200 with ``success: false`` and a ``reason``."""
+
+    model: str
+    success: bool
+    reason: str = Field(description='"ok", or why there is no pose')
+    pose: list[list[float]] | None = Field(description="4x4 camera-to-world in the map's frame, or null")
+    num_keypoints: int = Field(description="2D descriptors of the image")
+    num_points: int = Field(description="3D descriptors of the map")
+    num_matches: int
+    num_inliers: int
+    uv: NDArray = Field(description="(M, 2) float32 pixel (x, y) of each match")
+    xyz: NDArray = Field(description="(M, 3) float32 map point of each match")
+    inliers: list[bool] = Field(description="(M,) RANSAC inlier flag of each match")
+
+
+class DepthCompleteRequest(_Strict):
+    image: NDArray = Field(description="(H, W, 3) uint8 RGB")
+    sparse_uv: NDArray = Field(description="(S, 2) pixel (x, y) of the depth samples")
+    sparse_z: NDArray = Field(description="(S,) metres > 0")
+    intrinsics: IntrinsicsField = Field(description="{fx, fy, cx, cy}, [fx, fy, cx, cy] or 3x3")
+    grid: int | None = Field(None, description="the patch grid (server default 50, at most 100)")
+    pose: NDArray | None = Field(None, description="(4, 4) camera-to-world; the decoded 3D patches are in map axes (identity when absent)")
+
+
+class DepthCompleteResponse(_Strict):
+    model: str
+    depth: NDArray = Field(description="(H, W) float32 metres, 0 where unknown")
 
 
 class Health(BaseModel):
@@ -512,8 +561,8 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
 
     @app.get("/submaps", response_model=SubmapList)
     async def list_submaps():
-        """All stored submaps."""
-        return {"submaps": service.list_submaps()}
+        """All stored submaps, and the search index in use."""
+        return {"submaps": service.list_submaps(), "index": service.submap_index()}
 
     @app.get("/submaps/{submap_id}", response_model=Submap, responses={404: {"description": "unknown id"}})
     async def get_submap(submap_id: str):
@@ -544,5 +593,65 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
             body = _parse_json(SearchRequest, await request.body())
             image, k, patch_size, grid_step = body.image, body.k, body.patch_size, body.grid_step
         return await service.search_submaps(image, k, deadline, patch_size=patch_size, grid_step=grid_step)
+
+    # -- localization and depth ---------------------------------------------------------
+    @app.post(
+        "/localize",
+        response_model=LocalizeResponse,
+        openapi_extra=_doc_body(
+            LocalizeRequest,
+            {"image": _FILE, "intrinsics": {"type": "string", "description": "JSON {fx, fy, cx, cy}"}, "submap_id": {"type": "string"},
+             "cloud": {**_FILE, "description": "PLY, instead of submap_id"}, "depth": {**_FILE, "description": "16-bit PNG"},
+             "depth_scale": {"type": "number"}, "max_keypoints": {"type": "integer"}, "patch_size": {"type": "integer"},
+             "ratio": {"type": "number"}, "reprojection_px": {"type": "number"}},
+        ),
+    )
+    async def localize(request: Request):
+        """Camera pose of an image in a stored submap or a given cloud: SIFT keypoints -> 2D descriptors ->
+        2D-3D matches -> PnP + RANSAC. No pose found is ``success: false`` with a reason (200)."""
+        deadline = _deadline(request)
+        if _is_multipart(request):
+            files, fields = await _form(request, settings, {"image", "cloud", "depth"},
+                                        {"intrinsics", "submap_id", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px"})
+            if "image" not in files:
+                raise InvalidInput("multipart localize needs an 'image' file (PNG or JPEG)")
+            req = {"image": files["image"], "intrinsics": _json_field(fields, "intrinsics"), "submap_id": fields.get("submap_id"),
+                   "cloud": files.get("cloud"), "depth": files.get("depth"), "depth_scale": _default(_number_field(fields, "depth_scale"), 1000.0),
+                   "max_keypoints": _number_field(fields, "max_keypoints", int), "patch_size": _number_field(fields, "patch_size", int),
+                   "ratio": _number_field(fields, "ratio"), "reprojection_px": _number_field(fields, "reprojection_px")}
+        else:
+            req = dict(_parse_json(LocalizeRequest, await request.body()))
+        result = await service.localize(deadline=deadline, **req)
+        pose = result["pose"]
+        return {**result, "model": service.model_name, "pose": None if pose is None else pose.tolist(), "inliers": result["inliers"].tolist()}
+
+    @app.post(
+        "/depth/complete",
+        response_model=DepthCompleteResponse,
+        openapi_extra=_doc_body(
+            DepthCompleteRequest,
+            {"image": _FILE, "sparse_uv": {"type": "string", "description": "JSON [[x, y], ...]"}, "sparse_z": {"type": "string", "description": "JSON [z, ...] metres"},
+             "intrinsics": {"type": "string", "description": "JSON {fx, fy, cx, cy}"}, "grid": {"type": "integer"},
+             "pose": {"type": "string", "description": "JSON 4x4 camera-to-world"}},
+        ),
+    )
+    async def complete_depth(request: Request):
+        """Dense depth of an image from sparse depth samples: image patches -> 2D encoder -> 3D decoder ->
+        decoded point patches placed at their depth. Reply (H, W) float32 metres, 0 where unknown."""
+        deadline = _deadline(request)
+        if _is_multipart(request):
+            files, fields = await _form(request, settings, {"image"}, {"sparse_uv", "sparse_z", "intrinsics", "grid", "pose"})
+            if "image" not in files:
+                raise InvalidInput("multipart depth/complete needs an 'image' file (PNG or JPEG)")
+            for name in ("sparse_uv", "sparse_z"):
+                if name not in fields:
+                    raise InvalidInput(f"multipart depth/complete needs '{name}' (JSON)")
+            req = {"image": files["image"], "sparse_uv": _array_field(_json_field(fields, "sparse_uv"), "sparse_uv"),
+                   "sparse_z": _array_field(_json_field(fields, "sparse_z"), "sparse_z"), "intrinsics": _json_field(fields, "intrinsics"),
+                   "grid": _number_field(fields, "grid", int), "pose": _array_field(_json_field(fields, "pose"), "pose")}
+        else:
+            req = dict(_parse_json(DepthCompleteRequest, await request.body()))
+        depth = await service.complete_depth(deadline=deadline, **req)
+        return {"model": service.model_name, "depth": depth}
 
     return app

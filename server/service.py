@@ -33,6 +33,10 @@ API (all arrays numpy; ``deadline`` last, optional)::
     list_submaps() -> [record]; get_submap(id) -> record; await delete_submap(id)
     await search_submaps(image (H,W,3) uint8 | bytes, k=5, patch_size=None, grid_step=None)
                          -> [{"id", "score", "metadata"}]
+    await localize(image, intrinsics, submap_id=None | cloud=None (M,6) | PLY, max_keypoints=None,
+                   patch_size=None, ratio=None, reprojection_px=None, depth=None, depth_scale=1000.0)
+                   -> {"success", "reason", "pose" (4,4) | None, "num_inliers", "uv", "xyz", "inliers", ...}
+    await complete_depth(image, sparse_uv (S,2), sparse_z (S,), intrinsics, grid=None, pose=None) -> (H,W) float32
 """
 
 from __future__ import annotations
@@ -230,6 +234,22 @@ def _positive(value: Any, name: str) -> float:
     return float(value)
 
 
+def _int_in(value: Any, name: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+        raise InvalidInput(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
+    return int(value)
+
+
+def _rotation_cw(pose: Any) -> np.ndarray:
+    """R_cw (3, 3) of a (4, 4) rigid camera-to-world pose: the transpose of its rotation. Raises InvalidInput."""
+    pose = _float_array(_array(pose, "pose"), "pose").astype(np.float64)
+    _check_shape(pose, (4, 4), "pose")
+    R = pose[:3, :3]
+    if np.abs(pose[3] - [0, 0, 0, 1]).max() > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0:
+        raise InvalidInput("pose must be a rigid 4x4 camera-to-world transform (orthonormal rotation, det +1, last row 0 0 0 1)")
+    return R.T.copy()
+
+
 # --------------------------------------------------------------------------- the service
 class Service:
     """The model, its batchers and the submap store, shared by REST and gRPC.
@@ -279,7 +299,10 @@ class Service:
             if s.chunk_tune_s > 0:
                 engine.tune_chunks(s.chunk_tune_s, max_size=s.max_batch_size)
         model_id = {"model": bundle.name, "point_encoder_sha256": bundle.graphs["point_encoder"].sha256}
-        store = SubmapStore(s.data_dir, bundle.descriptor_dim, model_id, s.vlad_clusters, s.seed)
+        store = SubmapStore(
+            s.data_dir, bundle.descriptor_dim, model_id, s.vlad_clusters, s.seed,
+            ivf_threshold=s.submap_ivf_threshold, pca_dim=s.submap_pca_dim, nprobe=s.submap_nprobe,
+        )
         return bundle, engine, store
 
     async def stop(self, timeout: float | None = None) -> None:
@@ -366,6 +389,18 @@ class Service:
             image = await self._prep_run(decode_image, bytes(image))
         return self._check_image(image)
 
+    async def _depth_image(self, depth: np.ndarray | bytes, h: int, w: int, depth_scale: float) -> np.ndarray:
+        """(H, W) float32 metres from an array (metres, or uint16 / depth_scale) or 16-bit PNG bytes."""
+        if isinstance(depth, (bytes, bytearray, memoryview)):
+            depth = await self._prep_run(decode_depth_png, bytes(depth), depth_scale)
+        depth = _array(depth, "depth")
+        if depth.dtype == np.uint16:
+            depth = _depth_metres(depth, depth_scale)
+        depth = _float_array(depth, "depth")
+        if depth.shape != (h, w):
+            raise InvalidInput(f"depth must have the image's shape ({h}, {w}), got {_shape_str(depth.shape)}")
+        return depth
+
     async def _encode(self, name: str, rows: np.ndarray, deadline: float) -> np.ndarray:
         return await self.batchers[name].submit(rows, deadline)
 
@@ -422,14 +457,7 @@ class Service:
             if intrinsics is None:
                 raise InvalidInput("depth needs intrinsics (fx, fy, cx, cy)")
             intr = intrinsics_from(intrinsics, w, h)
-            if isinstance(depth, (bytes, bytearray, memoryview)):
-                depth = await self._prep_run(decode_depth_png, bytes(depth), depth_scale)
-            depth = _array(depth, "depth")
-            if depth.dtype == np.uint16:
-                depth = _depth_metres(depth, depth_scale)
-            depth = _float_array(depth, "depth")
-            if depth.shape != (h, w):
-                raise InvalidInput(f"depth must have the image's shape ({h}, {w}), got {_shape_str(depth.shape)}")
+            depth = await self._depth_image(depth, h, w, depth_scale)
             # nearest pixel's depth; keypoints off the image get NaN (-> invalid)
             u = np.floor(keypoints[:, 0] + 0.5).astype(np.int64)
             v = np.floor(keypoints[:, 1] + 0.5).astype(np.int64)
@@ -624,6 +652,11 @@ class Service:
         self._check_ready()
         return self.store.list()
 
+    def submap_index(self) -> dict:
+        """The store's search index: ``{"kind": "flat"|"ivf", "size", "dim", "threshold", ...}``."""
+        self._check_ready()
+        return self.store.index_info
+
     def get_submap(self, id: str) -> dict:
         """The record of one submap. Raises NotFound."""
         self._check_ready()
@@ -667,3 +700,192 @@ class Service:
         descriptors = descriptors[valid]
         async with self._store_lock:
             return await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, descriptors, int(k))
+
+    # -- localization and depth completion ---------------------------------------------
+    def _expire(self, deadline: float, what: str) -> None:
+        if time.monotonic() >= deadline:
+            raise DeadlineExceeded(f"deadline exceeded {what}")
+
+    def _camera(self, intrinsics: Any, width: int, height: int) -> Intrinsics:
+        if intrinsics is None:
+            raise InvalidInput("intrinsics {fx, fy, cx, cy} of the image are required")
+        intr = intrinsics_from(intrinsics, width, height)
+        if (intr.width, intr.height) != (width, height):
+            raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {width}x{height}")
+        return intr
+
+    async def _map_points(self, submap_id: str | None, cloud: np.ndarray | bytes | None, deadline: float) -> tuple[np.ndarray, np.ndarray]:
+        """The 3D side of a localization: descriptors (P, D) and keypoints (P, 3) of a stored
+        submap, or of a cloud described on the submap voxel grid (as :meth:`add_submap` does)."""
+        if submap_id is not None:
+            return await self._prep_run(self.store.arrays, submap_id)
+        if isinstance(cloud, (bytes, bytearray, memoryview)):
+            cloud = await self._prep_run(decode_ply, bytes(cloud))
+        cloud = self._check_cloud(cloud)
+        from lcd.patches import CloudPatcher, voxel_keypoints
+
+        s = self.settings
+        keypoints = await self._prep_run(voxel_keypoints, cloud, s.submap_voxel_size)
+        if len(keypoints) > s.submap_max_keypoints:  # the same seeded subsample as a stored submap
+            pick = np.sort(np.random.default_rng(s.seed).choice(len(keypoints), s.submap_max_keypoints, replace=False))
+            keypoints = keypoints[pick]
+        patcher = await self._prep_run(CloudPatcher, cloud)
+        return await self._cloud_descriptors(patcher, keypoints, s.radius, deadline)
+
+    async def localize(
+        self,
+        image: np.ndarray | bytes,
+        intrinsics: Intrinsics | dict | list | None,
+        submap_id: str | None = None,
+        cloud: np.ndarray | bytes | None = None,
+        max_keypoints: int | None = None,
+        patch_size: int | None = None,
+        ratio: float | None = None,
+        reprojection_px: float | None = None,
+        depth: np.ndarray | bytes | None = None,
+        depth_scale: float = 1000.0,
+        deadline: float | None = None,
+    ) -> dict:
+        """The camera pose of an image in a 3D map: 2D-3D descriptor matches + PnP RANSAC.
+
+        Args:
+            image: (H, W, 3) uint8 RGB, or PNG/JPEG bytes.
+            intrinsics: its pinhole camera (see :func:`intrinsics_from`).
+            submap_id: a stored submap (its voxel-grid descriptors and keypoints), or
+            cloud: (M, 6) xyz metres + rgb in [0, 1] or PLY bytes, described on the submap grid.
+            max_keypoints: SIFT keypoints of the image (``settings.localize_keypoints``).
+            patch_size: 2D patch footprint in px (``settings.localize_patch_px``); with
+                ``depth`` ((H, W) metres, uint16 / depth_scale, or 16-bit PNG) the footprint
+                is the 0.15 m cube at each keypoint's depth instead.
+            ratio: Lowe's ratio of the mutual nearest-neighbour matches (``settings.localize_ratio``).
+            reprojection_px: RANSAC inlier threshold (``settings.localize_reprojection_px``).
+        Returns:
+            {"success" bool, "reason" str ("ok" on success), "pose" (4, 4) float64 camera-to-world
+            in the map's frame or None, "num_keypoints" (2D descriptors), "num_points" (3D
+            descriptors), "num_matches" M, "num_inliers", "uv" (M, 2) float32 matched pixels,
+            "xyz" (M, 3) float32 matched map points, "inliers" (M,) bool}. A pose that cannot
+            be found is success=False with a reason, not an error.
+        """
+        d = self._begin(deadline)
+        s = self.settings
+        max_keypoints = _int_in(s.localize_keypoints if max_keypoints is None else max_keypoints, "max_keypoints", 1, s.localize_max_keypoints)
+        ratio = s.localize_ratio if ratio is None else _positive(ratio, "ratio")
+        if ratio > 1:
+            raise InvalidInput(f"ratio must be in (0, 1], got {ratio}")
+        reprojection_px = s.localize_reprojection_px if reprojection_px is None else _positive(reprojection_px, "reprojection_px")
+        if depth is not None and patch_size is not None:
+            raise InvalidInput("give depth or patch_size for the 2D patch footprint, not both")
+        if depth is None:
+            patch_size = _int_in(s.localize_patch_px if patch_size is None else patch_size, "patch_size", 1, 100_000)
+        if (submap_id is None) == (cloud is None):
+            raise InvalidInput("give exactly one of submap_id (a stored submap) or cloud (M, 6) / PLY to localize against")
+        image = await self._image(image)
+        h, w = image.shape[:2]
+        intr = self._camera(intrinsics, w, h)
+        if depth is not None:  # checked before any work, whether or not a keypoint needs it
+            depth = await self._depth_image(depth, h, w, depth_scale)
+        if submap_id is not None:
+            check_id(submap_id)
+            self.store.get(submap_id)  # an unknown id is 404 before the image is described
+
+        from lcd.localize import detect_keypoints, localize
+
+        # fixed footprints keep the keypoints half a patch from the border, or most patches would be cut off
+        margin = int(patch_size) // 2 if depth is None else 0
+        uv = await self._prep_run(partial(detect_keypoints, image, max_keypoints=max_keypoints, margin_px=margin))
+        uv = np.asarray(uv, np.float32).reshape(-1, 2)
+        self._expire(d, "while detecting keypoints")
+        desc3d, xyz = await self._map_points(submap_id, cloud, d)
+        desc2d = np.zeros((0, self.bundle.descriptor_dim), np.float32)
+        if len(uv):
+            desc2d, valid = await self._describe_image(d, image, uv, depth, intr, None if depth is not None else patch_size, depth_scale)
+            desc2d, uv = desc2d[valid], uv[valid]
+        result = {"success": False, "reason": "", "pose": None, "num_keypoints": int(len(uv)), "num_points": int(len(desc3d)),
+                  "num_matches": 0, "num_inliers": 0, "uv": np.zeros((0, 2), np.float32), "xyz": np.zeros((0, 3), np.float32), "inliers": np.zeros(0, bool)}
+        if len(uv) == 0:
+            result["reason"] = "no keypoint of the image could be described (a featureless image, or every patch leaves it)"
+            return result
+        if len(desc3d) == 0:
+            result["reason"] = "no point of the map could be described (no voxel holds enough points for a patch)"
+            return result
+        self._expire(d, "before matching")
+        loc = await self._prep_run(
+            partial(localize, desc2d, uv, desc3d, xyz, intr, ratio=ratio, mutual=True, reprojection_px=reprojection_px,
+                    iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed)
+        )
+        matches = np.asarray(loc.matches, np.int64).reshape(-1, 2)
+        inliers = np.asarray(loc.inliers, bool).reshape(-1)
+        result.update(
+            success=bool(loc.success), reason=str(loc.reason),
+            pose=None if loc.T_wc is None or not loc.success else np.asarray(loc.T_wc, np.float64),
+            num_matches=int(len(matches)), num_inliers=int(loc.num_inliers),
+            uv=uv[matches[:, 0]].astype(np.float32), xyz=np.asarray(xyz, np.float32)[matches[:, 1]], inliers=inliers,
+        )
+        return result
+
+    async def complete_depth(
+        self,
+        image: np.ndarray | bytes,
+        sparse_uv: np.ndarray,
+        sparse_z: np.ndarray,
+        intrinsics: Intrinsics | dict | list | None,
+        grid: int | None = None,
+        pose: np.ndarray | None = None,
+        deadline: float | None = None,
+    ) -> np.ndarray:
+        """Dense depth from an image and sparse depth samples, through the model's 3D decoder.
+
+        Image patches on a grid x grid partition of the image, each centre moved onto its
+        nearest sample (footprint: the 0.15 m cube at that sample's depth) -> patch encoder ->
+        point decoder -> decoded point patches placed at their centre's depth and projected
+        with a z-buffer, small holes filled, the samples' own pixels set to their depth
+        (:mod:`lcd.depth`). The decoded patches are in map axes: ``pose`` (4, 4)
+        camera-to-world turns them into the camera's (identity when absent).
+
+        Args:
+            image: (H, W, 3) uint8 RGB, or PNG/JPEG bytes.
+            sparse_uv: (S, 2) pixel (x, y) of the samples, inside the image.
+            sparse_z: (S,) metres > 0.
+            intrinsics: the image's pinhole camera.
+            grid: grid x grid patches (``settings.depth_grid``, at most ``settings.depth_max_grid``
+                and grid * grid <= ``settings.max_queue_size``).
+        Returns:
+            (H, W) float32 metres, 0 where unknown.
+        """
+        d = self._begin(deadline)
+        s = self.settings
+        grid = _int_in(s.depth_grid if grid is None else grid, "grid", 1, s.depth_max_grid)
+        image = await self._image(image)
+        h, w = image.shape[:2]
+        intr = self._camera(intrinsics, w, h)
+        sparse_uv = _float_array(_array(sparse_uv, "sparse_uv"), "sparse_uv")
+        _check_shape(sparse_uv, ("S", 2), "sparse_uv")
+        _nonempty(sparse_uv, "sparse_uv")
+        if len(sparse_uv) > s.depth_max_samples:
+            raise TooLarge(f"{len(sparse_uv)} depth samples exceed the limit of {s.depth_max_samples} per request")
+        sparse_z = _float_array(_array(sparse_z, "sparse_z"), "sparse_z")
+        if sparse_z.shape != (len(sparse_uv),):
+            raise InvalidInput(f"sparse_z must have shape ({len(sparse_uv)},) like sparse_uv, got {_shape_str(sparse_z.shape)}")
+        if float(sparse_z.min()) <= 0:
+            raise InvalidInput(f"sparse_z must be depths in metres > 0, got a minimum of {float(sparse_z.min()):.4g}")
+        outside = (sparse_uv[:, 0] < -0.5) | (sparse_uv[:, 0] >= w - 0.5) | (sparse_uv[:, 1] < -0.5) | (sparse_uv[:, 1] >= h - 0.5)
+        if outside.any():
+            i = int(np.flatnonzero(outside)[0])
+            raise InvalidInput(f"sparse_uv must lie inside the {w}x{h} image; {int(outside.sum())} do not, e.g. #{i} at {sparse_uv[i].tolist()}")
+        R_cw = None if pose is None else _rotation_cw(pose)
+        self._cap(grid * grid, f"depth patches (grid {grid} x {grid})")
+        from lcd.depth import assemble_depth, plan_depth_patches
+
+        plan = await self._prep_run(
+            partial(plan_depth_patches, image, sparse_uv, sparse_z, intr, grid=grid, radius=s.radius, out_size=self.bundle.patch_size)
+        )
+        valid = np.asarray(plan.valid, bool)
+        self._cap(int(valid.sum()), "depth patches")
+        clouds = np.zeros((len(valid), self.bundle.num_points, 6), np.float32)
+        if valid.any():
+            descriptors = await self._encode("patch_encoder", np.asarray(plan.patches, np.float32)[valid], d)
+            clouds[valid] = await self._encode("point_decoder", descriptors, d)
+        self._expire(d, "before the depth was assembled")
+        # the samples are measurements: their pixels keep the given depth
+        dense = await self._prep_run(partial(assemble_depth, plan, clouds, intr, h, w, radius=s.radius, R_cw=R_cw, sparse_uv=sparse_uv, sparse_z=sparse_z))
+        return np.asarray(dense, np.float32)

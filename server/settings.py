@@ -3,7 +3,7 @@
 Every field is also an ``LCD_<NAME>`` environment variable (``LCD_PORT=9000``,
 ``LCD_MAX_QUEUE_DELAY_MS=5``); ``lcd serve`` flags override the environment.
 With no configuration at all the service serves the bundled default model
-(``models/lcd-d256-untrained``) on 127.0.0.1:8000 (REST) and :50051 (gRPC).
+(``models/lcd-d256``, the trained release model) on 127.0.0.1:8000 (REST) and :50051 (gRPC).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 import lcd
 
-DEFAULT_MODEL = Path("models") / "lcd-d256-untrained"
+DEFAULT_MODEL = Path("models") / "lcd-d256"
 # server/ is mapped to lcd.server, so the repository root is one level above this file's folder.
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -33,7 +33,7 @@ def _cores() -> int:
 def resolve_model_path(model: Path | None) -> Path:
     """The bundle folder to load: ``model`` as given, else the default bundle.
 
-    The default (``models/lcd-d256-untrained``) is looked up against the current
+    The default (``models/lcd-d256``) is looked up against the current
     directory first, then against the repository root of this installation, so
     ``lcd serve`` works from a fresh clone whatever the working directory.
     """
@@ -61,7 +61,7 @@ class Settings(BaseSettings):
     access_log: bool = False
 
     # model and data
-    model: Path | None = Field(None, description="bundle folder; default models/lcd-d256-untrained")
+    model: Path | None = Field(None, description="bundle folder; default models/lcd-d256")
     data_dir: Path = Path("lcd-data")
     providers: Literal["auto", "cpu", "cuda"] = "auto"
     warmup: bool = True
@@ -104,6 +104,23 @@ class Settings(BaseSettings):
     vlad_clusters: int = Field(64, ge=1)
     search_grid_step_px: int = Field(32, ge=1)
     search_patch_px: int = Field(64, ge=4)
+    # submap index (lcd.server.submaps): exact inner product below the threshold, PCA + IVF from it on
+    submap_ivf_threshold: int = Field(100_000, ge=16, description="submaps from which search uses a PCA-reduced IVF index instead of exact")
+    submap_pca_dim: int = Field(256, ge=1, description="VLAD size after PCA in the IVF index")
+    submap_nprobe: int = Field(128, ge=1, description="IVF lists visited per search")
+
+    # localization (POST /localize): SIFT keypoints of the query image, 2D descriptors, matches, PnP + RANSAC
+    localize_keypoints: int = Field(1024, ge=1, description="SIFT keypoints of a query image unless the request says")
+    localize_max_keypoints: int = Field(4096, ge=1, description="the most a request may ask for")
+    localize_patch_px: int = Field(64, ge=4, description="2D patch footprint (px) of a query image without depth")
+    localize_ratio: float = Field(0.9, gt=0.0, le=1.0, description="Lowe's ratio of the 2D-3D matches")
+    localize_reprojection_px: float = Field(8.0, gt=0.0, description="RANSAC inlier threshold (px)")
+    localize_iterations: int = Field(2000, ge=1)
+    localize_min_inliers: int = Field(12, ge=4, description="fewer inliers: success=false")
+    # depth completion (POST /depth/complete): sparse depth -> patches -> 2D encoder -> 3D decoder -> dense depth
+    depth_grid: int = Field(50, ge=1, description="grid of depth patches unless the request says")
+    depth_max_grid: int = Field(100, ge=1)
+    depth_max_samples: int = Field(200_000, ge=1, description="sparse depth samples per request")
 
     @model_validator(mode="after")
     def _check(self) -> "Settings":

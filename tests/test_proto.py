@@ -34,7 +34,7 @@ class TestService:
         assert service.full_name == "lcd.v1.LCD"
         methods = {m.name: m for m in service.methods}
         assert {"DescribeImage", "DescribePoints", "Match", "Reconstruct", "AddSubmap", "SearchSubmaps",
-                "ListSubmaps", "GetSubmap", "DeleteSubmap", "GetModel"} == set(methods)
+                "ListSubmaps", "GetSubmap", "DeleteSubmap", "GetModel", "Localize", "CompleteDepth"} == set(methods)
         assert methods["DescribePoints"].client_streaming and methods["DescribePoints"].server_streaming
         assert not any(m.client_streaming or m.server_streaming for n, m in methods.items() if n != "DescribePoints")
 

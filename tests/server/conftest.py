@@ -1,6 +1,6 @@
 """Fixtures of the server tests: a model bundle, a real ``lcd serve`` subprocess, a synthetic scene.
 
-The bundle is the shipped default (models/lcd-d256-untrained) when it exists, else a
+The bundle is the shipped untrained placeholder (models/lcd-d256-untrained: fixed, seeded) when it exists, else a
 stand-in with the same I/O written by :mod:`tests.server.standin`. Servers run as
 ``python -m lcd.cli serve`` on free loopback ports with a temp data folder.
 """

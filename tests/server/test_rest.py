@@ -237,8 +237,11 @@ class TestSubmaps:
             rec = ok_json(client.post("/submaps", json={"id": sid, "cloud": enc(clouds[i]), "metadata": {"frame": i}}))
             assert rec["id"] == sid and rec["metadata"] == {"frame": i} and rec["num_points"] == len(clouds[i]) and rec["num_descriptors"] > 0
         assert ok_json(client.get("/submaps/room-a"))["metadata"] == {"frame": 0}
-        ids = [s["id"] for s in ok_json(client.get("/submaps"))["submaps"]]
+        listing = ok_json(client.get("/submaps"))
+        ids = [s["id"] for s in listing["submaps"]]
         assert {"room-a", "room-b"} <= set(ids)
+        assert listing["index"]["kind"] == "flat" and listing["index"]["size"] == len(ids)  # exact search while small
+        assert listing["index"]["threshold"] == 100_000
 
         files = {"image": ("q.png", png(scene.colors[0]), "image/png")}
         hits = ok_json(client.post("/submaps/search", files=files, data={"k": "2"}))

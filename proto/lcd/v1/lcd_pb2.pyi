@@ -225,3 +225,85 @@ class ModelCard(_message.Message):
     trained: bool
     card_json: str
     def __init__(self, name: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., trained: _Optional[bool] = ..., card_json: _Optional[str] = ...) -> None: ...
+
+class LocalizeRequest(_message.Message):
+    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px")
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    SUBMAP_ID_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_FIELD_NUMBER: _ClassVar[int]
+    CLOUD_PLY_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_PNG_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
+    MAX_KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    PATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    RATIO_FIELD_NUMBER: _ClassVar[int]
+    REPROJECTION_PX_FIELD_NUMBER: _ClassVar[int]
+    image: bytes
+    image_array: Tensor
+    intrinsics: Intrinsics
+    submap_id: str
+    cloud: Tensor
+    cloud_ply: bytes
+    depth_png: bytes
+    depth: Tensor
+    depth_scale: float
+    max_keypoints: int
+    patch_size: int
+    ratio: float
+    reprojection_px: float
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ...) -> None: ...
+
+class LocalizeReply(_message.Message):
+    __slots__ = ("model", "success", "reason", "pose", "num_keypoints", "num_points", "num_matches", "num_inliers", "uv", "xyz", "inliers")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    SUCCESS_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    NUM_KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
+    NUM_MATCHES_FIELD_NUMBER: _ClassVar[int]
+    NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
+    UV_FIELD_NUMBER: _ClassVar[int]
+    XYZ_FIELD_NUMBER: _ClassVar[int]
+    INLIERS_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    success: bool
+    reason: str
+    pose: Tensor
+    num_keypoints: int
+    num_points: int
+    num_matches: int
+    num_inliers: int
+    uv: Tensor
+    xyz: Tensor
+    inliers: Tensor
+    def __init__(self, model: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_keypoints: _Optional[int] = ..., num_points: _Optional[int] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ..., uv: _Optional[_Union[Tensor, _Mapping]] = ..., xyz: _Optional[_Union[Tensor, _Mapping]] = ..., inliers: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+
+class CompleteDepthRequest(_message.Message):
+    __slots__ = ("image", "image_array", "sparse_uv", "sparse_z", "intrinsics", "grid", "pose")
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
+    SPARSE_UV_FIELD_NUMBER: _ClassVar[int]
+    SPARSE_Z_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    GRID_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    image: bytes
+    image_array: Tensor
+    sparse_uv: Tensor
+    sparse_z: Tensor
+    intrinsics: Intrinsics
+    grid: int
+    pose: Tensor
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., sparse_uv: _Optional[_Union[Tensor, _Mapping]] = ..., sparse_z: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., grid: _Optional[int] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+
+class CompleteDepthReply(_message.Message):
+    __slots__ = ("model", "depth")
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    model: str
+    depth: Tensor
+    def __init__(self, model: _Optional[str] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...

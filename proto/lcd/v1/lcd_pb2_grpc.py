@@ -84,6 +84,16 @@ class LCDStub:
                 request_serializer=lcd_dot_v1_dot_lcd__pb2.GetModelRequest.SerializeToString,
                 response_deserializer=lcd_dot_v1_dot_lcd__pb2.ModelCard.FromString,
                 _registered_method=True)
+        self.Localize = channel.unary_unary(
+                '/lcd.v1.LCD/Localize',
+                request_serializer=lcd_dot_v1_dot_lcd__pb2.LocalizeRequest.SerializeToString,
+                response_deserializer=lcd_dot_v1_dot_lcd__pb2.LocalizeReply.FromString,
+                _registered_method=True)
+        self.CompleteDepth = channel.unary_unary(
+                '/lcd.v1.LCD/CompleteDepth',
+                request_serializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthRequest.SerializeToString,
+                response_deserializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthReply.FromString,
+                _registered_method=True)
 
 
 class LCDServicer:
@@ -151,6 +161,20 @@ class LCDServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Localize(self, request, context):
+        """The camera pose of an image in a stored submap or a given cloud.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def CompleteDepth(self, request, context):
+        """Dense depth of an image from sparse depth samples, through the 3D decoder.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_LCDServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -203,6 +227,16 @@ def add_LCDServicer_to_server(servicer, server):
                     servicer.GetModel,
                     request_deserializer=lcd_dot_v1_dot_lcd__pb2.GetModelRequest.FromString,
                     response_serializer=lcd_dot_v1_dot_lcd__pb2.ModelCard.SerializeToString,
+            ),
+            'Localize': grpc.unary_unary_rpc_method_handler(
+                    servicer.Localize,
+                    request_deserializer=lcd_dot_v1_dot_lcd__pb2.LocalizeRequest.FromString,
+                    response_serializer=lcd_dot_v1_dot_lcd__pb2.LocalizeReply.SerializeToString,
+            ),
+            'CompleteDepth': grpc.unary_unary_rpc_method_handler(
+                    servicer.CompleteDepth,
+                    request_deserializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthRequest.FromString,
+                    response_serializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthReply.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -475,6 +509,60 @@ class LCD:
             '/lcd.v1.LCD/GetModel',
             lcd_dot_v1_dot_lcd__pb2.GetModelRequest.SerializeToString,
             lcd_dot_v1_dot_lcd__pb2.ModelCard.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Localize(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/lcd.v1.LCD/Localize',
+            lcd_dot_v1_dot_lcd__pb2.LocalizeRequest.SerializeToString,
+            lcd_dot_v1_dot_lcd__pb2.LocalizeReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def CompleteDepth(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/lcd.v1.LCD/CompleteDepth',
+            lcd_dot_v1_dot_lcd__pb2.CompleteDepthRequest.SerializeToString,
+            lcd_dot_v1_dot_lcd__pb2.CompleteDepthReply.FromString,
             options,
             channel_credentials,
             insecure,
