@@ -7,7 +7,7 @@
 # Two stages: the builder turns the source into a wheel and installs it with the
 # `server` extra into a virtualenv; the runtime image gets that virtualenv (no torch,
 # no compilers, no pip cache) and the model bundles. Defaults resolve against WORKDIR:
-# the model at /app/models/lcd-d256-untrained, the data folder at /app/lcd-data.
+# the model at /app/models/lcd-d256, the data folder at /app/lcd-data.
 
 ARG PYTHON_VERSION=3.11
 
