@@ -122,6 +122,33 @@ def client(server):
 
 
 @pytest.fixture(scope="session")
+def stub(server):
+    """A raw gRPC stub on the shared server (test_grpc_api.py has its own, on a tuned channel)."""
+    import grpc
+
+    from lcd.v1 import lcd_pb2_grpc
+
+    with grpc.insecure_channel(f"127.0.0.1:{server.grpc_port}", options=[("grpc.max_receive_message_length", -1)]) as ch:
+        yield lcd_pb2_grpc.LCDStub(ch)
+
+
+@pytest.fixture(scope="session")
+def sdk_http(server):
+    from lcd.client import LCDClient
+
+    with LCDClient(server.url, timeout=60.0) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
+def sdk_grpc(server):
+    from lcd.client import LCDGrpcClient
+
+    with LCDGrpcClient(f"127.0.0.1:{server.grpc_port}", timeout=60.0) as c:
+        yield c
+
+
+@pytest.fixture(scope="session")
 def scene():
     """A small synthetic RGB-D scene (deterministic)."""
     from lcd.synthetic import make_scene

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from lcd import arrays
-from lcd.client import LCDClient, LCDError, LCDGrpcClient
+from lcd.client import LCDError
 from lcd.depth import assemble_depth, plan_depth_patches, sample_sparse
 from lcd.server.grpc_api import from_tensor, to_tensor
-from lcd.v1 import lcd_pb2, lcd_pb2_grpc
+from lcd.v1 import lcd_pb2
 
 enc = arrays.encode
 dec = arrays.decode
@@ -44,23 +44,6 @@ def samples(frame):
 def intr(scene) -> dict:
     return scene.intrinsics.to_dict()
 
-
-@pytest.fixture(scope="module")
-def stub(server):
-    with grpc.insecure_channel(f"127.0.0.1:{server.grpc_port}", options=[("grpc.max_receive_message_length", -1)]) as ch:
-        yield lcd_pb2_grpc.LCDStub(ch)
-
-
-@pytest.fixture(scope="module")
-def sdk_http(server):
-    with LCDClient(server.url, timeout=60.0) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
-def sdk_grpc(server):
-    with LCDGrpcClient(f"127.0.0.1:{server.grpc_port}", timeout=60.0) as c:
-        yield c
 
 
 def rest(client, frame, samples, intr, **extra) -> np.ndarray:

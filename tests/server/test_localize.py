@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 
 from lcd import arrays
-from lcd.client import LCDClient, LCDError, LCDGrpcClient, Localization
+from lcd.client import LCDError, Localization
 from lcd.localize import detect_keypoints
 from lcd.server.grpc_api import from_tensor, to_tensor
-from lcd.v1 import lcd_pb2, lcd_pb2_grpc
+from lcd.v1 import lcd_pb2
 
 enc = arrays.encode
 dec = arrays.decode
@@ -59,23 +59,6 @@ def map_keypoints(client, clouds, submap):
     assert r.status_code == 200, r.text
     return dec(r.json()["keypoints"])
 
-
-@pytest.fixture(scope="module")
-def stub(server):
-    with grpc.insecure_channel(f"127.0.0.1:{server.grpc_port}") as ch:
-        yield lcd_pb2_grpc.LCDStub(ch)
-
-
-@pytest.fixture(scope="module")
-def sdk_http(server):
-    with LCDClient(server.url, timeout=60.0) as c:
-        yield c
-
-
-@pytest.fixture(scope="module")
-def sdk_grpc(server):
-    with LCDGrpcClient(f"127.0.0.1:{server.grpc_port}", timeout=60.0) as c:
-        yield c
 
 
 @pytest.fixture(scope="module")
