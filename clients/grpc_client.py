@@ -89,6 +89,15 @@ def _health_status(raw: bytes) -> int:
 
 
 # -- requests and replies (shared by the sync and async clients) ------------------------
+def _set_image(request, image) -> None:
+    """The request's ``image`` (encoded bytes or a file's) or ``image_array`` ((H, W, 3) uint8)."""
+    data = inputs.read_bytes(image, "image")
+    if data is not None:
+        request.image = data
+    else:
+        request.image_array.CopyFrom(to_tensor(inputs.image_array(image)))
+
+
 def _image_request(patches, image, keypoints, depth, intrinsics, depth_scale, patch_size) -> lcd_pb2.DescribeImageRequest:
     if (patches is None) == (image is None):
         raise ValueError("describe_image needs either patches=(N, 64, 64, 3) or image= with keypoints=")
@@ -97,11 +106,7 @@ def _image_request(patches, image, keypoints, depth, intrinsics, depth_scale, pa
     if keypoints is None:
         raise ValueError("describe_image(image=...) needs keypoints=(K, 2) pixel (x, y)")
     request = lcd_pb2.DescribeImageRequest(keypoints=to_tensor(inputs.as_array(keypoints, "keypoints")))
-    data = inputs.read_bytes(image, "image")
-    if data is not None:
-        request.image = data
-    else:
-        request.image_array.CopyFrom(to_tensor(inputs.image_array(image)))
+    _set_image(request, image)
     if depth is not None:
         data = inputs.read_bytes(depth, "depth")
         if data is not None:
@@ -180,11 +185,8 @@ def _submap(reply: lcd_pb2.Submap) -> dict:
 
 
 def _search_request(image, k: int, patch_size: int | None, grid_step: int | None) -> lcd_pb2.SearchSubmapsRequest:
-    data = inputs.read_bytes(image, "image")
-    if data is not None:
-        request = lcd_pb2.SearchSubmapsRequest(image=data, k=int(k))
-    else:
-        request = lcd_pb2.SearchSubmapsRequest(image_array=to_tensor(inputs.image_array(image)), k=int(k))
+    request = lcd_pb2.SearchSubmapsRequest(k=int(k))
+    _set_image(request, image)
     if patch_size is not None:
         request.patch_size = int(patch_size)
     if grid_step is not None:
@@ -202,10 +204,7 @@ def _localize_request(image, intrinsics, submap_id, cloud, depth, depth_scale, m
     if intrinsics is None:
         raise ValueError("localize needs the image's intrinsics= (fx, fy, cx, cy)")
     request = lcd_pb2.LocalizeRequest(intrinsics=lcd_pb2.Intrinsics(**inputs.intrinsics_dict(intrinsics)))
-    if inputs.is_encoded(image):
-        request.image = inputs.read_bytes(image, "image")
-    else:
-        request.image_array.CopyFrom(to_tensor(inputs.image_array(image)))
+    _set_image(request, image)
     if submap_id is not None:
         request.submap_id = str(submap_id)
     elif inputs.is_encoded(cloud):
@@ -238,10 +237,7 @@ def _depth_request(image, sparse_uv, sparse_z, intrinsics, grid, pose) -> lcd_pb
         raise ValueError("complete_depth needs the image's intrinsics= (fx, fy, cx, cy)")
     request = lcd_pb2.CompleteDepthRequest(sparse_uv=to_tensor(sparse_uv), sparse_z=to_tensor(sparse_z),
                                            intrinsics=lcd_pb2.Intrinsics(**inputs.intrinsics_dict(intrinsics)))
-    if inputs.is_encoded(image):
-        request.image = inputs.read_bytes(image, "image")
-    else:
-        request.image_array.CopyFrom(to_tensor(inputs.image_array(image)))
+    _set_image(request, image)
     if grid is not None:
         request.grid = int(grid)
     if pose is not None:

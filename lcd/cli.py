@@ -250,7 +250,7 @@ def _eval(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--pool-sizes", type=int, nargs="+", default=[256, 1024])
     m.add_argument("--pools", type=int, default=10, help="random pools averaged per pool size")
     m.add_argument("--workers", type=int, default=None, help="dataset-builder processes (default: all cores)")
-    m.set_defaults(func=_run_eval_matching)
+    m.set_defaults(func=_run_eval)
     im = esub.add_parser("image-matching", help="LCD 2D vs SIFT vs ORB descriptors on SIFT keypoints of frame pairs")
     im.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
     im.add_argument("--model", required=True, type=Path, help="model bundle folder")
@@ -261,7 +261,7 @@ def _eval(sub: argparse._SubParsersAction) -> None:
     im.add_argument("--max-keypoints", type=int, default=1000, help="SIFT keypoints per frame (strongest)")
     im.add_argument("--threshold", type=float, default=3.0, help="reprojection error (px) of a correct match")
     im.add_argument("--extra-thresholds", type=float, nargs="*", default=[5.0, 10.0], help="also report precision at these errors (px)")
-    im.set_defaults(func=_run_eval_image_matching)
+    im.set_defaults(func=_run_eval)
     for add in (_eval_registration, _eval_place_recognition, _eval_localization, _eval_depth):
         add(esub)
 
@@ -284,19 +284,7 @@ def _eval_registration(esub: argparse._SubParsersAction) -> None:
     r.add_argument("--max-iterations", type=int, default=100_000, help="RANSAC hypotheses per pair at most")
     r.add_argument("--no-mutual", dest="mutual", action="store_false", help="RANSAC on all nearest-neighbour matches, not only mutual ones")
     r.add_argument("--seed", type=int, default=0)
-    r.set_defaults(func=_run_eval_registration)
-
-
-def _run_eval_registration(args: argparse.Namespace) -> None:
-    from lcd.training import eval_registration
-    from lcd.training.evaluate import DEFAULT_BASELINE
-
-    if args.baseline_model is None:
-        args.baseline_model = DEFAULT_BASELINE
-    try:
-        eval_registration.main(args)
-    except ValueError as exc:  # bad scan, bundle or options: say what, without a traceback
-        raise SystemExit(f"lcd eval registration: {exc}") from None
+    r.set_defaults(func=_run_eval)
 
 
 def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
@@ -325,16 +313,7 @@ def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its own)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    p.set_defaults(func=_run_eval_place_recognition)
-
-
-def _run_eval_place_recognition(args: argparse.Namespace) -> None:
-    from lcd.training import eval_place
-
-    try:
-        eval_place.main(args)
-    except ValueError as exc:  # bad scan, bundle or options: say what, without a traceback
-        raise SystemExit(f"lcd eval place-recognition: {exc}") from None
+    p.set_defaults(func=_run_eval)
 
 
 def _eval_localization(esub: argparse._SubParsersAction) -> None:
@@ -354,16 +333,7 @@ def _eval_localization(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--reprojection", type=float, default=8.0, help="RANSAC inlier threshold (px)")
     p.add_argument("--no-baselines", action="store_true", help="skip the sift-map and oracle baselines")
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=_run_eval_localization)
-
-
-def _run_eval_localization(args: argparse.Namespace) -> None:
-    from lcd.training import eval_localization
-
-    try:
-        eval_localization.main(args)
-    except ValueError as exc:
-        raise SystemExit(f"lcd eval localization: {exc}") from None
+    p.set_defaults(func=_run_eval)
 
 
 def _eval_depth(esub: argparse._SubParsersAction) -> None:
@@ -380,37 +350,32 @@ def _eval_depth(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-oracle", action="store_true", help="skip the ground-truth-patch sanity bound")
     p.add_argument("--plot-frame", type=int, default=None, help="frame of the PNG (default: the first query)")
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=_run_eval_depth)
+    p.set_defaults(func=_run_eval)
 
 
-def _run_eval_depth(args: argparse.Namespace) -> None:
-    from lcd.training import eval_depth
+# lcd eval NAME -> its module in lcd.training
+_EVAL_MODULES = {
+    "matching": "eval_matching",
+    "image-matching": "eval_image_matching",
+    "registration": "eval_registration",
+    "place-recognition": "eval_place",
+    "localization": "eval_localization",
+    "depth": "eval_depth",
+}
 
-    try:
-        eval_depth.main(args)
-    except ValueError as exc:
-        raise SystemExit(f"lcd eval depth: {exc}") from None
 
+def _run_eval(args: argparse.Namespace) -> None:
+    import importlib
 
-def _run_eval_matching(args: argparse.Namespace) -> None:
-    from lcd.training import eval_matching
     from lcd.training.evaluate import DEFAULT_BASELINE
 
-    if args.baseline_model is None:
+    module = importlib.import_module(f"lcd.training.{_EVAL_MODULES[args.eval_command]}")
+    if getattr(args, "baseline_model", "") is None:
         args.baseline_model = DEFAULT_BASELINE
     try:
-        eval_matching.main(args)
+        module.main(args)
     except ValueError as exc:  # bad scan, bundle or options: say what, without a traceback
-        raise SystemExit(f"lcd eval matching: {exc}") from None
-
-
-def _run_eval_image_matching(args: argparse.Namespace) -> None:
-    from lcd.training import eval_image_matching
-
-    try:
-        eval_image_matching.main(args)
-    except ValueError as exc:
-        raise SystemExit(f"lcd eval image-matching: {exc}") from None
+        raise SystemExit(f"lcd eval {args.eval_command}: {exc}") from None
 
 
 def build_parser() -> argparse.ArgumentParser:

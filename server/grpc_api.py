@@ -69,6 +69,14 @@ def from_tensor(tensor: lcd_pb2.Tensor, name: str) -> np.ndarray:
         raise InvalidInput(str(exc)) from None
 
 
+def _image(request, oneof: str, rpc: str):
+    """The request's encoded ``image`` bytes (the service decodes them off the event loop) or ``image_array``."""
+    which = request.WhichOneof(oneof)
+    if which is None:
+        raise InvalidInput(f"{rpc} needs image or image_array")
+    return request.image if which == "image" else from_tensor(request.image_array, "image_array")
+
+
 def _optional(message: Any, field: str) -> Any:
     return getattr(message, field) if message.HasField(field) else None
 
@@ -298,10 +306,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
 
     @_unary
     async def SearchSubmaps(self, request: lcd_pb2.SearchSubmapsRequest, context) -> lcd_pb2.SearchSubmapsReply:
-        which = request.WhichOneof("input")
-        if which is None:
-            raise InvalidInput("SearchSubmaps needs image or image_array")
-        image = request.image if which == "image" else from_tensor(request.image_array, "image_array")
+        image = _image(request, "input", "SearchSubmaps")
         hits = await self.service.search_submaps(
             image, request.k or 5, deadline=_deadline(context), patch_size=_optional(request, "patch_size"), grid_step=_optional(request, "grid_step")
         )
@@ -311,10 +316,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
 
     @_unary
     async def Localize(self, request: lcd_pb2.LocalizeRequest, context) -> lcd_pb2.LocalizeReply:
-        which = request.WhichOneof("image_input")
-        if which is None:
-            raise InvalidInput("Localize needs image or image_array")
-        image = request.image if which == "image" else from_tensor(request.image_array, "image_array")
+        image = _image(request, "image_input", "Localize")
         which_map = request.WhichOneof("map")
         submap_id = request.submap_id if which_map == "submap_id" else None
         cloud = None
@@ -341,10 +343,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
 
     @_unary
     async def CompleteDepth(self, request: lcd_pb2.CompleteDepthRequest, context) -> lcd_pb2.CompleteDepthReply:
-        which = request.WhichOneof("image_input")
-        if which is None:
-            raise InvalidInput("CompleteDepth needs image or image_array")
-        image = request.image if which == "image" else from_tensor(request.image_array, "image_array")
+        image = _image(request, "image_input", "CompleteDepth")
         for field in ("sparse_uv", "sparse_z"):
             if not request.HasField(field):
                 raise InvalidInput(f"CompleteDepth needs {field}")

@@ -425,23 +425,10 @@ class SubmapStore:
         self.index = build_index(kind, self.vlad_dim, self._load(paths[i] for i in order), self.index_conf, self.seed)
         log.info("submaps: %d loaded from %s (%s index)", len(self._records), self.root, self.index.kind)
 
-    def _load(self, paths: Iterable[Path]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """Register the records of ``paths`` and yield (labels, VLADs) chunks for the index builder."""
+    def _chunks(self, items: Iterable[tuple[int, np.ndarray]]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(label, descriptors) pairs -> (labels, VLADs) chunks of at most BUILD_CHUNK for the index builder."""
         labels, vectors = [], []
-        for path in paths:
-            try:
-                record, descriptors, _ = self._read(path)
-            except Exception as exc:  # atomic writes make this a foreign or damaged file
-                log.error("submaps: skipping unreadable %s (%s)", path, exc)
-                continue
-            if self.centers is None:
-                raise StoreError(f"{path} exists but {self.root / 'dictionary.npy'} does not; the folder was not written by this service")
-            label = self._next_label
-            self._next_label += 1
-            with self._lock:
-                self._records[record["id"]] = record
-                self._labels[record["id"]] = label
-                self._ids[label] = record["id"]
+        for label, descriptors in items:
             labels.append(label)
             vectors.append(vlad(descriptors, self.centers))
             if len(labels) == BUILD_CHUNK:
@@ -450,25 +437,44 @@ class SubmapStore:
         if labels:
             yield np.array(labels, np.int64), np.stack(vectors)
 
+    def _load(self, paths: Iterable[Path]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Register the records of ``paths`` and yield (labels, VLADs) chunks for the index builder."""
+
+        def read():
+            for path in paths:
+                try:
+                    record, descriptors, _ = self._read(path)
+                except Exception as exc:  # atomic writes make this a foreign or damaged file
+                    log.error("submaps: skipping unreadable %s (%s)", path, exc)
+                    continue
+                if self.centers is None:
+                    raise StoreError(f"{path} exists but {self.root / 'dictionary.npy'} does not; the folder was not written by this service")
+                label = self._next_label
+                self._next_label += 1
+                with self._lock:
+                    self._records[record["id"]] = record
+                    self._labels[record["id"]] = label
+                    self._ids[label] = record["id"]
+                yield label, descriptors
+
+        return self._chunks(read())
+
     def _stored_vectors(self, rng: np.random.Generator) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         """(labels, VLADs) of every indexed submap recomputed from its file, in a random order."""
         with self._lock:
             items = sorted(self._labels.items())
-        labels, vectors = [], []
-        for k in rng.permutation(len(items)):
-            sid, label = items[k]
-            try:
-                _, descriptors, _ = self._read(self._path(sid))
-            except Exception as exc:
-                log.error("submaps: %r left out of the rebuilt index: its file is unreadable (%s)", sid, exc)
-                continue
-            labels.append(label)
-            vectors.append(vlad(descriptors, self.centers))
-            if len(labels) == BUILD_CHUNK:
-                yield np.array(labels, np.int64), np.stack(vectors)
-                labels, vectors = [], []
-        if labels:
-            yield np.array(labels, np.int64), np.stack(vectors)
+
+        def read():
+            for k in rng.permutation(len(items)):
+                sid, label = items[k]
+                try:
+                    _, descriptors, _ = self._read(self._path(sid))
+                except Exception as exc:
+                    log.error("submaps: %r left out of the rebuilt index: its file is unreadable (%s)", sid, exc)
+                    continue
+                yield label, descriptors
+
+        return self._chunks(read())
 
     def _maybe_rebuild(self) -> None:
         """Switch the index kind when the size calls for it, or re-train an IVF index that has doubled."""
