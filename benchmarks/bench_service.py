@@ -55,7 +55,7 @@ def inputs_for(name: str, n: int, card: dict, rng: np.random.Generator) -> np.nd
 
 def bench_engine(model: Path, batches: list[int], min_seconds: float, chunks: bool = True) -> dict:
     """{graph: {batch: (patches/s, ms per batch)}} for the in-process engine."""
-    from lcd.server.bundle import load_bundle
+    from lcd.bundle import load_bundle
     from lcd.server.engine import Engine
     from lcd.server.settings import Settings
 

@@ -13,7 +13,7 @@
 ``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC.
 Results print as JSON on stdout; ``--out`` writes arrays (.npy: the descriptors / matches,
 .npz: every array of the result). Errors print the server's status and message and exit 1.
-The parsers live in :mod:`lcd.cli` (argparse only, so ``lcd --help`` stays instant).
+The parsers are :func:`register`'s (the ``lcd.commands`` entry point of the SDK).
 """
 
 from __future__ import annotations
@@ -87,8 +87,8 @@ def describe(args: argparse.Namespace) -> None:
             result = {"descriptors": descriptors, "valid": valid}
         elif path.suffix.lower() == ".ply" or (path.suffix == ".npy" and np.load(path, mmap_mode="r").ndim == 2):
             cloud = path if path.suffix.lower() == ".ply" else np.load(path)
-            descriptors, used = client.describe_points(cloud=cloud, keypoints=keypoints, voxel_size=args.voxel_size, radius=args.radius)
-            result = {"descriptors": descriptors, "keypoints": used}
+            descriptors, used, valid = client.describe_points(cloud=cloud, keypoints=keypoints, voxel_size=args.voxel_size, radius=args.radius)
+            result = {"descriptors": descriptors, "keypoints": used, "valid": valid}
         elif path.suffix == ".npy":
             patches = np.load(path)
             if patches.ndim == 4 and patches.shape[-1] == 3:
@@ -178,7 +178,7 @@ def _samples(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def complete_depth(args: argparse.Namespace) -> None:
     """``lcd complete-depth IMAGE --samples S --intrinsics K``: dense depth from sparse samples."""
-    from . import inputs
+    from lcd import codec
 
     uv, z = _samples(args.samples)
     intrinsics = _json_arg(args.intrinsics, "--intrinsics")
@@ -190,7 +190,7 @@ def complete_depth(args: argparse.Namespace) -> None:
     if args.out is not None and Path(args.out).suffix.lower() == ".png":  # 16-bit millimetres, as RGB-D datasets store depth
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_bytes(inputs.encode_png(np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)))
+        out.write_bytes(codec.encode_png(np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)))
         summary["out"] = str(out)
         print(json.dumps(summary))
         return
@@ -212,3 +212,80 @@ def main(args: argparse.Namespace) -> None:
     except (OSError, ValueError) as exc:
         print(f"lcd {args.client_command}: {exc}", file=sys.stderr)
         raise SystemExit(1) from None
+
+
+# --------------------------------------------------------------------------- parsers
+def register(commands) -> None:
+    """The client commands: talk to a running ``lcd serve`` through the SDK."""
+    sub = commands.sub
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--server", default=None, help="http://host:8000 (REST) or grpc://host:50051 (LCD_SERVER, default http://127.0.0.1:8000)")
+        p.add_argument("--timeout", type=float, default=60.0, help="seconds per call")
+
+    d = sub.add_parser("describe", help="descriptors from a running server: image + keypoints, cloud (.ply / (M, 6) .npy) or patches .npy")
+    d.add_argument("input", type=Path, help="image (.png/.jpg), cloud (.ply or (M, 6) .npy), or patches .npy ((N, 64, 64, 3) or (N, 1024, 6))")
+    d.add_argument("--keypoints", type=Path, default=None, help="JSON [[x, y], ...] for an image, [[x, y, z], ...] for a cloud, or .npy")
+    d.add_argument("--depth", type=Path, default=None, help="16-bit depth PNG of the image (with --intrinsics)")
+    d.add_argument("--intrinsics", default=None, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
+    d.add_argument("--depth-scale", type=float, default=None, help="depth units per metre (server default 1000)")
+    d.add_argument("--patch-size", type=int, default=None, help="patch footprint in pixels, instead of depth")
+    d.add_argument("--voxel-size", type=float, default=None, help="cloud: one keypoint per voxel of this size (m), instead of --keypoints")
+    d.add_argument("--radius", type=float, default=None, help="cloud: patch radius in metres (default 0.15)")
+    d.add_argument("--out", type=Path, default=None, help=".npy (descriptors) or .npz (descriptors + valid / keypoints)")
+    common(d)
+    d.set_defaults(func=_run_client, client_command="describe")
+
+    m = sub.add_parser("match", help="match two descriptor arrays (.npy) on a running server")
+    m.add_argument("a", type=Path)
+    m.add_argument("b", type=Path)
+    m.add_argument("--no-mutual", dest="mutual", action="store_false", help="keep matches that are not mutual nearest neighbours")
+    m.add_argument("--ratio", type=float, default=None, help="Lowe's ratio test")
+    m.add_argument("--max-distance", type=float, default=None)
+    m.add_argument("--out", type=Path, default=None, help=".npy (matches) or .npz (matches + distances)")
+    common(m)
+    m.set_defaults(func=_run_client, client_command="match")
+
+    s = sub.add_parser("submaps", help="store, list and search 3D submaps on a running server")
+    ssub = s.add_subparsers(dest="submaps_command", required=True)
+    a = ssub.add_parser("add", help="store a submap from an (M, 6) .npy cloud")
+    a.add_argument("id")
+    a.add_argument("cloud", type=Path)
+    a.add_argument("--metadata", default=None, help="JSON object or a .json file")
+    ssub.add_parser("list", help="all stored submaps")
+    for name in ("get", "delete"):
+        ssub.add_parser(name, help=f"{name} one submap").add_argument("id")
+    q = ssub.add_parser("search", help="submaps most similar to an image (.png/.jpg or (H, W, 3) .npy)")
+    q.add_argument("image", type=Path)
+    q.add_argument("--k", type=int, default=5)
+    for p in ssub.choices.values():
+        common(p)
+    s.set_defaults(func=_run_client, client_command="submaps")
+
+    lo = sub.add_parser("localize", help="camera pose of an image in a stored submap or a cloud, from a running server")
+    lo.add_argument("image", type=Path, help="image (.png/.jpg) or (H, W, 3) uint8 .npy")
+    lo.add_argument("--submap", default=None, help="id of a stored submap")
+    lo.add_argument("--cloud", type=Path, default=None, help="the map as a .ply or (M, 6) .npy, instead of --submap")
+    lo.add_argument("--intrinsics", required=True, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
+    lo.add_argument("--depth", type=Path, default=None, help="16-bit depth PNG of the image: 2D patch footprints from depth")
+    lo.add_argument("--depth-scale", type=float, default=None, help="depth units per metre (server default 1000)")
+    lo.add_argument("--max-keypoints", type=int, default=None, help="SIFT keypoints (server default 1024)")
+    lo.add_argument("--patch-size", type=int, default=None, help="2D patch footprint in pixels (server default 64)")
+    lo.add_argument("--ratio", type=float, default=None, help="Lowe's ratio of the matches (server default 0.9)")
+    lo.add_argument("--reprojection-px", type=float, default=None, help="RANSAC inlier threshold (server default 8)")
+    lo.add_argument("--out", type=Path, default=None, help=".npz: pose (when found), uv, xyz, inliers")
+    common(lo)
+    lo.set_defaults(func=_run_client, client_command="localize")
+
+    cd = sub.add_parser("complete-depth", help="dense depth of an image from sparse depth samples, from a running server")
+    cd.add_argument("image", type=Path, help="image (.png/.jpg) or (H, W, 3) uint8 .npy")
+    cd.add_argument("--samples", required=True, type=Path, help=".npz with uv (S, 2) and z (S,), or [u, v, z] rows (.npy / JSON)")
+    cd.add_argument("--intrinsics", required=True, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
+    cd.add_argument("--grid", type=int, default=None, help="grid x grid patches (server default 50)")
+    cd.add_argument("--pose", type=Path, default=None, help="(4, 4) camera-to-world .npy / JSON: the decoded patches are in map axes")
+    cd.add_argument("--out", type=Path, default=None, help=".npy (float32 metres), .npz, or .png (16-bit millimetres)")
+    common(cd)
+    cd.set_defaults(func=_run_client, client_command="complete-depth")
+
+
+def _run_client(args: argparse.Namespace) -> None:
+    main(args)

@@ -1,8 +1,9 @@
-"""Small result types of the SDK (numpy only), shared by the HTTP and gRPC clients."""
+"""Result types of the SDK (numpy only), shared by the HTTP and gRPC clients."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
@@ -28,3 +29,15 @@ class Localization:
     xyz: np.ndarray
     inliers: np.ndarray
     model: str = ""
+
+
+def localization(reply: Any, array: Callable[[Any], np.ndarray]) -> Localization:
+    """A :class:`Localization` from a reply's fields (a JSON dict or a proto message, read with ``array``)."""
+    get = reply.get if isinstance(reply, dict) else lambda k, default=None: getattr(reply, k, default)
+    pose = get("pose")
+    return Localization(
+        success=bool(get("success")), reason=str(get("reason")), pose=None if pose is None else np.asarray(array(pose), np.float64),
+        num_inliers=int(get("num_inliers")), num_matches=int(get("num_matches")), num_keypoints=int(get("num_keypoints")),
+        num_points=int(get("num_points")), uv=array(get("uv")), xyz=array(get("xyz")),
+        inliers=np.asarray(array(get("inliers")), dtype=bool).reshape(-1), model=str(get("model", "")),
+    )  # fmt: skip

@@ -13,3 +13,4 @@ __version__ = "0.1.0"
 PATCH_SIZE = 64  # pixels, 2D patch side
 NUM_POINTS = 1024  # points per 3D patch
 RADIUS = 0.15  # metres, half side of the cube around a keypoint
+DEPTH_SCALE = 1000.0  # raw depth units per metre of 16-bit depth images (millimetres) unless a request says

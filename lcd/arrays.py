@@ -69,7 +69,12 @@ def from_bytes(raw: bytes, dtype: str, shape: list[int] | tuple[int, ...], name:
     if dtype not in DTYPES:
         raise ArrayFormatError(f"{name}: dtype {dtype!r} is not supported; use one of {', '.join(DTYPES)}")
     dt = np.dtype(dtype).newbyteorder("<")
-    expected = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0 for s in shape):
+        raise ArrayFormatError(f"{name}: shape must be a list of non-negative integers, got {list(shape)!r}")
+    count = 1
+    for s in shape:  # Python integers: a shape whose product passes int64 must not overflow
+        count *= int(s)
+    expected = count * dt.itemsize
     if len(raw) != expected:
         raise ArrayFormatError(f"{name}: {len(raw)} bytes do not fit shape {list(shape)} of {dtype} ({expected} bytes expected)")
     return np.frombuffer(raw, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=False)

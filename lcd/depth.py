@@ -29,7 +29,7 @@ from scipy import ndimage
 from scipy.interpolate import griddata
 from scipy.spatial import QhullError, cKDTree
 
-from lcd import PATCH_SIZE, RADIUS
+from lcd import PATCH_SIZE, RADIUS, checks
 from lcd.geometry import Intrinsics, backproject_pixels
 from lcd.patches import image_boxes, image_patches
 
@@ -60,29 +60,12 @@ class DepthPlan:
         return len(self.centers)
 
 
-def _check_image(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"image must have shape (H, W, 3), got {image.shape}")
-    if image.dtype != np.uint8:
-        raise ValueError(f"image must be uint8 RGB, got {image.dtype}")
-    return image
-
-
-def _check_sparse(sparse_uv: np.ndarray, sparse_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    uv = np.asarray(sparse_uv)
-    z = np.asarray(sparse_z)
-    if uv.ndim != 2 or uv.shape[1] != 2:
-        raise ValueError(f"sparse_uv must have shape (S, 2), got {uv.shape}")
-    if z.shape != (len(uv),):
-        raise ValueError(f"sparse_z must have shape ({len(uv)},) to match sparse_uv, got {z.shape}")
-    uv, z = uv.astype(np.float64), z.astype(np.float64)
-    if not (np.isfinite(uv).all() and np.isfinite(z).all()):
-        raise ValueError("sparse_uv and sparse_z must be finite")
-    if len(z) == 0:
-        raise ValueError("need at least one sparse depth sample, got 0")
+def _sparse(sparse_uv: np.ndarray, sparse_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sparse samples (S, 2) pixels and (S,) metres > 0 as float64 (S >= 1)."""
+    uv = checks.array(np.asarray(sparse_uv), "sparse_uv", ("S", 2), dtype="float64")
+    z = checks.array(np.asarray(sparse_z), "sparse_z", (len(uv),), dtype="float64")
     if z.min() <= 0:
-        raise ValueError(f"sparse_z must be > 0 metres, got a minimum of {z.min()}")
+        raise checks.InvalidInput(f"sparse_z must be depths in metres > 0, got a minimum of {z.min():.4g}")
     return uv, z
 
 
@@ -122,10 +105,10 @@ def plan_depth_patches(
     centre invalid.
     Returns a :class:`DepthPlan` of G = grid * grid centres (row-major grid order).
     """
-    image = _check_image(image)
+    image = checks.image(np.asarray(image))
     if image.shape[:2] != (intrinsics.height, intrinsics.width):
         raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but the intrinsics say {intrinsics.width}x{intrinsics.height}")
-    uv, z = _check_sparse(sparse_uv, sparse_z)
+    uv, z = _sparse(sparse_uv, sparse_z)
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
     if not radius > 0:
@@ -222,11 +205,42 @@ def assemble_depth(
     if sparse_uv is not None or sparse_z is not None:
         if sparse_uv is None or sparse_z is None:
             raise ValueError("give both sparse_uv and sparse_z, or neither")
-        suv, sz = _check_sparse(sparse_uv, sparse_z)
+        suv, sz = _sparse(sparse_uv, sparse_z)
         r = np.floor(suv + 0.5).astype(np.int64)
         ok = (r[:, 0] >= 0) & (r[:, 0] < width) & (r[:, 1] >= 0) & (r[:, 1] < height)
         depth[r[ok, 1], r[ok, 0]] = sz[ok]
     return depth
+
+
+def complete_depth(
+    encode,
+    spec,
+    image: np.ndarray,
+    sparse_uv: np.ndarray,
+    sparse_z: np.ndarray,
+    intrinsics: Intrinsics,
+    grid: int = 50,
+    R_cw: np.ndarray | None = None,
+    keep_samples: bool = True,
+) -> np.ndarray:
+    """Dense depth of an image from sparse depth samples: the pipeline of ``POST /depth/complete``.
+
+    :func:`plan_depth_patches` -> ``encode("patch_encoder")`` -> ``encode("point_decoder")`` ->
+    :func:`assemble_depth`. ``R_cw`` turns the model's patch axes into the camera's: None
+    when the model cuts its patches in camera axes (``spec.point_axes == "camera"``);
+    the camera-from-world rotation for a world-axes model. With keep_samples the
+    samples' own pixels keep their measured depth.
+    Returns (H, W) float32 metres, 0 where unknown.
+    """
+    plan = plan_depth_patches(image, sparse_uv, sparse_z, intrinsics, grid=grid, radius=spec.radius, out_size=spec.patch_size)
+    valid = np.asarray(plan.valid, bool)
+    clouds = np.zeros((len(valid), spec.num_points, 6), np.float32)
+    if valid.any():
+        descriptors = encode("patch_encoder", np.asarray(plan.patches, np.float32)[valid])
+        clouds[valid] = encode("point_decoder", descriptors)
+    h, w = image.shape[:2]
+    samples = dict(sparse_uv=sparse_uv, sparse_z=sparse_z) if keep_samples else {}
+    return np.asarray(assemble_depth(plan, clouds, intrinsics, h, w, radius=spec.radius, R_cw=R_cw, **samples), np.float32)
 
 
 def interpolate_depth(sparse_uv: np.ndarray, sparse_z: np.ndarray, height: int, width: int, method: str = "linear") -> np.ndarray:
@@ -242,7 +256,7 @@ def interpolate_depth(sparse_uv: np.ndarray, sparse_z: np.ndarray, height: int, 
         raise ValueError(f"method must be 'nearest' or 'linear', got {method!r}")
     if height < 1 or width < 1:
         raise ValueError(f"height and width must be >= 1, got {height}x{width}")
-    uv, z = _check_sparse(sparse_uv, sparse_z)
+    uv, z = _sparse(sparse_uv, sparse_z)
     _, first = np.unique(uv, axis=0, return_index=True)
     first = np.sort(first)
     uv, z = uv[first], z[first]

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lcd import checks
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -53,20 +55,6 @@ class Intrinsics:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
 
 
-def _check_points(points: np.ndarray, name: str = "points") -> np.ndarray:
-    points = np.asarray(points)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (N, 3), got {points.shape}")
-    return points
-
-
-def _check_pose(T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"pose must have shape (4, 4), got {T.shape}")
-    return T
-
-
 def backproject(depth: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """Lift a depth image to camera-frame points.
 
@@ -104,7 +92,7 @@ def project(points_cam: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.nd
     points_cam: (N, 3). Returns uv (N, 2) float64 and z (N,) float64; uv is NaN where
     z <= 0 (behind the camera), so in-image tests on it fail by themselves.
     """
-    p = _check_points(points_cam, "points_cam").astype(np.float64)
+    p = checks.array(np.asarray(points_cam), "points_cam", ("N", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
     z = p[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = intr.fx * p[:, 0] / z + intr.cx
@@ -116,14 +104,14 @@ def project(points_cam: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.nd
 
 def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a rigid (or any affine) 4x4 transform: (N, 3) -> (N, 3) float64."""
-    T = _check_pose(T)
-    p = _check_points(points).astype(np.float64)
+    T = checks.array(np.asarray(T, dtype=np.float64), "pose", (4, 4), dtype=None, finite=False)
+    p = checks.array(np.asarray(points), "points", ("N", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
     return p @ T[:3, :3].T + T[:3, 3]
 
 
 def rigid_inverse(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid 4x4 transform (e.g. camera-to-world -> world-to-camera)."""
-    T = _check_pose(T)
+    T = checks.array(np.asarray(T, dtype=np.float64), "pose", (4, 4), dtype=None, finite=False)
     R, t = T[:3, :3], T[:3, 3]
     out = np.eye(4)
     out[:3, :3] = R.T
@@ -179,3 +167,70 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     q = np.asarray(q)
     q /= np.linalg.norm(q)
     return -q if q[3] < 0 else q
+
+
+def check_rotation(R: np.ndarray, name: str = "rotation", tol: float = 1e-3) -> np.ndarray:
+    """(3, 3) or (K, 3, 3) proper rotation(s) -> float64; raises ValueError unless R^T R = I, det R = +1 within tol."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3) or R.ndim not in (2, 3):
+        raise ValueError(f"{name} must have shape (3, 3) or (K, 3, 3), got {R.shape}")
+    if not np.isfinite(R).all():
+        raise ValueError(f"{name} must be finite")
+    err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max() if R.size else 0.0
+    if err > tol or (R.size and (np.linalg.det(R) <= 0).any()):
+        raise ValueError(f"{name} must be a proper rotation (orthonormal, det +1); |R^T R - I| = {err:.2g}")
+    return R
+
+
+def gravity_axes(pose: np.ndarray, down: np.ndarray) -> np.ndarray:
+    """A camera's axes with its roll and pitch removed: y along ``down``, z the camera's heading.
+
+    pose: (4, 4) or (K, 4, 4) camera-to-world; down: (3,) unit gravity direction in world.
+    Returns (3, 3) or (K, 3, 3) axes-to-world rotations (columns x, y, z). A camera looking
+    straight along gravity falls back to its own y axis for the heading.
+    """
+    T = np.asarray(pose, dtype=np.float64)
+    single = T.ndim == 2
+    T = T[None] if single else T
+    g = np.asarray(down, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    fwd = T[:, :3, 2] - (T[:, :3, 2] @ g)[:, None] * g
+    weak = np.linalg.norm(fwd, axis=1) < 1e-6
+    alt = T[:, :3, 1] - (T[:, :3, 1] @ g)[:, None] * g
+    fwd[weak] = -alt[weak]
+    fwd /= np.linalg.norm(fwd, axis=1, keepdims=True)
+    y = np.broadcast_to(g, fwd.shape)
+    x = np.cross(y, fwd)
+    R = np.stack([x, y, fwd], axis=-1)
+    return R[0] if single else R
+
+
+def estimate_down(poses: np.ndarray) -> np.ndarray:
+    """Gravity of a hand-held scan from its camera poses (F, 4, 4): (3,) unit vector in world.
+
+    People hold RGB-D cameras upright, so the camera x axes stay nearly horizontal and
+    the y axes point roughly down: the mean y axis, made orthogonal to the mean x axis,
+    removes the mean roll (not the mean pitch). An estimate, used only for the
+    gravity-aligned patch axes of the model study.
+    """
+    T = np.asarray(poses, dtype=np.float64)
+    T = T[np.isfinite(T).all(axis=(1, 2))]
+    if not len(T):
+        raise ValueError("no finite poses to estimate gravity from")
+    x = T[:, :3, 0].mean(axis=0)
+    y = T[:, :3, 1].mean(axis=0)
+    x /= np.linalg.norm(x)
+    y = y - (y @ x) * x
+    return y / np.linalg.norm(y)
+
+
+def random_rotations(rng: np.random.Generator, n: int, max_angle_deg: float) -> np.ndarray:
+    """(n, 3, 3) rotations about uniformly random axes by angles uniform in [0, max_angle_deg]."""
+    axis = rng.normal(size=(n, 3))
+    axis /= np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-12)
+    angle = np.deg2rad(rng.uniform(0.0, max_angle_deg, n))
+    K = np.zeros((n, 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K -= np.swapaxes(K, 1, 2)
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, fields
 import cv2
 import numpy as np
 
+from lcd import checks
 from lcd.geometry import Intrinsics, rigid_inverse
 from lcd.matching import match_descriptors
 
@@ -52,22 +53,32 @@ class PoseEstimate:
 
 
 @dataclass
-class Localization(PoseEstimate):
+class MatchedPose(PoseEstimate):
     """Result of :func:`localize`: the :class:`PoseEstimate` fields plus matches (M, 2) int64 [2D index, 3D index]."""
 
     matches: np.ndarray
 
 
-def _check_rows(x: np.ndarray, cols: int, name: str) -> np.ndarray:
-    x = np.asarray(x)
-    if x.ndim != 2 or x.shape[1] != cols:
-        raise ValueError(f"{name} must have shape (N, {cols}), got {x.shape}")
-    if x.dtype.kind not in "fiu":
-        raise ValueError(f"{name} must be numeric, got dtype {x.dtype}")
-    x = x.astype(np.float64)
-    if not np.isfinite(x).all():
-        raise ValueError(f"{name} contains NaN or Inf")
-    return x
+@dataclass
+class ImageLocalization:
+    """Result of :func:`localize_image`, the pipeline the service serves.
+
+    success / reason: a pose was found, or why not ("ok" on success); pose: (4, 4) float64
+    camera-to-world in the map's frame, None without success; num_keypoints: 2D
+    descriptors of the image; num_points: 3D descriptors of the map; uv (M, 2) float32
+    pixels and xyz (M, 3) float32 map points of the M matches; inliers (M,) bool.
+    """
+
+    success: bool
+    reason: str
+    pose: np.ndarray | None
+    num_keypoints: int
+    num_points: int
+    num_matches: int
+    num_inliers: int
+    uv: np.ndarray
+    xyz: np.ndarray
+    inliers: np.ndarray
 
 
 def detect_keypoints(image: np.ndarray, max_keypoints: int = 1024, margin_px: int = 0) -> np.ndarray:
@@ -153,8 +164,8 @@ def estimate_pose(
     configuration, give success False with the reason (not an exception).
     Raises ValueError on malformed shapes or options.
     """
-    uv = _check_rows(uv, 2, "uv")
-    xyz = _check_rows(xyz, 3, "xyz")
+    uv = checks.array(np.asarray(uv), "uv", ("N", 2), dtype="float64", nonempty=False)
+    xyz = checks.array(np.asarray(xyz), "xyz", ("N", 3), dtype="float64", nonempty=False)
     if len(uv) != len(xyz):
         raise ValueError(f"uv and xyz must have the same number of rows, got {len(uv)} and {len(xyz)}")
     if not isinstance(intrinsics, Intrinsics):
@@ -217,16 +228,16 @@ def localize(
     ratio: float | None = 0.9,
     mutual: bool = True,
     **pnp,
-) -> Localization:
+) -> MatchedPose:
     """Match 2D keypoint descriptors to a map's 3D keypoint descriptors, then estimate the pose.
 
     desc2d: (K, D) descriptors of the query keypoints uv (K, 2) pixels; desc3d: (P, D)
     descriptors of the map keypoints xyz (P, 3) world metres; ratio, mutual: see
     :func:`match_2d3d`; pnp: keyword arguments of :func:`estimate_pose`.
-    Returns a :class:`Localization` (inliers index the matches).
+    Returns a :class:`MatchedPose` (inliers index the matches).
     """
-    uv = _check_rows(uv, 2, "uv")
-    xyz = _check_rows(xyz, 3, "xyz")
+    uv = checks.array(np.asarray(uv), "uv", ("N", 2), dtype="float64", nonempty=False)
+    xyz = checks.array(np.asarray(xyz), "xyz", ("N", 3), dtype="float64", nonempty=False)
     desc2d, desc3d = np.asarray(desc2d), np.asarray(desc3d)
     if desc2d.ndim != 2 or len(desc2d) != len(uv):
         raise ValueError(f"desc2d must have shape ({len(uv)}, D) to match uv, got {desc2d.shape}")
@@ -234,7 +245,59 @@ def localize(
         raise ValueError(f"desc3d must have shape ({len(xyz)}, D) to match xyz, got {desc3d.shape}")
     matches = match_2d3d(desc2d, desc3d, ratio=ratio, mutual=mutual)
     est = estimate_pose(uv[matches[:, 0]], xyz[matches[:, 1]], intrinsics, **pnp)
-    return Localization(**{f.name: getattr(est, f.name) for f in fields(PoseEstimate)}, matches=matches)
+    return MatchedPose(**{f.name: getattr(est, f.name) for f in fields(PoseEstimate)}, matches=matches)
+
+
+def localize_image(
+    encode,
+    spec,
+    image: np.ndarray,
+    intrinsics: Intrinsics,
+    map_descriptors: np.ndarray,
+    map_xyz: np.ndarray,
+    max_keypoints: int = 1024,
+    patch_size: int | None = 64,
+    depth: np.ndarray | None = None,
+    ratio: float | None = 0.9,
+    reprojection_px: float = 8.0,
+    iterations: int = 2000,
+    min_inliers: int = 12,
+    seed: int = 0,
+) -> ImageLocalization:
+    """The camera pose of an image in a described map: the pipeline of ``POST /localize``.
+
+    image (H, W, 3) uint8 -> :func:`detect_keypoints` (at most ``max_keypoints``, half a
+    patch from the border for a fixed footprint) -> 2D descriptors through ``encode``
+    (:func:`lcd.describe.describe_image`: a ``patch_size`` px footprint, or the cube at
+    each keypoint's ``depth``) -> mutual matches with Lowe's ``ratio`` against
+    ``map_descriptors`` (P, D) at ``map_xyz`` (P, 3) -> :func:`estimate_pose`.
+    A frame that cannot be localized is ``success=False`` with a reason, not an error.
+    """
+    from lcd.describe import describe_image
+
+    margin = int(patch_size) // 2 if depth is None else 0
+    uv = np.asarray(detect_keypoints(image, max_keypoints=max_keypoints, margin_px=margin), np.float32).reshape(-1, 2)
+    desc2d = np.zeros((0, spec.descriptor_dim), np.float32)
+    if len(uv):
+        desc2d, valid = describe_image(encode, spec, image, uv, depth=depth, intrinsics=intrinsics, patch_size=None if depth is not None else patch_size)
+        desc2d, uv = desc2d[valid], uv[valid]
+    empty = ImageLocalization(False, "", None, int(len(uv)), int(len(map_descriptors)), 0, 0,
+                              np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, bool))  # fmt: skip
+    if len(uv) == 0:
+        empty.reason = "no keypoint of the image could be described (a featureless image, or every patch leaves it)"
+        return empty
+    if len(map_descriptors) == 0:
+        empty.reason = "no point of the map could be described (no voxel holds enough points for a patch)"
+        return empty
+    loc = localize(desc2d, uv, map_descriptors, map_xyz, intrinsics, ratio=ratio, mutual=True, reprojection_px=reprojection_px,
+                   iterations=iterations, min_inliers=min_inliers, seed=seed)  # fmt: skip
+    matches = np.asarray(loc.matches, np.int64).reshape(-1, 2)
+    return ImageLocalization(
+        success=bool(loc.success), reason=str(loc.reason),
+        pose=None if loc.T_wc is None or not loc.success else np.asarray(loc.T_wc, np.float64),
+        num_keypoints=int(len(uv)), num_points=int(len(map_descriptors)), num_matches=int(len(matches)), num_inliers=int(loc.num_inliers),
+        uv=uv[matches[:, 0]].astype(np.float32), xyz=np.asarray(map_xyz, np.float32)[matches[:, 1]], inliers=np.asarray(loc.inliers, bool).reshape(-1),
+    )  # fmt: skip
 
 
 def pose_error(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:

@@ -6,24 +6,16 @@ distance matrix is never held at once: rows are processed in chunks.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
+
+from lcd import checks
 
 _CHUNK_ELEMENTS = 1 << 24  # float32 entries of one distance block (64 MiB)
 
 
-def _check(x: np.ndarray, name: str) -> np.ndarray:
-    x = np.asarray(x)
-    if x.ndim != 2:
-        raise ValueError(f"{name} must have shape (N, D), got {x.shape}")
-    if x.dtype.kind not in "fiu":
-        raise ValueError(f"{name} must be numeric, got dtype {x.dtype}")
-    x = x.astype(np.float32, copy=False)
-    if not np.isfinite(x).all():
-        raise ValueError(f"{name} contains NaN or Inf")
-    return x
-
-
-def _two_nearest(q: np.ndarray, db: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _two_nearest(q: np.ndarray, db: np.ndarray, check: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each row of ``q`` (N, D): nearest index in ``db`` (M, D), its distance and the second distance.
 
     Returns (idx (N,) int64, d1 (N,) float32, d2 (N,) float32); d2 is inf when M < 2.
@@ -37,6 +29,8 @@ def _two_nearest(q: np.ndarray, db: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     db_sq = np.einsum("ij,ij->i", db, db)
     step = max(1, _CHUNK_ELEMENTS // m)
     for s in range(0, n, step):
+        if check is not None:
+            check()
         qc = q[s : s + step]
         d = db_sq[None, :] - 2.0 * (qc @ db.T)
         d += np.einsum("ij,ij->i", qc, qc)[:, None]
@@ -61,6 +55,7 @@ def match_descriptors(
     mutual: bool = True,
     ratio: float | None = None,
     max_distance: float | None = None,
+    check: Callable[[], None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Match each descriptor of ``a`` to its nearest neighbour in ``b``.
 
@@ -71,6 +66,7 @@ def match_descriptors(
         ratio: Lowe's test, keep if d1 < ratio * d2 (d2: second nearest in ``b``;
             a match passes when ``b`` has a single row). None: off.
         max_distance: keep if d1 <= max_distance. None: off.
+        check: called before each block of rows (a deadline or cancellation check that raises).
 
     Returns:
         matches: (L, 2) int64 pairs [i, j], sorted by i.
@@ -79,19 +75,20 @@ def match_descriptors(
     Raises:
         ValueError: wrong shapes, different D, NaN/Inf, or a bad ratio / max_distance.
     """
-    a, b = _check(a, "a"), _check(b, "b")
+    a = checks.array(a, "a", ("N", "D"), nonempty=False)
+    b = checks.array(b, "b", ("M", "D"), nonempty=False)
     if a.shape[1] != b.shape[1]:
-        raise ValueError(f"a and b must have the same descriptor size, got {a.shape[1]} and {b.shape[1]}")
-    if ratio is not None and not (0.0 < ratio <= 1.0):
-        raise ValueError(f"ratio must be in (0, 1], got {ratio}")
-    if max_distance is not None and not (max_distance >= 0.0 and np.isfinite(max_distance)):
-        raise ValueError(f"max_distance must be a finite number >= 0, got {max_distance}")
+        raise checks.InvalidInput(f"a and b must have the same descriptor size, got {a.shape[1]} and {b.shape[1]}")
+    if ratio is not None:
+        ratio = checks.number(ratio, "ratio", 0.0, 1.0, lo_open=True)
+    if max_distance is not None:
+        max_distance = checks.number(max_distance, "max_distance", 0.0)
     if len(a) == 0 or len(b) == 0:
         return np.empty((0, 2), np.int64), np.empty(0, np.float32)
-    j, d1, d2 = _two_nearest(a, b)
+    j, d1, d2 = _two_nearest(a, b, check)
     keep = np.ones(len(a), bool)
     if mutual:
-        back, _, _ = _two_nearest(b, a)
+        back, _, _ = _two_nearest(b, a, check)
         keep &= back[j] == np.arange(len(a))
     if ratio is not None:
         keep &= d1 < ratio * d2

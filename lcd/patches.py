@@ -1,8 +1,10 @@
 """2D and 3D patch extraction with the conventions of the official 2D-3D Match dataset.
 
-- 3D patch around a world point p: the points inside the axis-aligned cube
-  ``|x - p|_inf <= radius`` (world axes, radius 0.15 m), resampled to exactly
-  ``num_points`` (1024), xyz -> (xyz - p) / radius, rgb in [0, 1]: (1024, 6) float32.
+- 3D patch around a point p, in the patch axes R (a (3, 3) rotation whose columns are
+  the patch's x, y, z axes in the cloud's frame; identity = the cloud's own axes): the
+  points inside the cube ``|R^T (x - p)|_inf <= radius`` (radius 0.15 m), resampled
+  to exactly ``num_points`` (1024), xyz -> R^T (xyz - p) / radius, rgb in [0, 1]:
+  (1024, 6) float32. Which axes a model expects is its bundle's ``point_axes``.
   Resampling: n >= num_points points -> a random subset without replacement;
   fewer -> all n points plus num_points - n random duplicates (with replacement),
   so no measured point is dropped. Below ``min_points`` the patch is invalid.
@@ -24,8 +26,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lcd import NUM_POINTS, PATCH_SIZE, RADIUS
-from lcd.geometry import Intrinsics, backproject, backproject_pixels, rigid_inverse, transform
+from lcd import NUM_POINTS, PATCH_SIZE, RADIUS, checks
+from lcd.geometry import Intrinsics, backproject, backproject_pixels, check_rotation, rigid_inverse, transform
 
 MIN_POINTS = 32  # default: fewer measured points than this and a 3D patch is invalid
 
@@ -33,19 +35,29 @@ MIN_POINTS = 32  # default: fewer measured points than this and a 3D patch is in
 _CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
 
 
-def _check(arr: np.ndarray, shape: tuple, name: str) -> np.ndarray:
-    arr = np.asarray(arr)
-    ok = arr.ndim == len(shape) and all(s is None or s == a for s, a in zip(shape, arr.shape))
-    if not ok:
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-        raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
-    return arr
+def cube_corners(centers: np.ndarray, radius: float = RADIUS, axes: np.ndarray | None = None) -> np.ndarray:
+    """(K, 3) centres -> (K, 8, 3) corners of the cubes of half side radius.
+
+    axes: None (the frame's own axes), a (3, 3) rotation or (K, 3, 3) rotations (columns:
+    the cube's axes in the frame).
+    """
+    centers = checks.array(np.asarray(centers), "centers", ("K", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
+    if axes is None:
+        return centers[:, None, :] + radius * _CORNERS[None]
+    R = np.broadcast_to(np.asarray(axes, np.float64), (len(centers), 3, 3))
+    return centers[:, None, :] + radius * np.einsum("kij,cj->kci", R, _CORNERS)
 
 
-def cube_corners(centers: np.ndarray, radius: float = RADIUS) -> np.ndarray:
-    """(K, 3) centres -> (K, 8, 3) corners of the axis-aligned cubes of half side radius."""
-    centers = _check(centers, (None, 3), "centers").astype(np.float64)
-    return centers[:, None, :] + radius * _CORNERS[None]
+def patch_axes(axes: np.ndarray | None, count: int) -> np.ndarray | None:
+    """None or (3, 3) or (count, 3, 3) rotations -> None (identity) or (count, 3, 3) float64."""
+    if axes is None:
+        return None
+    R = check_rotation(axes, "axes")
+    if R.ndim == 3 and len(R) != count:
+        raise ValueError(f"axes must be (3, 3) or ({count}, 3, 3), got {R.shape}")
+    if R.ndim == 2 and np.abs(R - np.eye(3)).max() < 1e-12:
+        return None
+    return np.broadcast_to(R, (count, 3, 3))
 
 
 def resample_indices(n: int, num_points: int, rng: np.random.Generator) -> np.ndarray:
@@ -57,18 +69,12 @@ def resample_indices(n: int, num_points: int, rng: np.random.Generator) -> np.nd
     return np.concatenate([np.arange(n), rng.integers(0, n, num_points - n)])
 
 
-def _normalise(points: np.ndarray, center: np.ndarray, radius: float, num_points: int, rng: np.random.Generator) -> np.ndarray:
+def _normalise(points: np.ndarray, center: np.ndarray, radius: float, num_points: int, rng: np.random.Generator, R: np.ndarray | None = None) -> np.ndarray:
     idx = resample_indices(len(points), num_points, rng)
     out = points[idx].astype(np.float32)
-    out[:, :3] = ((points[idx, :3] - center) / radius).astype(np.float32)
+    local = (points[idx, :3] - center) / radius
+    out[:, :3] = (local if R is None else local @ R).astype(np.float32)
     return out
-
-
-def _check_cloud(cloud: np.ndarray) -> np.ndarray:
-    cloud = _check(cloud, (None, 6), "cloud")
-    if len(cloud) and (cloud[:, 3:].min() < 0 or cloud[:, 3:].max() > 1):
-        raise ValueError(f"cloud rgb must lie in [0, 1], got [{cloud[:, 3:].min()}, {cloud[:, 3:].max()}] (uint8 colours? divide by 255)")
-    return cloud
 
 
 class CloudPatcher:
@@ -78,7 +84,7 @@ class CloudPatcher:
     """
 
     def __init__(self, cloud: np.ndarray, leafsize: int = 32):
-        self.cloud = np.ascontiguousarray(_check_cloud(cloud), dtype=np.float64)
+        self.cloud = np.ascontiguousarray(checks.cloud(np.asarray(cloud)), dtype=np.float64)
         if not len(self.cloud):
             raise ValueError("cloud is empty")
         self.tree = cKDTree(self.cloud[:, :3], leafsize=leafsize)
@@ -93,21 +99,30 @@ class CloudPatcher:
         radius: float = RADIUS,
         num_points: int = NUM_POINTS,
         min_points: int = MIN_POINTS,
+        axes: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Cube patches around centers (K, 3).
+        """Cube patches around centers (K, 3), cut and expressed in ``axes`` (see the module docstring).
 
+        axes: None (the cloud's axes), (3, 3) or (K, 3, 3) rotations.
         Returns patches (K, num_points, 6) float32 and valid (K,) bool.
         """
-        centers = _check(centers, (None, 3), "centers").astype(np.float64)
+        centers = checks.array(np.asarray(centers), "centers", ("K", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
+        R = patch_axes(axes, len(centers))
         out = np.zeros((len(centers), num_points, 6), np.float32)
         valid = np.zeros(len(centers), bool)
         if not len(centers):
             return out, valid
-        # p=inf makes the ball a cube: exactly the official |x - p|_inf <= r membership.
-        balls = self.tree.query_ball_point(centers, r=radius, p=np.inf, return_sorted=True)
+        if R is None:
+            # p=inf makes the ball a cube: exactly the official |x - p|_inf <= r membership.
+            balls = self.tree.query_ball_point(centers, r=radius, p=np.inf, return_sorted=True)
+        else:  # a rotated cube lies in the ball through its corners
+            balls = self.tree.query_ball_point(centers, r=radius * np.sqrt(3.0) * (1 + 1e-9), return_sorted=True)
         for k, idx in enumerate(balls):
+            if R is not None and len(idx):
+                local = (self.cloud[idx, :3] - centers[k]) @ R[k]
+                idx = np.asarray(idx)[(np.abs(local) <= radius).all(axis=1)]
             if len(idx) >= max(min_points, 1):
-                out[k] = _normalise(self.cloud[idx], centers[k], radius, num_points, rng)
+                out[k] = _normalise(self.cloud[idx], centers[k], radius, num_points, rng, None if R is None else R[k])
                 valid[k] = True
         return out, valid
 
@@ -156,23 +171,26 @@ def point_patches_from_depth(
     num_points: int = NUM_POINTS,
     min_points: int = MIN_POINTS,
     require_inside: bool = True,
+    axes: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """3D patches of world points from one depth frame (only that view's pixels).
 
-    frame: an :class:`lcd.scans.Frame` (finite pose); centers_world: (K, 3) metres.
+    frame: an :class:`lcd.scans.Frame` (finite pose); centers_world: (K, 3) metres;
+    axes: the patch axes in world, None (world axes), (3, 3) or (K, 3, 3).
     Only the pixels in each cube's image footprint are back-projected. With
     require_inside (the official rule) a cube whose footprint leaves the image, so
     that the view would cut the patch, is invalid.
     Returns patches (K, num_points, 6) float32 and valid (K,) bool.
     """
-    centers = _check(centers_world, (None, 3), "centers_world").astype(np.float64)
+    centers = checks.array(np.asarray(centers_world), "centers_world", ("K", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
     if not np.isfinite(frame.pose).all():
         raise ValueError(f"frame {frame.name} has a non-finite pose")
     intr = frame.intrinsics
     T_wc = rigid_inverse(frame.pose)
+    R = patch_axes(axes, len(centers))
     out = np.zeros((len(centers), num_points, 6), np.float32)
     valid = np.zeros(len(centers), bool)
-    corners = cube_corners(centers, radius)
+    corners = cube_corners(centers, radius, R)
     for k in range(len(centers)):
         (x0, y0, x1, y1), fits = depth_footprint(T_wc, intr, corners[k])
         if require_inside and not fits:
@@ -184,19 +202,20 @@ def point_patches_from_depth(
         zz = z[vv, uu]
         cam = backproject_pixels(np.stack([uu + x0, vv + y0], axis=1), zz, intr)
         world = transform(frame.pose, cam)
-        inside = (np.abs(world - centers[k]) <= radius).all(axis=1)
+        local = world - centers[k] if R is None else (world - centers[k]) @ R[k]
+        inside = (np.abs(local) <= radius).all(axis=1)
         if inside.sum() < max(min_points, 1):
             continue
         rgb = frame.color[vv[inside] + y0, uu[inside] + x0].astype(np.float64) / 255.0
         pts = np.concatenate([world[inside], rgb], axis=1)
-        out[k] = _normalise(pts, centers[k], radius, num_points, rng)
+        out[k] = _normalise(pts, centers[k], radius, num_points, rng, None if R is None else R[k])
         valid[k] = True
     return out, valid
 
 
 def point_patch_from_depth(frame, center_world: np.ndarray, rng: np.random.Generator, **kwargs) -> tuple[np.ndarray, bool]:
     """One 3D patch: center_world (3,) -> patch (num_points, 6) float32, valid bool. See point_patches_from_depth."""
-    center = _check(center_world, (3,), "center_world")
+    center = checks.array(np.asarray(center_world), "center_world", (3,), dtype=None, finite=False, nonempty=False)
     patches, valid = point_patches_from_depth(frame, center[None], rng, **kwargs)
     return patches[0], bool(valid[0])
 
@@ -215,13 +234,13 @@ def image_boxes(
     keypoints (with intrinsics) or None (then patch_size_px is the box side in pixels).
     Returns boxes (K, 4) int64 [x0, y0, x1, y1], inclusive, and valid (K,) bool.
     """
-    uv = _check(uv, (None, 2), "uv").astype(np.float64)
+    uv = checks.array(np.asarray(uv), "uv", ("K", 2), dtype=None, finite=False, nonempty=False).astype(np.float64)
     height, width = image_size
     K = len(uv)
     if depth is not None:
         if intrinsics is None:
             raise ValueError("image patches from depth need the camera intrinsics")
-        z = _check(depth, (K,), "depth").astype(np.float64)
+        z = checks.array(np.asarray(depth), "depth", (K,), dtype=None, finite=False, nonempty=False).astype(np.float64)
         front = np.isfinite(z) & (z - radius > 0)
         zs = np.where(front, z, 1.0)
         x = (uv[:, 0] - intrinsics.cx) * zs / intrinsics.fx
@@ -271,7 +290,7 @@ def image_patches(
     metres with intrinsics, or None with patch_size_px.
     Returns patches (K, out_size, out_size, 3) float32 in [0, 1] (NHWC) and valid (K,) bool.
     """
-    color = _check(color, (None, None, 3), "color")
+    color = checks.array(np.asarray(color), "color", ("H", "W", 3), dtype=None, finite=False, nonempty=False)
     if color.dtype != np.uint8:
         raise ValueError(f"color must be uint8 RGB, got {color.dtype}")
     if intrinsics is not None and color.shape[:2] != (intrinsics.height, intrinsics.width):

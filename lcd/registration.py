@@ -13,7 +13,7 @@ Pipeline (``lcd eval registration`` runs it; the server may reuse the pieces):
    points that have a point of the other fragment within ``radius`` (default one
    voxel, 0.05 m) under the ground truth; pairs with >= 30% overlap are evaluated.
 3. Descriptors on keypoints (a seeded subset of the downsampled points):
-   :func:`fpfh_features` here, LCD's point encoder in ``lcd.training.eval_registration``.
+   :func:`fpfh_features` here, LCD's point encoder in ``lcd.evaluation.registration``.
 4. :func:`ransac` on feature matches (:func:`lcd.matching.match_descriptors`):
    3-point Kabsch hypotheses with Open3D's edge-length pre-check, then a refit on
    the inliers.

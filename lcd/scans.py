@@ -384,3 +384,26 @@ def open_scan(path: str | Path, layout: str | None = None) -> Scan:
     if not root.is_dir():
         raise ScanError(f"scan folder {root} does not exist")
     return {"3dmatch": _open_3dmatch, "redwood": _open_redwood, "tum": _open_tum}[layout](root)
+
+
+def parse_frames(spec: str | None) -> slice | None:
+    """'a:b' or 'a:b:c' (a Python slice over frame indices) -> slice; None or '' -> None."""
+    if spec is None or spec == "":
+        return None
+    if isinstance(spec, slice):
+        return spec
+    parts = spec.split(":")
+    if len(parts) not in (2, 3):
+        raise ValueError(f"--frames must look like a:b or a:b:c, got {spec!r}")
+    try:
+        return slice(*(int(p) if p.strip() else None for p in parts))
+    except ValueError:
+        raise ValueError(f"--frames must hold integers, got {spec!r}") from None
+
+
+def frames_str(frames: slice | None) -> str | None:
+    """A frame slice as the 'a:b' text of ``--frames`` (None stays None)."""
+    if frames is None:
+        return None
+    parts = [frames.start, frames.stop] + ([frames.step] if frames.step is not None else [])
+    return ":".join("" if x is None else str(x) for x in parts)

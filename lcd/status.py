@@ -1,6 +1,6 @@
 """HTTP status <-> gRPC status code names: the one table of both transports and the SDK.
 
-The server's error classes (``lcd.server.errors``) carry one pair each; this table
+The error classes (``lcd.errors``) carry one pair each; this table
 also covers statuses raised by the web framework itself (404 route, 405 method, ...).
 It lives here, not in the server, because the SDK (which cannot import the server)
 maps the same way. Code names are ``grpc.StatusCode`` member names, mapped as in

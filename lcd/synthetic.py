@@ -109,7 +109,8 @@ class Scene:
             m = surface == s
             axis = (s % 6) // 2
             st = np.delete(points[m], axis, axis=1)  # the face's own 2D coordinates
-            out[m] = _texture_colour(self.textures[s], st, self.noise)
+            tex = self.textures[s]
+            out[m] = _photo_colour(tex, st) if isinstance(tex, PhotoTexture) else _texture_colour(tex, st, self.noise)
         return out
 
     def render(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -137,6 +138,26 @@ class Scene:
         z = d_world @ pose[:3, 2]  # depth of each point along the optical axis
         t, _ = self.raycast(np.broadcast_to(pose[:3, 3], d_world.shape), d_world / z[:, None])
         return t
+
+
+@dataclass
+class PhotoTexture:
+    """A face textured with a photograph: ``image`` (h, w, 3) float in [0, 1] spans ``scale`` metres, mirrored beyond."""
+
+    image: np.ndarray
+    scale: float
+    offset: np.ndarray  # (2,) metres
+    shade: float
+
+
+def _photo_colour(tex: PhotoTexture, st: np.ndarray) -> np.ndarray:
+    h, w = tex.image.shape[:2]
+    px = (st + tex.offset) / tex.scale * w  # the same pixel size along both face axes
+    out = []
+    for a, n in ((0, w), (1, h)):
+        m = np.mod(np.floor(px[:, a]).astype(np.int64), 2 * n)
+        out.append(np.where(m >= n, 2 * n - 1 - m, m))  # mirrored repeat: no seams
+    return np.clip(tex.image[out[1], out[0]] * tex.shade, 0.0, 1.0)
 
 
 def _texture_colour(tex: _Texture, st: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -202,6 +223,88 @@ def make_scene(seed: int = 0, width: int = 320, height: int = 240, num_frames: i
         )
     noise = rng.random((_NOISE_SIZE, _NOISE_SIZE, 3))
     scene = Scene(seed, intr, trajectory(num_frames), np.array(ROOM, np.float64), boxes, textures, noise)
+    rendered = [scene.render(T) for T in scene.poses]
+    scene.colors = np.stack([c for c, _ in rendered])
+    scene.depths = np.stack([d for _, d in rendered])
+    return scene
+
+
+def _random_boxes(rng: np.random.Generator, room: np.ndarray, count: int) -> np.ndarray:
+    boxes = []
+    for _ in range(count):
+        size = rng.uniform([0.3, 0.3, 0.3], [1.3, 1.3, 1.6])
+        lo = rng.uniform(room[0, :2] + 0.05, room[1, :2] - size[:2] - 0.05)
+        boxes.append([[lo[0], lo[1], 0.0], [lo[0] + size[0], lo[1] + size[1], size[2]]])
+    return np.array(boxes, np.float64).reshape(-1, 2, 3)
+
+
+def _free(p: np.ndarray, room: np.ndarray, boxes: np.ndarray, margin: float) -> bool:
+    if ((p < room[0] + margin) | (p > room[1] - margin)).any():
+        return False
+    return not any(((b[0] - margin <= p) & (p <= b[1] + margin)).all() for b in boxes)
+
+
+def random_trajectory(rng: np.random.Generator, room: np.ndarray, boxes: np.ndarray, num_frames: int) -> np.ndarray:
+    """(F, 4, 4) poses: a 1.5-3 m sweep between two free points at eye height, looking at a target that moves too.
+
+    The camera stays 0.3 m from every wall and box; roll up to 8 degrees.
+    """
+    for _ in range(1000):
+        a = np.append(rng.uniform(room[0, :2], room[1, :2]), rng.uniform(1.0, 1.8))
+        b = np.append(rng.uniform(room[0, :2], room[1, :2]), rng.uniform(1.0, 1.8))
+        length = np.linalg.norm(b - a)
+        if not 1.5 <= length <= 3.0:
+            continue
+        path = a + np.linspace(0, 1, num_frames)[:, None] * (b - a)
+        if all(_free(p, room, boxes, 0.3) for p in path):
+            break
+    else:
+        raise ValueError("no free camera path in this layout")
+    side = np.cross(b - a, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    side *= rng.choice([-1.0, 1.0])
+    mid = (a + b) / 2
+    t0 = mid + side * rng.uniform(1.5, 3.0) - (b - a) * rng.uniform(0.1, 0.4)
+    t1 = mid + side * rng.uniform(1.5, 3.0) + (b - a) * rng.uniform(0.1, 0.4)
+    t0[2], t1[2] = rng.uniform(0.2, 1.4, 2)
+    roll = np.deg2rad(rng.uniform(-8, 8))
+    poses = []
+    for k, t in enumerate(np.linspace(0, 1, num_frames)):
+        T = _look_at(path[k], t0 + t * (t1 - t0))
+        c, s_ = np.cos(roll * np.sin(np.pi * t)), np.sin(roll * np.sin(np.pi * t))
+        T[:3, :3] = T[:3, :3] @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+        poses.append(T)
+    return np.stack(poses)
+
+
+def random_photo_scene(
+    seed: int, photos: list[np.ndarray], width: int = 640, height: int = 480, num_frames: int = 40, focal: float | None = None
+) -> Scene:
+    """A room of random size and box layout whose every face carries a crop of a real photograph.
+
+    photos: (H, W, 3) uint8 RGB images (e.g. frames of training scans); each face gets a
+    random crop of a random photo, spanning 0.6-2.5 m. A source of geometry and
+    appearance variety for training; deterministic for a seed and the photos.
+    """
+    if not photos:
+        raise ValueError("random_photo_scene needs at least one photo")
+    rng = np.random.default_rng(seed)
+    f = 0.9 * width if focal is None else float(focal)
+    intr = Intrinsics(f, f, (width - 1) / 2.0, (height - 1) / 2.0, width, height)
+    room = np.array([[0.0, 0.0, 0.0], [rng.uniform(3.0, 6.0), rng.uniform(3.0, 6.0), rng.uniform(2.3, 3.0)]])
+    boxes = _random_boxes(rng, room, int(rng.integers(2, 7)))
+    textures = []
+    for s in range(6 + 6 * len(boxes)):
+        photo = photos[int(rng.integers(len(photos)))]
+        h, w = photo.shape[:2]
+        ch, cw = int(rng.uniform(0.3, 0.8) * h), int(rng.uniform(0.3, 0.8) * w)
+        y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        crop = photo[y0 : y0 + ch, x0 : x0 + cw].astype(np.float64) / 255.0
+        if rng.random() < 0.5:
+            crop = crop[:, ::-1]
+        textures.append(PhotoTexture(crop, rng.uniform(0.6, 2.5), rng.uniform(0, 3, 2), (1.0, 0.85, 0.7)[(s % 6) // 2] * rng.uniform(0.8, 1.15)))
+    poses = random_trajectory(rng, room, boxes, num_frames)
+    scene = Scene(seed, intr, poses, room, boxes, textures, np.zeros((1, 1, 3)))
     rendered = [scene.render(T) for T in scene.poses]
     scene.colors = np.stack([c for c, _ in rendered])
     scene.depths = np.stack([d for _, d in rendered])

@@ -4,24 +4,21 @@
 residuals per word, then normalise in three steps (Arandjelovic & Zisserman,
 "All about VLAD", CVPR 2013): power (signed square root, damps bursty words),
 intra (L2 per word block, so no single word dominates) and a global L2, so two
-VLADs compare by inner product. The dictionary itself is trained elsewhere
-(FAISS k-means in the service); this module only needs its centres.
+VLADs compare by inner product. ``fit_dictionary``: the dictionary, by seeded FAISS
+k-means (FAISS is imported only there).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from lcd import checks
+from lcd.errors import InvalidInput
 
-def _check(descriptors: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    x = np.asarray(descriptors, dtype=np.float32)
-    c = np.asarray(centers, dtype=np.float32)
-    if c.ndim != 2 or len(c) == 0:
-        raise ValueError(f"centers must have shape (C, D) with C >= 1, got {c.shape}")
-    if x.ndim != 2 or x.shape[1] != c.shape[1]:
-        raise ValueError(f"descriptors must have shape (K, {c.shape[1]}), got {x.shape}")
-    if not (np.isfinite(x).all() and np.isfinite(c).all()):
-        raise ValueError("descriptors and centers must be finite")
+
+def _checked(descriptors: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = checks.array(np.asarray(centers), "centers", ("C", "D"))
+    x = checks.array(np.asarray(descriptors), "descriptors", ("K", c.shape[1]), nonempty=False)
     return x, c
 
 
@@ -30,7 +27,7 @@ def assign(descriptors: np.ndarray, centers: np.ndarray) -> np.ndarray:
 
     descriptors: (K, D); centers: (C, D). Returns (K,) int64 in [0, C).
     """
-    x, c = _check(descriptors, centers)
+    x, c = _checked(descriptors, centers)
     d = np.einsum("ij,ij->i", c, c)[None, :] - 2.0 * (x @ c.T)
     return np.argmin(d, axis=1).astype(np.int64)
 
@@ -46,7 +43,7 @@ def vlad(descriptors: np.ndarray, centers: np.ndarray) -> np.ndarray:
         (C * D,) float32, unit L2 norm (word blocks in centre order); words no
         descriptor chose stay zero.
     """
-    x, c = _check(descriptors, centers)
+    x, c = _checked(descriptors, centers)
     if len(x) == 0:
         raise ValueError("vlad needs at least one descriptor")
     words = assign(x, c)
@@ -60,3 +57,19 @@ def vlad(descriptors: np.ndarray, centers: np.ndarray) -> np.ndarray:
     if total > 0:
         v /= total
     return v.astype(np.float32)
+
+
+def fit_dictionary(descriptors: np.ndarray, clusters: int, seed: int, niter: int = 20) -> np.ndarray:
+    """FAISS k-means dictionary.
+
+    descriptors: (K, D) float32 with K >= clusters. Returns (clusters, D) float32.
+    """
+    import faiss  # the server extra; only dictionary fitting needs it
+
+    x = np.ascontiguousarray(descriptors, dtype=np.float32)
+    if len(x) < clusters:
+        raise InvalidInput(f"the VLAD dictionary needs at least {clusters} descriptors, got {len(x)}")
+    # min_points_per_centroid=1: training on a single submap is the documented rule, not a mistake to warn about
+    km = faiss.Kmeans(x.shape[1], clusters, niter=niter, seed=seed, verbose=False, min_points_per_centroid=1)
+    km.train(x)
+    return np.asarray(km.centroids, dtype=np.float32).reshape(clusters, x.shape[1])

@@ -21,6 +21,7 @@ import sys
 
 import uvicorn
 
+from .grpc_api import create_grpc_server
 from .rest import create_app
 from .service import Service
 from .settings import Settings
@@ -37,14 +38,7 @@ class _Uvicorn(uvicorn.Server):
 
 
 def _grpc_server(service: Service, settings: Settings):
-    if not settings.grpc_enabled:
-        return None
-    try:
-        from .grpc_api import create_grpc_server
-    except ImportError as exc:  # the gRPC transport is optional only while it is being written
-        log.warning("gRPC disabled: cannot import lcd.server.grpc_api (%s)", exc)
-        return None
-    return create_grpc_server(service, settings)
+    return create_grpc_server(service, settings) if settings.grpc_enabled else None
 
 
 async def _run_http(http: _Uvicorn) -> int:

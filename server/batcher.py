@@ -45,8 +45,8 @@ from typing import Awaitable, Callable
 
 import numpy as np
 
-from .errors import DeadlineExceeded, Internal, InvalidInput, ServiceError, TooLarge, Unavailable
-from .metrics import Metrics
+from lcd.errors import DeadlineExceeded, Internal, InvalidInput, ServiceError, TooLarge, Unavailable
+from .telemetry import Metrics
 
 log = logging.getLogger("lcd.server")
 

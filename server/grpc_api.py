@@ -36,10 +36,10 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from lcd import arrays
+from lcd.codec import from_struct, from_tensor, to_struct, to_tensor
 from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 
-from .errors import Internal, InvalidInput, ServiceError
+from lcd.errors import Internal, InvalidInput, ServiceError
 
 if TYPE_CHECKING:
     from .service import Service
@@ -51,24 +51,7 @@ SERVICE_NAME = lcd_pb2.DESCRIPTOR.services_by_name["LCD"].full_name  # "lcd.v1.L
 STREAM_WINDOW = 8  # chunks of one DescribePoints stream in flight at once
 
 
-# -- messages <-> numpy -----------------------------------------------------------------
-def to_tensor(array: np.ndarray) -> lcd_pb2.Tensor:
-    """numpy array -> Tensor (little-endian, C order)."""
-    array = np.asarray(array)
-    data = np.ascontiguousarray(array, dtype=array.dtype.newbyteorder("<"))
-    return lcd_pb2.Tensor(dtype=array.dtype.name, shape=list(array.shape), data=data.tobytes())
-
-
-def from_tensor(tensor: lcd_pb2.Tensor, name: str) -> np.ndarray:
-    """Tensor -> numpy array; a malformed one is InvalidInput naming the field."""
-    if not tensor.dtype:
-        raise InvalidInput(f"{name}: missing (a Tensor needs dtype, shape and data)")
-    try:
-        return arrays.from_bytes(tensor.data, tensor.dtype, list(tensor.shape), name)
-    except (arrays.ArrayFormatError, ValueError) as exc:
-        raise InvalidInput(str(exc)) from None
-
-
+# -- messages <-> numpy (the codec is lcd.codec, shared with the SDK) --------------------
 def _image(request, oneof: str, rpc: str):
     """The request's encoded ``image`` bytes (the service decodes them off the event loop) or ``image_array``."""
     which = request.WhichOneof(oneof)
@@ -81,26 +64,30 @@ def _optional(message: Any, field: str) -> Any:
     return getattr(message, field) if message.HasField(field) else None
 
 
-def _metadata(text: str, name: str) -> dict:
-    if not text:
-        return {}
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InvalidInput(f"{name} is not valid JSON ({exc})") from None
-    if not isinstance(value, dict):
-        raise InvalidInput(f"{name} must be a JSON object, got {type(value).__name__}")
-    return value
+def _tensor(message: Any, field: str) -> np.ndarray | None:
+    return from_tensor(getattr(message, field), field) if message.HasField(field) else None
+
+
+def _depth(request) -> Any:
+    which = request.WhichOneof("depth_input")
+    if which == "depth_png":
+        return request.depth_png
+    return from_tensor(request.depth, "depth") if which == "depth" else None
 
 
 def _submap(record: dict) -> lcd_pb2.Submap:
     return lcd_pb2.Submap(
-        id=str(record.get("id", "")),
-        metadata_json=json.dumps(record.get("metadata", {})),
-        num_points=int(record.get("num_points", 0)),
-        num_descriptors=int(record.get("num_descriptors", 0)),
-        info_json=json.dumps(record, default=str),
-    )
+        id=str(record.get("id", "")), metadata=to_struct(record.get("metadata", {})), num_points=int(record.get("num_points", 0)),
+        num_descriptors=int(record.get("num_descriptors", 0)), info=to_struct(json.loads(json.dumps(record, default=str))),
+    )  # fmt: skip
+
+
+def _intrinsics(message: lcd_pb2.Intrinsics) -> dict:
+    """{fx, fy, cx, cy[, width, height]}: a zero width/height means the image's size."""
+    out = {"fx": message.fx, "fy": message.fy, "cx": message.cx, "cy": message.cy}
+    if message.width or message.height:
+        out.update(width=message.width, height=message.height)
+    return out
 
 
 def _deadline(context: grpc.aio.ServicerContext) -> float | None:
@@ -178,24 +165,14 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
             return lcd_pb2.DescribeImageReply(model=self._model, descriptors=to_tensor(descriptors))
         if which is None:
             raise InvalidInput("DescribeImage needs patches, image or image_array")
-        # encoded bytes go to the service as they are: it decodes them off the event loop
-        image = request.image if which == "image" else from_tensor(request.image_array, "image_array")
+        image = _image(request, "input", "DescribeImage")
         if not request.HasField("keypoints"):
             raise InvalidInput("keypoints (K, 2) are required with an image")
-        keypoints = from_tensor(request.keypoints, "keypoints")
-        which_depth = request.WhichOneof("depth_input")
-        depth = None
-        if which_depth == "depth_png":
-            depth = request.depth_png
-        elif which_depth == "depth":
-            depth = from_tensor(request.depth, "depth")
-        kwargs = {}
-        if request.HasField("depth_scale"):
-            kwargs["depth_scale"] = request.depth_scale
-        intrinsics = _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None
         descriptors, valid = await self.service.describe_image(
-            image, keypoints, depth=depth, intrinsics=intrinsics, patch_size=_optional(request, "patch_size"), deadline=deadline, **kwargs
-        )
+            image, from_tensor(request.keypoints, "keypoints"), depth=_depth(request),
+            intrinsics=_intrinsics(request.intrinsics) if request.HasField("intrinsics") else None,
+            patch_size=_optional(request, "patch_size"), depth_scale=_optional(request, "depth_scale"), deadline=deadline,
+        )  # fmt: skip
         return lcd_pb2.DescribeImageReply(model=self._model, descriptors=to_tensor(descriptors), valid=np.asarray(valid, bool).tolist())
 
     async def _describe_chunk(self, request: lcd_pb2.DescribePointsRequest, index: int, deadline: float | None) -> lcd_pb2.DescribePointsReply:
@@ -212,14 +189,13 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
             return lcd_pb2.DescribePointsReply(model=self._model, descriptors=to_tensor(descriptors), index=index)
         if which is None:
             raise InvalidInput("DescribePoints needs patches, cloud or cloud_ply")
-        keypoints = from_tensor(request.keypoints, "keypoints") if request.HasField("keypoints") else None
-        kwargs = {}
-        if request.HasField("radius"):
-            kwargs["radius"] = request.radius
-        descriptors, used = await self.service.describe_cloud(
-            request.cloud_ply if which == "cloud_ply" else from_tensor(request.cloud, "cloud"), keypoints, voxel_size=_optional(request, "voxel_size"), deadline=deadline, **kwargs
-        )
-        return lcd_pb2.DescribePointsReply(model=self._model, descriptors=to_tensor(descriptors), keypoints=to_tensor(used), index=index)
+        cloud = request.cloud_ply if which == "cloud_ply" else from_tensor(request.cloud, "cloud")
+        descriptors, keypoints, valid = await self.service.describe_cloud(
+            cloud, _tensor(request, "keypoints"), voxel_size=_optional(request, "voxel_size"), radius=_optional(request, "radius"),
+            axes=_tensor(request, "axes"), deadline=deadline,
+        )  # fmt: skip
+        return lcd_pb2.DescribePointsReply(model=self._model, descriptors=to_tensor(descriptors), keypoints=to_tensor(keypoints),
+                                           valid=np.asarray(valid, bool).tolist(), index=index)  # fmt: skip
 
     async def DescribePoints(self, request_iterator: AsyncIterator[lcd_pb2.DescribePointsRequest], context) -> AsyncIterator[lcd_pb2.DescribePointsReply]:
         """Up to ``window`` chunks run at once (so the batcher can coalesce them); replies
@@ -273,10 +249,10 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
 
     @_unary
     async def Match(self, request: lcd_pb2.MatchRequest, context) -> lcd_pb2.MatchReply:
-        a = from_tensor(request.a, "a")
-        b = from_tensor(request.b, "b")
-        mutual = request.mutual if request.HasField("mutual") else True
-        matches, distances = await self.service.amatch(a, b, mutual=mutual, ratio=_optional(request, "ratio"), max_distance=_optional(request, "max_distance"))
+        matches, distances = await self.service.amatch(
+            from_tensor(request.a, "a"), from_tensor(request.b, "b"), mutual=_optional(request, "mutual"), ratio=_optional(request, "ratio"),
+            max_distance=_optional(request, "max_distance"), deadline=_deadline(context),
+        )  # fmt: skip
         return lcd_pb2.MatchReply(matches=to_tensor(np.asarray(matches, np.int64)), distances=to_tensor(np.asarray(distances, np.float32)))
 
     @_unary
@@ -287,7 +263,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
     @_unary
     async def AddSubmap(self, request: lcd_pb2.AddSubmapRequest, context) -> lcd_pb2.Submap:
         record = await self.service.add_submap(
-            request.id, from_tensor(request.cloud, "cloud"), _metadata(request.metadata_json, "metadata_json"), deadline=_deadline(context)
+            request.id, from_tensor(request.cloud, "cloud"), from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=_deadline(context)
         )
         return _submap(record)
 
@@ -306,39 +282,29 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
 
     @_unary
     async def SearchSubmaps(self, request: lcd_pb2.SearchSubmapsRequest, context) -> lcd_pb2.SearchSubmapsReply:
-        image = _image(request, "input", "SearchSubmaps")
         hits = await self.service.search_submaps(
-            image, request.k or 5, deadline=_deadline(context), patch_size=_optional(request, "patch_size"), grid_step=_optional(request, "grid_step")
-        )
-        return lcd_pb2.SearchSubmapsReply(
-            hits=[lcd_pb2.SearchHit(id=str(h["id"]), score=float(h["score"]), metadata_json=json.dumps(h.get("metadata", {}))) for h in hits]
-        )
+            _image(request, "input", "SearchSubmaps"), _optional(request, "k"), patch_size=_optional(request, "patch_size"),
+            grid_step=_optional(request, "grid_step"), deadline=_deadline(context),
+        )  # fmt: skip
+        return lcd_pb2.SearchSubmapsReply(hits=[lcd_pb2.SearchHit(id=str(h["id"]), score=float(h["score"]), metadata=to_struct(h.get("metadata", {}))) for h in hits])
 
     @_unary
     async def Localize(self, request: lcd_pb2.LocalizeRequest, context) -> lcd_pb2.LocalizeReply:
-        image = _image(request, "image_input", "Localize")
         which_map = request.WhichOneof("map")
-        submap_id = request.submap_id if which_map == "submap_id" else None
-        cloud = None
-        if which_map == "cloud":
-            cloud = from_tensor(request.cloud, "cloud")
-        elif which_map == "cloud_ply":
-            cloud = request.cloud_ply
-        which_depth = request.WhichOneof("depth_input")
-        depth = request.depth_png if which_depth == "depth_png" else (from_tensor(request.depth, "depth") if which_depth == "depth" else None)
-        kwargs = {"depth_scale": request.depth_scale} if request.HasField("depth_scale") else {}
-        result = await self.service.localize(
-            image, _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None, submap_id=submap_id, cloud=cloud,
+        cloud = {"cloud": lambda: from_tensor(request.cloud, "cloud"), "cloud_ply": lambda: request.cloud_ply}.get(which_map, lambda: None)()
+        loc = await self.service.localize(
+            _image(request, "image_input", "Localize"), _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None,
+            submap_id=request.submap_id if which_map == "submap_id" else None, cloud=cloud, axes=_tensor(request, "axes"),
             max_keypoints=_optional(request, "max_keypoints"), patch_size=_optional(request, "patch_size"), ratio=_optional(request, "ratio"),
-            reprojection_px=_optional(request, "reprojection_px"), depth=depth, deadline=_deadline(context), **kwargs,
-        )
+            reprojection_px=_optional(request, "reprojection_px"), depth=_depth(request), depth_scale=_optional(request, "depth_scale"),
+            deadline=_deadline(context),
+        )  # fmt: skip
         reply = lcd_pb2.LocalizeReply(
-            model=self._model, success=bool(result["success"]), reason=str(result["reason"]),
-            num_keypoints=int(result["num_keypoints"]), num_points=int(result["num_points"]), num_matches=int(result["num_matches"]),
-            num_inliers=int(result["num_inliers"]), uv=to_tensor(result["uv"]), xyz=to_tensor(result["xyz"]), inliers=to_tensor(result["inliers"]),
-        )
-        if result["pose"] is not None:
-            reply.pose.CopyFrom(to_tensor(result["pose"]))
+            model=self._model, success=loc.success, reason=loc.reason, num_keypoints=loc.num_keypoints, num_points=loc.num_points,
+            num_matches=loc.num_matches, num_inliers=loc.num_inliers, uv=to_tensor(loc.uv), xyz=to_tensor(loc.xyz), inliers=to_tensor(loc.inliers),
+        )  # fmt: skip
+        if loc.pose is not None:
+            reply.pose.CopyFrom(to_tensor(loc.pose))
         return reply
 
     @_unary
@@ -350,38 +316,27 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         depth = await self.service.complete_depth(
             image, from_tensor(request.sparse_uv, "sparse_uv"), from_tensor(request.sparse_z, "sparse_z"),
             _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None, grid=_optional(request, "grid"),
-            pose=from_tensor(request.pose, "pose") if request.HasField("pose") else None, deadline=_deadline(context),
-        )
+            pose=_tensor(request, "pose"), deadline=_deadline(context),
+        )  # fmt: skip
         return lcd_pb2.CompleteDepthReply(model=self._model, depth=to_tensor(depth))
 
     @_unary
     async def GetModel(self, request: lcd_pb2.GetModelRequest, context) -> lcd_pb2.ModelCard:
         card = self.service.card
         return lcd_pb2.ModelCard(
-            name=str(card.get("name", "")),
-            descriptor_dim=int(card.get("descriptor_dim", 0)),
-            trained=bool(card.get("trained", False)),
-            card_json=json.dumps(card, default=str),
-        )
-
-
-def _intrinsics(message: lcd_pb2.Intrinsics) -> dict:
-    """{fx, fy, cx, cy[, width, height]}: a zero width/height means the image's size."""
-    out = {"fx": message.fx, "fy": message.fy, "cx": message.cx, "cy": message.cy}
-    if message.width or message.height:
-        out.update(width=message.width, height=message.height)
-    return out
+            name=str(card.get("name", "")), descriptor_dim=int(card.get("descriptor_dim", 0)), trained=bool(card.get("trained", False)),
+            card=to_struct(json.loads(json.dumps(card, default=str))),
+        )  # fmt: skip
 
 
 # -- the server -------------------------------------------------------------------------
 class GrpcServer:
     """A bound (not yet started) ``grpc.aio.Server`` with its health servicer; see the module docstring."""
 
-    def __init__(self, server: grpc.aio.Server, health_servicer: health.aio.HealthServicer, port: int, servicer: LCDServicer):
+    def __init__(self, server: grpc.aio.Server, health_servicer: health.aio.HealthServicer, port: int):
         self.server = server
         self.health = health_servicer
         self.port = port
-        self.servicer = servicer
         self.serving = False
 
     async def start(self) -> None:
@@ -400,9 +355,6 @@ class GrpcServer:
         self.serving = False
         await self.health.enter_graceful_shutdown()
         await self.server.stop(grace)
-
-    async def wait_for_termination(self, timeout: float | None = None) -> bool:
-        return await self.server.wait_for_termination(timeout)
 
 
 def _address(host: str, port: int) -> str:
@@ -429,7 +381,7 @@ def create_grpc_server(service: "Service", settings: "Settings") -> GrpcServer:
         # fail loudly on a taken port instead of sharing it with another process
         ("grpc.so_reuseport", 0),
     ]
-    server = grpc.aio.server(options=options)
+    server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs)
     servicer = LCDServicer(service)
     lcd_pb2_grpc.add_LCDServicer_to_server(servicer, server)
     health_servicer = health.aio.HealthServicer()
@@ -442,4 +394,4 @@ def create_grpc_server(service: "Service", settings: "Settings") -> GrpcServer:
         raise RuntimeError(f"cannot bind gRPC to {address}: {exc}") from None
     if port == 0:
         raise RuntimeError(f"cannot bind gRPC to {address}")
-    return GrpcServer(server, health_servicer, port, servicer)
+    return GrpcServer(server, health_servicer, port)

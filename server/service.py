@@ -2,51 +2,38 @@
 
 Data flow::
 
-    image or cloud -> patch extraction (lcd.patches, prep thread)
-                   -> micro-batcher (one per graph, asyncio)
+    image or cloud -> checks (lcd.checks, limits) -> pipeline on a prep thread
+                   (lcd.describe / lcd.localize / lcd.depth: patch extraction, matching)
+                   -> encode(graph, rows) -> micro-batcher (one per graph, asyncio)
                    -> ONNX session (one compute thread) -> unit descriptors
-                   -> matching (lcd.matching) / VLAD + FAISS (submaps) -> response
+                   -> VLAD + FAISS (the submap store) -> response
 
-Every public method validates its inputs (shape, dtype, NaN/Inf, empty, ranges)
-and raises :class:`~lcd.server.errors.InvalidInput` with a message saying what was
-wrong, so both transports give the same answers. ``deadline`` is an absolute
-``time.monotonic()`` time or None (``settings.default_timeout_s`` from now).
+The pipelines are domain functions (numpy in, numpy out, an ``encode`` callable);
+this class owns only what a service owns: deadlines, limits, the batchers, the prep
+executor, the submap store and the life cycle. Every argument left None takes its
+default from the settings (or the bundle: the cube radius is the model's own).
 
-Threads: the event loop parses and validates; CPU-heavy preparation (image
-decoding, KD-tree patch extraction, matching) runs on one *prep* thread; ONNX
-inference and FAISS run on the engine's one *compute* thread.
+Threads: the event loop parses and checks; preparation (decoding, patch extraction,
+matching, the pipelines) runs on ``settings.prep_threads`` prep threads, at most
+``settings.max_prep_queue`` jobs at once (503 beyond); ONNX inference and FAISS run
+on the engine's one compute thread. A pipeline's ``encode`` submits to the batchers
+from its prep thread (:class:`_Job`), so cutting chunk k + 1 overlaps encoding chunk
+k. Each job checks its deadline and its caller's cancellation before every chunk; a
+caller that goes away (REST disconnect, gRPC cancel) drops its queued rows.
 
-API (all arrays numpy; ``deadline`` last, optional)::
-
-    await start(); await stop(timeout=None); ready; draining; card; model_name
-    await describe_image_patches(patches (N,64,64,3) uint8|float32) -> (N,D)
-    await describe_image(image (H,W,3) uint8 | PNG/JPEG bytes, keypoints (K,2), depth=None,
-                         intrinsics=None, patch_size=None, deadline=None, depth_scale=1000.0)
-                         -> (descriptors (K,D), valid (K,) bool)
-    await describe_point_patches(patches (N,1024,6)) -> (N,D)
-    await describe_cloud(cloud (M,6) | PLY bytes, keypoints (K,3)=None, voxel_size=None, radius=None)
-                         -> (descriptors (L,D), keypoints (L,3))
-    match(a (N,D), b (M,D), mutual=True, ratio=None, max_distance=None) -> (matches (L,2), distances (L,))
-    await amatch(...same..., deadline=None)            # on the prep thread
-    await reconstruct(descriptors (N,D), "image" | "points") -> (N,64,64,3) | (N,1024,6)
-    await add_submap(id, cloud (M,6), metadata=None) -> record
-    list_submaps() -> [record]; get_submap(id) -> record; await delete_submap(id)
-    await search_submaps(image (H,W,3) uint8 | bytes, k=5, patch_size=None, grid_step=None)
-                         -> [{"id", "score", "metadata"}]
-    await localize(image, intrinsics, submap_id=None | cloud=None (M,6) | PLY, max_keypoints=None,
-                   patch_size=None, ratio=None, reprojection_px=None, depth=None, depth_scale=1000.0)
-                   -> {"success", "reason", "pose" (4,4) | None, "num_inliers", "uv", "xyz", "inliers", ...}
-    await complete_depth(image, sparse_uv (S,2), sparse_z (S,), intrinsics, grid=None, pose=None) -> (H,W) float32
+``deadline`` is an absolute ``time.monotonic()`` time or None (``default_timeout_s``
+from now); a deadline error says how long the request took and where the time went.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import logging
-import math
+import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import partial
 from typing import Any, Callable, TypeVar
 
@@ -54,209 +41,99 @@ import cv2
 import faiss
 import numpy as np
 
-from lcd.geometry import Intrinsics
+from lcd import DEPTH_SCALE, checks, codec
+from lcd.bundle import Bundle, ModelSpec, load_bundle
+from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
+from lcd.depth import complete_depth
+from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, ServiceError, TooLarge, Unavailable
+from lcd.localize import ImageLocalization, localize_image
+from lcd.matching import match_descriptors
 
 from .batcher import Batcher
-from .bundle import Bundle, load_bundle
 from .engine import Engine
-from .errors import DeadlineExceeded, InvalidInput, TooLarge, Unavailable
-from .metrics import Metrics
 from .settings import Settings
 from .submaps import MAX_METADATA_BYTES, SubmapStore, check_id
+from .telemetry import Metrics
 
 log = logging.getLogger("lcd.server")
 T = TypeVar("T")
 
-CLOUD_CHUNK = 1024  # keypoints extracted and submitted at a time (bounds memory: 1024 x 24 KiB)
+Image = np.ndarray | bytes  # (H, W, 3) uint8 RGB or encoded PNG / JPEG
 
 
-# --------------------------------------------------------------------------- decoding helpers
-def decode_image(data: bytes) -> np.ndarray:
-    """Encoded PNG/JPEG bytes -> (H, W, 3) uint8 RGB. Raises InvalidInput."""
-    if not data:
-        raise InvalidInput("image: the upload is empty")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InvalidInput(f"image: {len(data)} bytes are not a PNG or JPEG image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+class _TimedFuture:
+    """A batcher future seen from a prep thread; ``result()`` adds its blocking time to the job's."""
 
+    __slots__ = ("future", "job")
 
-def decode_depth_png(data: bytes, depth_scale: float) -> np.ndarray:
-    """16-bit PNG bytes (raw units) -> (H, W) float32 metres = raw / depth_scale. Raises InvalidInput."""
-    if not data:
-        raise InvalidInput("depth: the upload is empty")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InvalidInput(f"depth: {len(data)} bytes are not a PNG image")
-    if img.ndim != 2 or img.dtype != np.uint16:
-        raise InvalidInput(f"depth must be a single-channel 16-bit PNG, got {img.dtype} with shape {img.shape}")
-    return _depth_metres(img, depth_scale)
+    def __init__(self, future: Future, job: "_Job"):
+        self.future, self.job = future, job
 
-
-def _depth_metres(depth: np.ndarray, depth_scale: float) -> np.ndarray:
-    if not (isinstance(depth_scale, (int, float)) and math.isfinite(depth_scale) and depth_scale > 0):
-        raise InvalidInput(f"depth_scale must be a finite number > 0 (raw units per metre, e.g. 1000), got {depth_scale!r}")
-    return (depth.astype(np.float32) / np.float32(depth_scale)).astype(np.float32)
-
-
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
-}
-
-
-def decode_ply(data: bytes) -> np.ndarray:
-    """PLY bytes (ascii or binary; vertex x, y, z and optional red, green, blue) -> (M, 6) float32.
-
-    Colours: integer properties are divided by 255, float ones kept (must be in [0, 1]);
-    without colour the cloud is grey (0.5). The vertex element must come first in
-    binary files; other elements (faces) are ignored. Raises InvalidInput.
-    """
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise InvalidInput("cloud: not a PLY file (no 'ply' magic / 'end_header')")
-    body_start = data.index(b"\n", end) + 1 if b"\n" in data[end:] else len(data)
-    header = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt, count, props, element, first = None, None, [], None, None
-    for line in header:
-        parts = line.split()
-        if not parts or parts[0] in ("comment", "obj_info", "ply"):
-            continue
-        if parts[0] == "format" and len(parts) >= 2:
-            fmt = parts[1]
-        elif parts[0] == "element" and len(parts) == 3:
-            element = parts[1]
-            first = first or element
-            if element == "vertex":
-                count = int(parts[2]) if parts[2].isdigit() else None
-        elif parts[0] == "property" and element == "vertex":
-            if len(parts) != 3 or parts[1] == "list" or parts[1] not in _PLY_TYPES:
-                raise InvalidInput(f"cloud: unsupported PLY vertex property {line.strip()!r}")
-            props.append((parts[2], _PLY_TYPES[parts[1]]))
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise InvalidInput(f"cloud: unsupported PLY format {fmt!r}")
-    if count is None:
-        raise InvalidInput("cloud: PLY has no 'element vertex N'")
-    names = [n for n, _ in props]
-    if not {"x", "y", "z"} <= set(names):
-        raise InvalidInput(f"cloud: PLY vertices need x, y, z properties, got {names}")
-    body = data[body_start:]
-    if fmt == "ascii":
-        rows = body.decode("ascii", errors="replace").split("\n")[:count]
+    def result(self):
+        t0 = time.monotonic()
         try:
-            table = np.array([r.split()[: len(props)] for r in rows], dtype=np.float64)
-        except ValueError:
-            raise InvalidInput("cloud: PLY ascii vertex rows are not numbers") from None
-        if table.shape != (count, len(props)):
-            raise InvalidInput(f"cloud: PLY declares {count} vertices with {len(props)} properties, the body has {table.shape}")
-        cols = {n: table[:, i] for i, n in enumerate(names)}
-        kinds = {n: t for n, t in props}
-    else:
-        if first != "vertex":
-            raise InvalidInput("cloud: binary PLY must list the vertex element first")
-        order = "<" if fmt == "binary_little_endian" else ">"
-        dt = np.dtype([(n, order + t) for n, t in props])
-        if len(body) < dt.itemsize * count:
-            raise InvalidInput(f"cloud: PLY body has {len(body)} bytes, {count} vertices need {dt.itemsize * count}")
-        rec = np.frombuffer(body, dtype=dt, count=count)
-        cols = {n: rec[n].astype(np.float64) for n in names}
-        kinds = {n: t for n, t in props}
-    xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=1)
-    if {"red", "green", "blue"} <= set(names):
-        rgb = np.stack([cols["red"], cols["green"], cols["blue"]], axis=1)
-        if kinds["red"][0] in "iu":
-            rgb = rgb / 255.0
-    else:
-        rgb = np.full((count, 3), 0.5)
-    return np.concatenate([xyz, rgb], axis=1).astype(np.float32)
+            return self.future.result()
+        finally:
+            self.job.waited += time.monotonic() - t0
+
+    def cancel(self) -> bool:
+        return self.future.cancel()
 
 
-def intrinsics_from(value: Any, width: int, height: int) -> Intrinsics:
-    """Intrinsics from an object {fx, fy, cx, cy[, width, height]}, a list [fx, fy, cx, cy] or a 3x3 matrix.
+class _Job:
+    """One request's preparation work: its deadline, its cancellation, and where its time goes.
 
-    width/height default to the image's. Raises InvalidInput.
+    Called as ``encode(graph, rows)`` (blocking) or ``encode.submit(graph, rows)`` from a
+    prep thread: each call first checks the deadline and the cancellation, then submits
+    the rows to the graph's batcher on the event loop.
     """
-    if isinstance(value, Intrinsics):
-        return value
-    try:
-        if isinstance(value, dict):
-            unknown = set(value) - {"fx", "fy", "cx", "cy", "width", "height"}
-            if unknown:
-                raise InvalidInput(f"intrinsics: unknown fields {sorted(unknown)}; expected fx, fy, cx, cy (width, height)")
-            return Intrinsics(float(value["fx"]), float(value["fy"]), float(value["cx"]), float(value["cy"]), int(value.get("width", width)), int(value.get("height", height)))
-        arr = np.asarray(value, dtype=np.float64)
-        if arr.shape == (4,):
-            return Intrinsics(*map(float, arr), width, height)
-        if arr.shape == (3, 3):
-            return Intrinsics.from_matrix(arr, width, height)
-    except InvalidInput:
-        raise
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InvalidInput(f"intrinsics: {exc}") from None
-    raise InvalidInput("intrinsics must be {fx, fy, cx, cy}, [fx, fy, cx, cy] or a 3x3 matrix")
+
+    def __init__(self, service: "Service", loop: asyncio.AbstractEventLoop, deadline: float, t0: float):
+        self.service, self.loop, self.deadline, self.t0 = service, loop, deadline, t0
+        self.cancelled = threading.Event()
+        self.futures: set[Future] = set()
+        self.started: float | None = None
+        self.waited = 0.0  # seconds blocked on the batchers
+        self.rows = 0
+
+    def check(self, what: str = "") -> None:
+        if self.cancelled.is_set():
+            raise Cancelled("the caller went away")
+        if time.monotonic() >= self.deadline:
+            raise DeadlineExceeded(self.expired(what or "while preparing"))
+
+    def expired(self, what: str) -> str:
+        now = time.monotonic()
+        start = self.started or now
+        return (
+            f"deadline of {self.deadline - self.t0:.3g} s exceeded {what}, after {now - self.t0:.3f} s in all: "
+            f"{start - self.t0:.3f} s waiting for a prep thread, {max(0.0, now - start - self.waited):.3f} s preparing "
+            f"(decoding, patch extraction, matching), {self.waited:.3f} s waiting for inference of {self.rows} patches"
+        )
+
+    def submit(self, graph: str, rows: np.ndarray) -> _TimedFuture:
+        self.check(f"before {len(rows)} {graph} patches were queued")
+        self.rows += len(rows)
+        future = asyncio.run_coroutine_threadsafe(self.service.batchers[graph].submit(rows, self.deadline), self.loop)
+        self.futures.add(future)
+        future.add_done_callback(self.futures.discard)
+        return _TimedFuture(future, self)
+
+    def __call__(self, graph: str, rows: np.ndarray) -> np.ndarray:
+        return self.submit(graph, rows).result()
+
+    def cancel(self) -> None:
+        self.cancelled.set()
+        for future in list(self.futures):
+            future.cancel()
 
 
-# --------------------------------------------------------------------------- validation helpers
-def _array(x: Any, name: str) -> np.ndarray:
-    if not isinstance(x, np.ndarray):
-        raise InvalidInput(f"{name} must be an array, got {type(x).__name__}")
-    return x
-
-
-def _shape_str(shape: tuple) -> str:
-    return "(" + ", ".join(str(s) for s in shape) + ")"
-
-
-def _check_shape(x: np.ndarray, expected: tuple, name: str) -> None:
-    """expected: ints or names (str) for free dimensions."""
-    ok = x.ndim == len(expected) and all(isinstance(e, str) or e == s for e, s in zip(expected, x.shape))
-    if not ok:
-        raise InvalidInput(f"{name} must have shape {_shape_str(expected)}, got {_shape_str(x.shape)}")
-
-
-def _float_array(x: np.ndarray, name: str) -> np.ndarray:
-    if x.dtype.kind not in "fiu" or x.dtype == np.bool_:
-        raise InvalidInput(f"{name} must be a float array, got dtype {x.dtype}")
-    x = x.astype(np.float32, copy=False)
-    if not np.isfinite(x).all():
-        raise InvalidInput(f"{name} contains NaN or Inf")
-    return x
-
-
-def _nonempty(x: np.ndarray, name: str) -> None:
-    if x.size == 0 or len(x) == 0:
-        raise InvalidInput(f"{name} is empty (shape {_shape_str(x.shape)})")
-
-
-def _positive(value: Any, name: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise InvalidInput(f"{name} must be a finite number > 0, got {value!r}")
-    return float(value)
-
-
-def _int_in(value: Any, name: str, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
-        raise InvalidInput(f"{name} must be an integer in [{lo}, {hi}], got {value!r}")
-    return int(value)
-
-
-def _rotation_cw(pose: Any) -> np.ndarray:
-    """R_cw (3, 3) of a (4, 4) rigid camera-to-world pose: the transpose of its rotation. Raises InvalidInput."""
-    pose = _float_array(_array(pose, "pose"), "pose").astype(np.float64)
-    _check_shape(pose, (4, 4), "pose")
-    R = pose[:3, :3]
-    if np.abs(pose[3] - [0, 0, 0, 1]).max() > 1e-6 or np.abs(R.T @ R - np.eye(3)).max() > 1e-3 or np.linalg.det(R) <= 0:
-        raise InvalidInput("pose must be a rigid 4x4 camera-to-world transform (orthonormal rotation, det +1, last row 0 0 0 1)")
-    return R.T.copy()
-
-
-# --------------------------------------------------------------------------- the service
 class Service:
     """The model, its batchers and the submap store, shared by REST and gRPC.
 
-    Life cycle: ``await start()`` (load + verify the bundle, create sessions, warm
-    up, open the store; ``ready`` becomes True), then the methods below, then
-    ``await stop()`` (refuse new work, drain queued work, close).
+    Life cycle: ``await start()`` (load + verify the bundle, create sessions, warm up,
+    open the store; ``ready`` becomes True), then the methods below, then ``await
+    stop()`` (refuse new work, drain queued work, close).
     """
 
     def __init__(self, settings: Settings, metrics: Metrics | None = None):
@@ -265,10 +142,12 @@ class Service:
         self.ready = False
         self.draining = False
         self.bundle: Bundle | None = None
+        self.spec: ModelSpec | None = None
         self.engine: Engine | None = None
         self.store: SubmapStore | None = None
         self.batchers: dict[str, Batcher] = {}
-        self._prep = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lcd-prep")
+        self._prep = ThreadPoolExecutor(max_workers=settings.prep_threads, thread_name_prefix="lcd-prep")
+        self._prep_jobs = 0
         self._store_lock: asyncio.Lock | None = None
 
     # -- life cycle --------------------------------------------------------------------
@@ -276,13 +155,14 @@ class Service:
         """Load the model and the store (off the event loop), start the batchers, warm up."""
         s = self.settings
         faiss.omp_set_num_threads(s.faiss_threads)
-        cv2.setNumThreads(1)  # OpenCV runs on the prep thread only; no extra pool
+        cv2.setNumThreads(1)  # OpenCV runs on the prep threads; no extra pool
         t0 = time.monotonic()
         self.bundle, self.engine, self.store = await asyncio.to_thread(self._load)
+        self.spec = self.bundle.spec
         self._store_lock = asyncio.Lock()
         for name in self.engine.sessions:
             b = Batcher(name, partial(self.engine.arun, name), s.batch_size_for(name), s.max_queue_delay_s, s.max_queue_size, self.metrics, s.retry_after_s,
-                        dispatch_when_idle=s.dispatch_when_idle, max_in_flight=s.max_batches_in_flight)
+                        dispatch_when_idle=s.dispatch_when_idle, max_in_flight=s.max_batches_in_flight)  # fmt: skip
             b.start()
             self.batchers[name] = b
         self.metrics.submaps.set(len(self.store))
@@ -302,7 +182,7 @@ class Service:
         store = SubmapStore(
             s.data_dir, bundle.descriptor_dim, model_id, s.vlad_clusters, s.seed,
             ivf_threshold=s.submap_ivf_threshold, pca_dim=s.submap_pca_dim, nprobe=s.submap_nprobe,
-        )
+        )  # fmt: skip
         return bundle, engine, store
 
     async def stop(self, timeout: float | None = None) -> None:
@@ -326,7 +206,7 @@ class Service:
     def model_name(self) -> str:
         return self.bundle.name if self.bundle else ""
 
-    # -- helpers -----------------------------------------------------------------------
+    # -- deadlines, limits, the prep executor ------------------------------------------
     def _check_ready(self) -> None:
         if self.draining:
             raise Unavailable("the server is shutting down", self.settings.retry_after_s)
@@ -347,274 +227,199 @@ class Service:
             raise DeadlineExceeded("deadline exceeded before the request started")
         return d
 
-    async def _prep_run(self, fn: Callable[..., T], *args) -> T:
-        """Run CPU-heavy preparation on the prep thread; library ValueErrors become InvalidInput."""
+    def limit(self, value: int | float, cap: int | float, what: str, setting: str, note: str = "") -> None:
+        """TooLarge (413 / RESOURCE_EXHAUSTED) naming the setting when ``value`` exceeds ``cap``."""
+        if value > cap:
+            self.metrics.limit_rejections.labels(setting).inc()
+            raise TooLarge(f"{what}: over the limit of {cap:g}{note} (setting {setting}, environment LCD_{setting.upper()})")
+
+    async def _prep_run(self, fn: Callable[..., T], *args, job: _Job | None = None, **kwargs) -> T:
+        """Run ``fn`` on a prep thread; refused with 503 when ``max_prep_queue`` jobs are queued or running."""
+        if self._prep_jobs >= self.settings.max_prep_queue:
+            self.metrics.limit_rejections.labels("max_prep_queue").inc()
+            raise Unavailable(f"the preparation queue is full ({self._prep_jobs} jobs); retry later", self.settings.retry_after_s)
+        self._prep_jobs += 1
+        self.metrics.prep_queue.set(self._prep_jobs)
+
+        def run() -> T:
+            if job is not None:
+                job.started = time.monotonic()
+                job.check("while waiting for a prep thread")
+            return fn(*args, **kwargs)
+
         try:
-            return await asyncio.get_running_loop().run_in_executor(self._prep, fn, *args)
-        except InvalidInput:
+            return await asyncio.get_running_loop().run_in_executor(self._prep, run)
+        except asyncio.CancelledError:
+            if job is not None:
+                job.cancel()
             raise
-        except ValueError as exc:
+        except ServiceError:
+            raise
+        except ValueError as exc:  # a library's own check
             raise InvalidInput(str(exc)) from None
+        finally:
+            self._prep_jobs -= 1
+            self.metrics.prep_queue.set(self._prep_jobs)
 
-    def _cap(self, n: int, what: str) -> None:
-        if n > self.settings.max_queue_size:
-            raise TooLarge(f"{n} {what} exceed the limit of {self.settings.max_queue_size} per request")
+    async def _pipeline(self, deadline: float, fn: Callable[..., T], *args, spec: ModelSpec | None = None, **kwargs) -> T:
+        """``fn(encode, spec, *args, **kwargs)`` on a prep thread, ``encode`` bridged into the batchers."""
+        job = _Job(self, asyncio.get_running_loop(), deadline, time.monotonic())
+        try:
+            return await self._prep_run(fn, job, spec or self.spec, *args, job=job, **kwargs)
+        except DeadlineExceeded as exc:
+            if "in all" not in exc.message:  # the batcher's own message: say where the whole request's time went
+                exc.message = job.expired("in the inference queue") + f" ({exc.message})"
+                exc.args = (exc.message,)
+            raise
 
-    def _check_image_patches(self, patches: np.ndarray) -> np.ndarray:
-        p = self.bundle.patch_size
-        patches = _array(patches, "patches")
-        _check_shape(patches, ("N", p, p, 3), "patches")
-        _nonempty(patches, "patches")
-        if patches.dtype == np.uint8:
-            return patches.astype(np.float32) * np.float32(1.0 / 255.0)
-        if patches.dtype.kind != "f":
-            raise InvalidInput(f"patches must be uint8, or float32 in [0, 1]; got dtype {patches.dtype}")
-        patches = _float_array(patches, "patches")
-        lo, hi = float(patches.min()), float(patches.max())
-        if lo < 0.0 or hi > 1.0:
-            raise InvalidInput(f"float patches must lie in [0, 1], got values in [{lo:.4g}, {hi:.4g}] (uint8 data? send dtype uint8)")
-        return patches
+    async def _encode(self, graph: str, rows: np.ndarray, deadline: float) -> np.ndarray:
+        return await self.batchers[graph].submit(rows, deadline)
 
-    def _check_image(self, image: np.ndarray) -> np.ndarray:
-        image = _array(image, "image")
-        if image.ndim != 3 or image.shape[2] != 3:
-            raise InvalidInput(f"image must have shape (H, W, 3) RGB, got {_shape_str(image.shape)}")
-        _nonempty(image, "image")
-        if image.dtype != np.uint8:
-            raise InvalidInput(f"image must be uint8 RGB, got dtype {image.dtype}")
+    # -- inputs ------------------------------------------------------------------------
+    async def _image(self, image: Image, name: str = "image") -> np.ndarray:
+        if isinstance(image, (bytes, bytearray, memoryview)):
+            return await self._prep_run(codec.decode_image, bytes(image), name, self.settings.max_image_pixels)
+        image = checks.image(image, name)
+        self.limit(image.shape[0] * image.shape[1], self.settings.max_image_pixels, f"{name}: {image.shape[1]}x{image.shape[0]} pixels", "max_image_pixels")
         return image
 
-    async def _image(self, image: np.ndarray | bytes) -> np.ndarray:
-        if isinstance(image, (bytes, bytearray, memoryview)):
-            image = await self._prep_run(decode_image, bytes(image))
-        return self._check_image(image)
-
-    async def _depth_image(self, depth: np.ndarray | bytes, h: int, w: int, depth_scale: float) -> np.ndarray:
+    async def _depth(self, depth: np.ndarray | bytes, h: int, w: int, depth_scale: float | None) -> np.ndarray:
         """(H, W) float32 metres from an array (metres, or uint16 / depth_scale) or 16-bit PNG bytes."""
+        scale = DEPTH_SCALE if depth_scale is None else depth_scale
         if isinstance(depth, (bytes, bytearray, memoryview)):
-            depth = await self._prep_run(decode_depth_png, bytes(depth), depth_scale)
-        depth = _array(depth, "depth")
+            depth = await self._prep_run(codec.decode_depth_png, bytes(depth), scale, "depth", self.settings.max_image_pixels)
+        depth = checks.array(depth, "depth", dtype=None)
         if depth.dtype == np.uint16:
-            depth = _depth_metres(depth, depth_scale)
-        depth = _float_array(depth, "depth")
-        if depth.shape != (h, w):
-            raise InvalidInput(f"depth must have the image's shape ({h}, {w}), got {_shape_str(depth.shape)}")
+            depth = codec.depth_metres(depth, scale)
+        depth = checks.array(depth, "depth", (h, w))
         return depth
 
-    async def _encode(self, name: str, rows: np.ndarray, deadline: float) -> np.ndarray:
-        return await self.batchers[name].submit(rows, deadline)
+    async def _cloud(self, cloud: np.ndarray | bytes, name: str = "cloud") -> np.ndarray:
+        if isinstance(cloud, (bytes, bytearray, memoryview)):
+            cloud = await self._prep_run(codec.decode_ply, bytes(cloud), name, self.settings.max_cloud_points)
+        cloud = checks.cloud(cloud, name, dtype="float")
+        self.limit(len(cloud), self.settings.max_cloud_points, f"{name}: {len(cloud)} points", "max_cloud_points")
+        return cloud
+
+    def _keypoints(self, keypoints: Any, cols: int) -> np.ndarray:
+        keypoints = checks.array(keypoints, "keypoints", ("K", cols))
+        self.limit(len(keypoints), self.settings.max_keypoints, f"{len(keypoints)} keypoints", "max_keypoints")
+        return keypoints
+
+    def _radius_spec(self, radius: float | None) -> ModelSpec:
+        if radius is None:
+            return self.spec
+        r = checks.positive(radius, "radius")
+        f = self.settings.max_radius_factor
+        self.limit(r, f * self.spec.radius, f"radius {r:g} m", "max_radius_factor", f" m, {f:g} x the model's radius of {self.spec.radius:g} m")
+        return dataclasses.replace(self.spec, radius=r)
 
     # -- 2D ----------------------------------------------------------------------------
     async def describe_image_patches(self, patches: np.ndarray, deadline: float | None = None) -> np.ndarray:
-        """Descriptors of image patches.
-
-        patches: (N, 64, 64, 3) uint8, or float32 in [0, 1] (RGB, NHWC).
-        Returns (N, D) float32 unit descriptors.
-        """
+        """Descriptors of image patches: (N, P, P, 3) uint8, or float32 in [0, 1] -> (N, D) float32."""
         d = self._begin(deadline)
-        patches = self._check_image_patches(patches)
-        self._cap(len(patches), "patches")
+        p = self.spec.patch_size
+        patches = checks.array(patches, "patches", ("N", p, p, 3), dtype=None)
+        if patches.dtype == np.uint8:
+            patches = patches.astype(np.float32) * np.float32(1.0 / 255.0)
+        else:
+            if patches.dtype.kind != "f":
+                raise InvalidInput(f"patches must be uint8, or float32 in [0, 1]; got dtype {patches.dtype}")
+            patches = checks.array(patches, "patches", lo=0.0, hi=1.0)
+        self.limit(len(patches), self.settings.max_keypoints, f"{len(patches)} patches", "max_keypoints")
         return await self._encode("patch_encoder", patches, d)
 
     async def describe_image(
-        self,
-        image: np.ndarray | bytes,
-        keypoints: np.ndarray,
-        depth: np.ndarray | bytes | None = None,
-        intrinsics: Intrinsics | dict | list | None = None,
-        patch_size: int | None = None,
-        deadline: float | None = None,
-        depth_scale: float = 1000.0,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Descriptors of patches around image keypoints.
+        self, image: Image, keypoints: np.ndarray, depth: np.ndarray | bytes | None = None, intrinsics: Any = None,
+        patch_size: int | None = None, depth_scale: float | None = None, deadline: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Descriptors of patches around image keypoints (:func:`lcd.describe.describe_image`).
 
-        Args:
-            image: (H, W, 3) uint8 RGB, or encoded PNG/JPEG bytes.
-            keypoints: (K, 2) pixel (x, y) = (column, row).
-            depth: (H, W) float32 metres (0 = no depth), (H, W) uint16 raw units
-                (/ depth_scale), or 16-bit PNG bytes; needs intrinsics. The patch
-                footprint is the 0.15 m cube projected at each keypoint's depth.
-            intrinsics: pinhole camera of the depth (see :func:`intrinsics_from`).
-            patch_size: footprint side in pixels, instead of depth.
-        Returns:
-            descriptors (K, D) float32 (zero rows where invalid) and valid (K,) bool
-            (False where the footprint leaves the image or the depth is missing).
+        image: (H, W, 3) uint8 RGB or PNG/JPEG bytes; keypoints: (K, 2) pixel (x, y); the
+        footprint: ``depth`` ((H, W) float32 metres, uint16 raw / depth_scale, or 16-bit PNG)
+        with ``intrinsics``, or ``patch_size`` pixels.
+        Returns descriptors (K, D) float32 (zero rows where invalid) and valid (K,) bool.
         """
         d = self._begin(deadline)
-        return await self._describe_image(d, image, keypoints, depth, intrinsics, patch_size, depth_scale)
-
-    async def _describe_image(self, d: float, image, keypoints, depth, intrinsics, patch_size, depth_scale) -> tuple[np.ndarray, np.ndarray]:
+        keypoints = self._keypoints(keypoints, 2)
+        checks.exactly_one(depth=depth, patch_size=patch_size)
+        if patch_size is not None:
+            checks.integer(patch_size, "patch_size", 1, self.settings.max_patch_px)
         image = await self._image(image)
         h, w = image.shape[:2]
-        keypoints = _float_array(_array(keypoints, "keypoints"), "keypoints")
-        _check_shape(keypoints, ("K", 2), "keypoints")
-        _nonempty(keypoints, "keypoints")
-        self._cap(len(keypoints), "keypoints")
-        if (depth is None) == (patch_size is None):
-            raise InvalidInput("give either depth (with intrinsics) or patch_size to set the patch footprint")
-        kp_depth = intr = None
+        intr = None
         if depth is not None:
-            if intrinsics is None:
+            intr = codec.intrinsics(intrinsics, w, h) if intrinsics is not None else None
+            if intr is None:
                 raise InvalidInput("depth needs intrinsics (fx, fy, cx, cy)")
-            intr = intrinsics_from(intrinsics, w, h)
-            depth = await self._depth_image(depth, h, w, depth_scale)
-            # nearest pixel's depth; keypoints off the image get NaN (-> invalid)
-            u = np.floor(keypoints[:, 0] + 0.5).astype(np.int64)
-            v = np.floor(keypoints[:, 1] + 0.5).astype(np.int64)
-            inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-            kp_depth = np.full(len(keypoints), np.nan)
-            kp_depth[inside] = depth[v[inside], u[inside]]
-        else:
-            if isinstance(patch_size, bool) or not isinstance(patch_size, (int, np.integer)) or patch_size < 1:
-                raise InvalidInput(f"patch_size must be an integer number of pixels >= 1, got {patch_size!r}")
-        from lcd.patches import image_patches  # numpy/OpenCV domain code
-
-        patches, valid = await self._prep_run(
-            partial(image_patches, image, keypoints, kp_depth, intr, patch_size, radius=self.settings.radius, out_size=self.bundle.patch_size)
-        )
-        out = np.zeros((len(keypoints), self.bundle.descriptor_dim), np.float32)
-        if valid.any():
-            out[valid] = await self._encode("patch_encoder", patches[valid], d)
-        return out, valid
+            depth = await self._depth(depth, h, w, depth_scale)
+        return await self._pipeline(d, describe_image, image, keypoints, depth=depth, intrinsics=intr, patch_size=patch_size)
 
     # -- 3D ----------------------------------------------------------------------------
     async def describe_point_patches(self, patches: np.ndarray, deadline: float | None = None) -> np.ndarray:
-        """Descriptors of point patches.
-
-        patches: (N, 1024, 6) float32: xyz normalised by the radius (in [-1, 1]), rgb in [0, 1].
-        Returns (N, D) float32 unit descriptors.
-        """
+        """Descriptors of point patches (N, NP, 6) float32 (xyz / radius in [-1, 1], rgb in [0, 1]) -> (N, D)."""
         d = self._begin(deadline)
-        patches = _array(patches, "patches")
-        _check_shape(patches, ("N", self.bundle.num_points, 6), "patches")
-        _nonempty(patches, "patches")
-        patches = _float_array(patches, "patches")
-        self._cap(len(patches), "patches")
+        patches = checks.array(patches, "patches", ("N", self.spec.num_points, 6))
+        self.limit(len(patches), self.settings.max_keypoints, f"{len(patches)} patches", "max_keypoints")
         return await self._encode("point_encoder", patches, d)
 
-    def _check_cloud(self, cloud: np.ndarray) -> np.ndarray:
-        cloud = _array(cloud, "cloud")
-        _check_shape(cloud, ("M", 6), "cloud")
-        _nonempty(cloud, "cloud")
-        cloud = _float_array(cloud, "cloud")
-        lo, hi = float(cloud[:, 3:].min()), float(cloud[:, 3:].max())
-        if lo < 0.0 or hi > 1.0:
-            raise InvalidInput(f"cloud rgb must lie in [0, 1], got [{lo:.4g}, {hi:.4g}] (uint8 colours? divide by 255)")
-        return cloud
-
-    async def _cloud_descriptors(self, patcher, centers: np.ndarray, radius: float, deadline: float) -> tuple[np.ndarray, np.ndarray]:
-        """(K, 3) centres -> descriptors (L, D) and keypoints (L, 3) of the valid patches, in order."""
-        rng = np.random.default_rng(self.settings.seed)
-        descs, kps = [], []
-        for s in range(0, len(centers), CLOUD_CHUNK):
-            c = centers[s : s + CLOUD_CHUNK]
-            patches, valid = await self._prep_run(partial(patcher.patches, c, rng, radius=radius, num_points=self.bundle.num_points))
-            if valid.any():
-                descs.append(await self._encode("point_encoder", patches[valid], deadline))
-                kps.append(c[valid].astype(np.float32))
-        if not descs:
-            return np.zeros((0, self.bundle.descriptor_dim), np.float32), np.zeros((0, 3), np.float32)
-        return np.concatenate(descs), np.concatenate(kps)
-
     async def describe_cloud(
-        self,
-        cloud: np.ndarray | bytes,
-        keypoints: np.ndarray | None = None,
-        voxel_size: float | None = None,
-        radius: float | None = None,
-        deadline: float | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Descriptors of cube patches of a cloud.
+        self, cloud: np.ndarray | bytes, keypoints: np.ndarray | None = None, voxel_size: float | None = None,
+        radius: float | None = None, axes: Any = None, deadline: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """Descriptors of cube patches of a cloud (:func:`lcd.describe.describe_cloud`).
 
-        Args:
-            cloud: (M, 6) xyz metres + rgb in [0, 1], or PLY bytes (see :func:`decode_ply`).
-            keypoints: (K, 3) patch centres, or None with voxel_size (one
-                keypoint per occupied voxel: the centroid of its points).
-            radius: half side of the cube, default 0.15 m.
-        Returns:
-            descriptors (L, D) float32 and keypoints (L, 3) float32 of the patches
-            that hold enough points (at least 32 in the cube), in keypoint order.
+        cloud: (M, 6) xyz metres + rgb in [0, 1], or PLY bytes; keypoints (K, 3) or
+        voxel_size (m); radius: the cube half side (default: the model's); axes: the patch
+        axes in the cloud's frame, a (3, 3) rotation or (4, 4) camera-to-cloud pose (default:
+        the cloud's own axes).
+        Returns descriptors (K, D) float32 (zero rows where invalid), keypoints (K, 3)
+        float32 and valid (K,) bool: one row per keypoint.
         """
         d = self._begin(deadline)
-        if isinstance(cloud, (bytes, bytearray, memoryview)):
-            cloud = await self._prep_run(decode_ply, bytes(cloud))
-        cloud = self._check_cloud(cloud)
-        radius = self.settings.radius if radius is None else _positive(radius, "radius")
-        if (keypoints is None) == (voxel_size is None):
-            raise InvalidInput("give either keypoints (K, 3) or voxel_size")
-        from lcd.patches import CloudPatcher, voxel_keypoints
-
+        checks.exactly_one(keypoints=keypoints, voxel_size=voxel_size)
+        spec = self._radius_spec(radius)
+        axes = check_axes(axes)
         if keypoints is not None:
-            keypoints = _float_array(_array(keypoints, "keypoints"), "keypoints")
-            _check_shape(keypoints, ("K", 3), "keypoints")
-            _nonempty(keypoints, "keypoints")
+            keypoints = self._keypoints(keypoints, 3)
         else:
-            voxel_size = _positive(voxel_size, "voxel_size")
+            voxel_size = checks.positive(voxel_size, "voxel_size")
+        cloud = await self._cloud(cloud)
+        if keypoints is None:  # the voxel keypoints are known only now: cap them before any patch is cut
+            from lcd.patches import voxel_keypoints
+
             keypoints = await self._prep_run(voxel_keypoints, cloud, voxel_size)
-        self._cap(len(keypoints), "keypoints")
-        patcher = await self._prep_run(CloudPatcher, cloud)
-        return await self._cloud_descriptors(patcher, np.asarray(keypoints, np.float64), radius, d)
+            self.limit(len(keypoints), self.settings.max_keypoints, f"{len(keypoints)} voxel keypoints (voxel_size {voxel_size} m)", "max_keypoints")
+        return await self._pipeline(d, describe_cloud, cloud, keypoints, axes=axes, seed=self.settings.seed, spec=spec)
 
     # -- matching / decoding -----------------------------------------------------------
-    def match(
-        self, a: np.ndarray, b: np.ndarray, mutual: bool = True, ratio: float | None = None, max_distance: float | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest-neighbour matches of a (N, D) in b (M, D), on the calling thread.
-
-        Returns matches (L, 2) int64 [i, j] and distances (L,) float32 (L2). See
-        :func:`lcd.matching.match_descriptors` for mutual / ratio / max_distance.
-        :meth:`amatch` is the same on the prep thread (for large sets).
-        """
-        self._check_ready()
-        from lcd.matching import match_descriptors
-
-        for x, name in ((a, "a"), (b, "b")):
-            _check_shape(_array(x, name), ("N" if name == "a" else "M", "D"), name)
-            _nonempty(x, name)
-        a, b = _float_array(a, "a"), _float_array(b, "b")
-        if a.shape[1] != b.shape[1]:
-            raise InvalidInput(f"a and b must have the same descriptor size, got {a.shape[1]} and {b.shape[1]}")
-        if ratio is not None:
-            ratio = _positive(ratio, "ratio")
-            if ratio > 1:
-                raise InvalidInput(f"ratio must be in (0, 1], got {ratio}")
-        if max_distance is not None and not (isinstance(max_distance, (int, float)) and not isinstance(max_distance, bool) and math.isfinite(max_distance) and max_distance >= 0):
-            raise InvalidInput(f"max_distance must be a finite number >= 0, got {max_distance!r}")
-        return match_descriptors(a, b, mutual=bool(mutual), ratio=ratio, max_distance=max_distance)
-
     async def amatch(
-        self, a: np.ndarray, b: np.ndarray, mutual: bool = True, ratio: float | None = None, max_distance: float | None = None, deadline: float | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`match` on the prep thread, so large sets do not stall the event loop."""
-        self._begin(deadline)
-        return await self._prep_run(partial(self.match, a, b, mutual, ratio, max_distance))
+        self, a: np.ndarray, b: np.ndarray, mutual: bool | None = None, ratio: float | None = None, max_distance: float | None = None,
+        deadline: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Nearest-neighbour matches of a (N, D) in b (M, D) on a prep thread (:func:`lcd.matching.match_descriptors`).
+
+        Returns matches (L, 2) int64 [i, j] and distances (L,) float32; refused (413) when
+        N x M exceeds ``max_match_pairs``.
+        """
+        d = self._begin(deadline)
+        a = checks.array(a, "a", ("N", "D"))
+        b = checks.array(b, "b", ("M", "D"))
+        self.limit(len(a) * len(b), self.settings.max_match_pairs, f"{len(a)} x {len(b)} descriptor pairs", "max_match_pairs")
+        job = _Job(self, asyncio.get_running_loop(), d, time.monotonic())
+        mutual = True if mutual is None else bool(mutual)
+        return await self._prep_run(match_descriptors, a, b, mutual, ratio, max_distance, job.check, job=job)
 
     async def reconstruct(self, descriptors: np.ndarray, domain: str, deadline: float | None = None) -> np.ndarray:
-        """Decode descriptors (N, D) to image patches (N, 64, 64, 3) or point patches (N, 1024, 6) float32."""
+        """Decode descriptors (N, D) to image patches (N, P, P, 3) or point patches (N, NP, 6) float32."""
         d = self._begin(deadline)
-        graphs = {"image": "patch_decoder", "points": "point_decoder"}
-        if domain not in graphs:
-            raise InvalidInput(f"domain must be 'image' or 'points', got {domain!r}")
-        descriptors = _array(descriptors, "descriptors")
-        _check_shape(descriptors, ("N", self.bundle.descriptor_dim), "descriptors")
-        _nonempty(descriptors, "descriptors")
-        descriptors = _float_array(descriptors, "descriptors")
-        self._cap(len(descriptors), "descriptors")
-        return await self._encode(graphs[domain], descriptors, d)
+        graph = {"image": "patch_decoder", "points": "point_decoder"}[checks.one_of(domain, "domain", ("image", "points"))]
+        descriptors = checks.array(descriptors, "descriptors", ("N", self.spec.descriptor_dim))
+        self.limit(len(descriptors), self.settings.max_keypoints, f"{len(descriptors)} descriptors", "max_keypoints")
+        return await self._encode(graph, descriptors, d)
 
     # -- submaps -----------------------------------------------------------------------
-    async def add_submap(self, id: str, cloud: np.ndarray, metadata: dict | None = None, deadline: float | None = None) -> dict:
-        """Store a submap: point descriptors on a voxel grid of the cloud, its VLAD, indexed and persisted.
-
-        Args:
-            id: 1-128 characters of [A-Za-z0-9._-]; an existing id is replaced.
-            cloud: (M, 6) xyz metres + rgb in [0, 1].
-            metadata: a JSON object, stored and returned as given.
-        Returns:
-            the record: id, metadata, num_points, num_descriptors, voxel_size, created.
-        """
-        d = self._begin(deadline)
-        check_id(id)
+    def _metadata(self, metadata: dict | None) -> dict:
         metadata = {} if metadata is None else metadata
         if not isinstance(metadata, dict):
             raise InvalidInput(f"metadata must be a JSON object, got {type(metadata).__name__}")
@@ -624,25 +429,34 @@ class Service:
             raise InvalidInput(f"metadata must be plain JSON: {exc}") from None
         if size > MAX_METADATA_BYTES:
             raise InvalidInput(f"metadata is {size} bytes of JSON; the limit is {MAX_METADATA_BYTES}")
-        cloud = self._check_cloud(cloud)
-        from lcd.patches import CloudPatcher, voxel_keypoints
+        return metadata
 
+    async def add_submap(self, id: str, cloud: np.ndarray | bytes, metadata: dict | None = None, axes: Any = None, deadline: float | None = None) -> dict:
+        """Store a submap: point descriptors on a voxel grid of the cloud (in ``axes``), its VLAD, indexed and persisted.
+
+        id: 1-128 characters of [A-Za-z0-9._-]; an existing id is replaced. Returns the
+        record: id, metadata, num_points, num_descriptors, voxel_size, created.
+        """
+        d = self._begin(deadline)
+        check_id(id)
+        metadata = self._metadata(metadata)
+        axes = check_axes(axes)
         s = self.settings
-        keypoints = await self._prep_run(voxel_keypoints, cloud, s.submap_voxel_size)
-        if len(keypoints) > s.submap_max_keypoints:  # deterministic subsample, kept in voxel order
-            pick = np.sort(np.random.default_rng(s.seed).choice(len(keypoints), s.submap_max_keypoints, replace=False))
-            keypoints = keypoints[pick]
-        patcher = await self._prep_run(CloudPatcher, cloud)
-        descriptors, used = await self._cloud_descriptors(patcher, keypoints, s.radius, d)
+        if id not in self.store:
+            self.limit(len(self.store) + 1, s.max_submaps, f"{len(self.store) + 1} submaps", "max_submaps")
+        cloud = await self._cloud(cloud)
+        descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed)
         if len(descriptors) == 0:
-            raise InvalidInput(f"submap {id!r}: no voxel of the cloud has enough points for a {s.radius} m patch")
+            raise InvalidInput(f"submap {id!r}: no voxel of the cloud has enough points for a {self.spec.radius} m patch")
         extra = {"voxel_size": s.submap_voxel_size}
+        if axes is not None:
+            extra["axes"] = axes.tolist()
         async with self._store_lock:
             if time.monotonic() >= d:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")
             # FAISS and the file writes run on the compute thread (thread budget, one writer)
             record = await asyncio.get_running_loop().run_in_executor(
-                self.engine.executor, partial(self.store.add, id, descriptors, used, metadata, len(cloud), extra)
+                self.engine.executor, partial(self.store.add, id, descriptors, keypoints, metadata, len(cloud), extra)
             )
         self.metrics.submaps.set(len(self.store))
         return record
@@ -660,232 +474,112 @@ class Service:
     def get_submap(self, id: str) -> dict:
         """The record of one submap. Raises NotFound."""
         self._check_ready()
-        return self.store.get(id)
+        return self.store.get(check_id(id))
 
     async def delete_submap(self, id: str) -> None:
         """Delete a submap (file and index entry). Raises NotFound."""
         self._check_ready()
-        self.store.get(id)  # NotFound before taking the lock
+        self.store.get(check_id(id))  # NotFound before taking the lock
         async with self._store_lock:
             await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.remove, id)
         self.metrics.submaps.set(len(self.store))
 
     async def search_submaps(
-        self, image: np.ndarray | bytes, k: int = 5, deadline: float | None = None, patch_size: int | None = None, grid_step: int | None = None
+        self, image: Image, k: int | None = None, patch_size: int | None = None, grid_step: int | None = None, deadline: float | None = None
     ) -> list[dict]:
-        """Submaps most similar to an image, best first.
+        """Submaps most similar to an image, best first: grid descriptors -> VLAD -> inner-product search.
 
-        Image descriptors on a regular grid (``grid_step`` px, patches of
-        ``patch_size`` px; settings by default) -> VLAD with the store's dictionary
-        -> inner-product search. Returns [{"id", "score", "metadata"}], at most k.
+        Returns [{"id", "score", "metadata"}], at most k (``search_k`` by default).
         """
         d = self._begin(deadline)
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= 1000:
-            raise InvalidInput(f"k must be an integer in [1, 1000], got {k!r}")
         s = self.settings
-        patch_size = s.search_patch_px if patch_size is None else patch_size
-        grid_step = s.search_grid_step_px if grid_step is None else grid_step
-        for value, name in ((patch_size, "patch_size"), (grid_step, "grid_step")):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-                raise InvalidInput(f"{name} must be an integer number of pixels >= 1, got {value!r}")
+        k = checks.integer(s.search_k if k is None else k, "k", 1, s.max_search_k)
+        patch_size = checks.integer(s.search_patch_px if patch_size is None else patch_size, "patch_size", 1, s.max_patch_px)
+        grid_step = checks.integer(s.search_grid_step_px if grid_step is None else grid_step, "grid_step", 1, s.max_patch_px)
         image = await self._image(image)
-        h, w = image.shape[:2]
-        from lcd.patches import grid_keypoints
-
-        uv = grid_keypoints(h, w, int(grid_step), margin_px=int(patch_size) // 2)
-        if len(uv) == 0:
-            raise InvalidInput(f"image of {w}x{h} pixels is too small for {patch_size} px patches")
-        self._cap(len(uv), "grid keypoints")
-        descriptors, valid = await self._describe_image(d, image, uv, None, None, int(patch_size), 1000.0)
-        descriptors = descriptors[valid]
+        n = grid_size(image.shape[0], image.shape[1], grid_step, patch_size)
+        self.limit(n, s.max_keypoints, f"{n} grid keypoints (grid_step {grid_step} px)", "max_keypoints")
+        descriptors = await self._pipeline(d, describe_grid, image, grid_step, patch_size)
         async with self._store_lock:
-            return await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, descriptors, int(k))
+            return await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, descriptors, k)
 
     # -- localization and depth completion ---------------------------------------------
-    def _expire(self, deadline: float, what: str) -> None:
-        if time.monotonic() >= deadline:
-            raise DeadlineExceeded(f"deadline exceeded {what}")
-
-    def _camera(self, intrinsics: Any, width: int, height: int) -> Intrinsics:
-        if intrinsics is None:
-            raise InvalidInput("intrinsics {fx, fy, cx, cy} of the image are required")
-        intr = intrinsics_from(intrinsics, width, height)
-        if (intr.width, intr.height) != (width, height):
-            raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {width}x{height}")
-        return intr
-
-    async def _map_points(self, submap_id: str | None, cloud: np.ndarray | bytes | None, deadline: float) -> tuple[np.ndarray, np.ndarray]:
-        """The 3D side of a localization: descriptors (P, D) and keypoints (P, 3) of a stored
-        submap, or of a cloud described on the submap voxel grid (as :meth:`add_submap` does)."""
-        if submap_id is not None:
-            return await self._prep_run(self.store.arrays, submap_id)
-        if isinstance(cloud, (bytes, bytearray, memoryview)):
-            cloud = await self._prep_run(decode_ply, bytes(cloud))
-        cloud = self._check_cloud(cloud)
-        from lcd.patches import CloudPatcher, voxel_keypoints
-
-        s = self.settings
-        keypoints = await self._prep_run(voxel_keypoints, cloud, s.submap_voxel_size)
-        if len(keypoints) > s.submap_max_keypoints:  # the same seeded subsample as a stored submap
-            pick = np.sort(np.random.default_rng(s.seed).choice(len(keypoints), s.submap_max_keypoints, replace=False))
-            keypoints = keypoints[pick]
-        patcher = await self._prep_run(CloudPatcher, cloud)
-        return await self._cloud_descriptors(patcher, keypoints, s.radius, deadline)
-
     async def localize(
-        self,
-        image: np.ndarray | bytes,
-        intrinsics: Intrinsics | dict | list | None,
-        submap_id: str | None = None,
-        cloud: np.ndarray | bytes | None = None,
-        max_keypoints: int | None = None,
-        patch_size: int | None = None,
-        ratio: float | None = None,
-        reprojection_px: float | None = None,
-        depth: np.ndarray | bytes | None = None,
-        depth_scale: float = 1000.0,
-        deadline: float | None = None,
-    ) -> dict:
-        """The camera pose of an image in a 3D map: 2D-3D descriptor matches + PnP RANSAC.
+        self, image: Image, intrinsics: Any, submap_id: str | None = None, cloud: np.ndarray | bytes | None = None, axes: Any = None,
+        max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None, reprojection_px: float | None = None,
+        depth: np.ndarray | bytes | None = None, depth_scale: float | None = None, deadline: float | None = None,
+    ) -> ImageLocalization:  # fmt: skip
+        """The camera pose of an image in a stored submap or a given cloud (:func:`lcd.localize.localize_image`).
 
-        Args:
-            image: (H, W, 3) uint8 RGB, or PNG/JPEG bytes.
-            intrinsics: its pinhole camera (see :func:`intrinsics_from`).
-            submap_id: a stored submap (its voxel-grid descriptors and keypoints), or
-            cloud: (M, 6) xyz metres + rgb in [0, 1] or PLY bytes, described on the submap grid.
-            max_keypoints: SIFT keypoints of the image (``settings.localize_keypoints``).
-            patch_size: 2D patch footprint in px (``settings.localize_patch_px``); with
-                ``depth`` ((H, W) metres, uint16 / depth_scale, or 16-bit PNG) the footprint
-                is the 0.15 m cube at each keypoint's depth instead.
-            ratio: Lowe's ratio of the mutual nearest-neighbour matches (``settings.localize_ratio``).
-            reprojection_px: RANSAC inlier threshold (``settings.localize_reprojection_px``).
-        Returns:
-            {"success" bool, "reason" str ("ok" on success), "pose" (4, 4) float64 camera-to-world
-            in the map's frame or None, "num_keypoints" (2D descriptors), "num_points" (3D
-            descriptors), "num_matches" M, "num_inliers", "uv" (M, 2) float32 matched pixels,
-            "xyz" (M, 3) float32 matched map points, "inliers" (M,) bool}. A pose that cannot
-            be found is success=False with a reason, not an error.
+        The map's 3D side: a stored submap's descriptors, or ``cloud`` described on the
+        submap voxel grid in ``axes`` (as :meth:`add_submap` does). The 2D footprint: a
+        fixed ``patch_size`` or the cube at each keypoint's ``depth``. A pose that cannot be
+        found is success=False with a reason, not an error.
         """
         d = self._begin(deadline)
         s = self.settings
-        max_keypoints = _int_in(s.localize_keypoints if max_keypoints is None else max_keypoints, "max_keypoints", 1, s.localize_max_keypoints)
-        ratio = s.localize_ratio if ratio is None else _positive(ratio, "ratio")
-        if ratio > 1:
-            raise InvalidInput(f"ratio must be in (0, 1], got {ratio}")
-        reprojection_px = s.localize_reprojection_px if reprojection_px is None else _positive(reprojection_px, "reprojection_px")
+        max_keypoints = checks.integer(s.localize_keypoints if max_keypoints is None else max_keypoints, "max_keypoints", 1, s.localize_max_keypoints)
+        ratio = checks.number(s.localize_ratio if ratio is None else ratio, "ratio", 0.0, 1.0, lo_open=True)
+        reprojection_px = checks.positive(s.localize_reprojection_px if reprojection_px is None else reprojection_px, "reprojection_px")
         if depth is not None and patch_size is not None:
             raise InvalidInput("give depth or patch_size for the 2D patch footprint, not both")
         if depth is None:
-            patch_size = _int_in(s.localize_patch_px if patch_size is None else patch_size, "patch_size", 1, 100_000)
-        if (submap_id is None) == (cloud is None):
-            raise InvalidInput("give exactly one of submap_id (a stored submap) or cloud (M, 6) / PLY to localize against")
+            patch_size = checks.integer(s.localize_patch_px if patch_size is None else patch_size, "patch_size", 1, s.max_patch_px)
+        checks.exactly_one(submap_id=submap_id, cloud=cloud)
+        if submap_id is not None:
+            if axes is not None:
+                raise InvalidInput("axes go with a cloud; a stored submap keeps the axes it was added with")
+            self.store.get(check_id(submap_id))  # an unknown id is 404 before the image is described
+        axes = check_axes(axes)
         image = await self._image(image)
         h, w = image.shape[:2]
-        intr = self._camera(intrinsics, w, h)
-        if depth is not None:  # checked before any work, whether or not a keypoint needs it
-            depth = await self._depth_image(depth, h, w, depth_scale)
+        intr = codec.intrinsics(intrinsics, w, h)
+        if (intr.width, intr.height) != (w, h):
+            raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {w}x{h}")
+        if depth is not None:
+            depth = await self._depth(depth, h, w, depth_scale)
         if submap_id is not None:
-            check_id(submap_id)
-            self.store.get(submap_id)  # an unknown id is 404 before the image is described
-
-        from lcd.localize import detect_keypoints, localize
-
-        # fixed footprints keep the keypoints half a patch from the border, or most patches would be cut off
-        margin = int(patch_size) // 2 if depth is None else 0
-        uv = await self._prep_run(partial(detect_keypoints, image, max_keypoints=max_keypoints, margin_px=margin))
-        uv = np.asarray(uv, np.float32).reshape(-1, 2)
-        self._expire(d, "while detecting keypoints")
-        desc3d, xyz = await self._map_points(submap_id, cloud, d)
-        desc2d = np.zeros((0, self.bundle.descriptor_dim), np.float32)
-        if len(uv):
-            desc2d, valid = await self._describe_image(d, image, uv, depth, intr, None if depth is not None else patch_size, depth_scale)
-            desc2d, uv = desc2d[valid], uv[valid]
-        result = {"success": False, "reason": "", "pose": None, "num_keypoints": int(len(uv)), "num_points": int(len(desc3d)),
-                  "num_matches": 0, "num_inliers": 0, "uv": np.zeros((0, 2), np.float32), "xyz": np.zeros((0, 3), np.float32), "inliers": np.zeros(0, bool)}
-        if len(uv) == 0:
-            result["reason"] = "no keypoint of the image could be described (a featureless image, or every patch leaves it)"
-            return result
-        if len(desc3d) == 0:
-            result["reason"] = "no point of the map could be described (no voxel holds enough points for a patch)"
-            return result
-        self._expire(d, "before matching")
-        loc = await self._prep_run(
-            partial(localize, desc2d, uv, desc3d, xyz, intr, ratio=ratio, mutual=True, reprojection_px=reprojection_px,
-                    iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed)
-        )
-        matches = np.asarray(loc.matches, np.int64).reshape(-1, 2)
-        inliers = np.asarray(loc.inliers, bool).reshape(-1)
-        result.update(
-            success=bool(loc.success), reason=str(loc.reason),
-            pose=None if loc.T_wc is None or not loc.success else np.asarray(loc.T_wc, np.float64),
-            num_matches=int(len(matches)), num_inliers=int(loc.num_inliers),
-            uv=uv[matches[:, 0]].astype(np.float32), xyz=np.asarray(xyz, np.float32)[matches[:, 1]], inliers=inliers,
-        )
-        return result
+            desc3d, xyz = await self._prep_run(self.store.arrays, submap_id)
+        else:
+            cloud = await self._cloud(cloud)
+            desc3d, xyz = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed)
+        return await self._pipeline(
+            d, localize_image, image, intr, desc3d, xyz, max_keypoints=max_keypoints, patch_size=patch_size, depth=depth, ratio=ratio,
+            reprojection_px=reprojection_px, iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed,
+        )  # fmt: skip
 
     async def complete_depth(
-        self,
-        image: np.ndarray | bytes,
-        sparse_uv: np.ndarray,
-        sparse_z: np.ndarray,
-        intrinsics: Intrinsics | dict | list | None,
-        grid: int | None = None,
-        pose: np.ndarray | None = None,
+        self, image: Image, sparse_uv: np.ndarray, sparse_z: np.ndarray, intrinsics: Any, grid: int | None = None, pose: Any = None,
         deadline: float | None = None,
-    ) -> np.ndarray:
-        """Dense depth from an image and sparse depth samples, through the model's 3D decoder.
+    ) -> np.ndarray:  # fmt: skip
+        """Dense depth from an image and sparse depth samples, through the model's 3D decoder (:func:`lcd.depth.complete_depth`).
 
-        Image patches on a grid x grid partition of the image, each centre moved onto its
-        nearest sample (footprint: the 0.15 m cube at that sample's depth) -> patch encoder ->
-        point decoder -> decoded point patches placed at their centre's depth and projected
-        with a z-buffer, small holes filled, the samples' own pixels set to their depth
-        (:mod:`lcd.depth`). The decoded patches are in map axes: ``pose`` (4, 4)
-        camera-to-world turns them into the camera's (identity when absent).
-
-        Args:
-            image: (H, W, 3) uint8 RGB, or PNG/JPEG bytes.
-            sparse_uv: (S, 2) pixel (x, y) of the samples, inside the image.
-            sparse_z: (S,) metres > 0.
-            intrinsics: the image's pinhole camera.
-            grid: grid x grid patches (``settings.depth_grid``, at most ``settings.depth_max_grid``
-                and grid * grid <= ``settings.max_queue_size``).
-        Returns:
-            (H, W) float32 metres, 0 where unknown.
+        sparse_uv (S, 2) pixels inside the image, sparse_z (S,) metres > 0; grid: grid x grid
+        patches (``depth_grid``, at most ``depth_max_grid``). ``pose`` (4, 4) camera-to-map is
+        needed only by a model that cuts its 3D patches in map (world) axes; a camera-axes
+        model decodes straight into the camera's axes. Returns (H, W) float32 metres, 0 = unknown.
         """
         d = self._begin(deadline)
         s = self.settings
-        grid = _int_in(s.depth_grid if grid is None else grid, "grid", 1, s.depth_max_grid)
-        image = await self._image(image)
-        h, w = image.shape[:2]
-        intr = self._camera(intrinsics, w, h)
-        sparse_uv = _float_array(_array(sparse_uv, "sparse_uv"), "sparse_uv")
-        _check_shape(sparse_uv, ("S", 2), "sparse_uv")
-        _nonempty(sparse_uv, "sparse_uv")
-        if len(sparse_uv) > s.depth_max_samples:
-            raise TooLarge(f"{len(sparse_uv)} depth samples exceed the limit of {s.depth_max_samples} per request")
-        sparse_z = _float_array(_array(sparse_z, "sparse_z"), "sparse_z")
-        if sparse_z.shape != (len(sparse_uv),):
-            raise InvalidInput(f"sparse_z must have shape ({len(sparse_uv)},) like sparse_uv, got {_shape_str(sparse_z.shape)}")
+        grid = checks.integer(s.depth_grid if grid is None else grid, "grid", 1, s.depth_max_grid)
+        self.limit(grid * grid, s.max_keypoints, f"grid {grid} x {grid} depth patches", "max_keypoints")
+        sparse_uv = checks.array(sparse_uv, "sparse_uv", ("S", 2))
+        self.limit(len(sparse_uv), s.depth_max_samples, f"{len(sparse_uv)} depth samples", "depth_max_samples")
+        sparse_z = checks.array(sparse_z, "sparse_z", (len(sparse_uv),))
         if float(sparse_z.min()) <= 0:
             raise InvalidInput(f"sparse_z must be depths in metres > 0, got a minimum of {float(sparse_z.min()):.4g}")
+        R_cw = None
+        if pose is not None:
+            T = checks.pose(pose, "pose")
+            if self.spec.point_axes != "camera":
+                R_cw = T[:3, :3].T.copy()
+        image = await self._image(image)
+        h, w = image.shape[:2]
+        intr = codec.intrinsics(intrinsics, w, h)
+        if (intr.width, intr.height) != (w, h):
+            raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {w}x{h}")
         outside = (sparse_uv[:, 0] < -0.5) | (sparse_uv[:, 0] >= w - 0.5) | (sparse_uv[:, 1] < -0.5) | (sparse_uv[:, 1] >= h - 0.5)
         if outside.any():
             i = int(np.flatnonzero(outside)[0])
             raise InvalidInput(f"sparse_uv must lie inside the {w}x{h} image; {int(outside.sum())} do not, e.g. #{i} at {sparse_uv[i].tolist()}")
-        R_cw = None if pose is None else _rotation_cw(pose)
-        self._cap(grid * grid, f"depth patches (grid {grid} x {grid})")
-        from lcd.depth import assemble_depth, plan_depth_patches
-
-        plan = await self._prep_run(
-            partial(plan_depth_patches, image, sparse_uv, sparse_z, intr, grid=grid, radius=s.radius, out_size=self.bundle.patch_size)
-        )
-        valid = np.asarray(plan.valid, bool)
-        self._cap(int(valid.sum()), "depth patches")
-        clouds = np.zeros((len(valid), self.bundle.num_points, 6), np.float32)
-        if valid.any():
-            descriptors = await self._encode("patch_encoder", np.asarray(plan.patches, np.float32)[valid], d)
-            clouds[valid] = await self._encode("point_decoder", descriptors, d)
-        self._expire(d, "before the depth was assembled")
-        # the samples are measurements: their pixels keep the given depth
-        dense = await self._prep_run(partial(assemble_depth, plan, clouds, intr, h, w, radius=s.radius, R_cw=R_cw, sparse_uv=sparse_uv, sparse_z=sparse_z))
-        return np.asarray(dense, np.float32)
+        return await self._pipeline(d, complete_depth, image, sparse_uv, sparse_z, intr, grid=grid, R_cw=R_cw)

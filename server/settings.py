@@ -16,6 +16,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 import lcd
+from lcd.bundle import GRAPHS
 
 DEFAULT_MODEL = Path("models") / "lcd-d256"
 # server/ is mapped to lcd.server, so the repository root is one level above this file's folder.
@@ -96,14 +97,28 @@ class Settings(BaseSettings):
     drain_timeout_s: float = Field(10.0, ge=0.0)
     retry_after_s: int = Field(1, ge=0)
 
-    # patch extraction / submaps
+    # bounded work: every request is checked against these before any work starts (413 / RESOURCE_EXHAUSTED)
+    prep_threads: int = Field(default_factory=lambda: max(4, _cores()), ge=1, description="threads for decoding, patch extraction and matching")
+    max_prep_queue: int = Field(64, ge=1, description="preparation jobs queued or running before new ones get 503")
+    max_keypoints: int = Field(16384, ge=1, description="keypoints (or patches, descriptors, grid cells) per request")
+    max_cloud_points: int = Field(2_000_000, ge=1, description="points of one cloud or submap")
+    max_image_pixels: int = Field(25_000_000, ge=1, description="pixels of one image, read from its header before decoding")
+    max_match_pairs: int = Field(50_000_000, ge=1, description="rows(a) x rows(b) of one match")
+    max_radius_factor: float = Field(4.0, ge=1.0, description="a request's cube radius is at most this many model radii")
+    max_patch_points: int = Field(16384, ge=1024, description="points gathered per cube; a denser cube is subsampled first")
+    max_patch_px: int = Field(4096, ge=1, description="largest patch footprint or grid step in pixels")
+    max_submaps: int = Field(100_000, ge=1, description="submaps one store holds")
+    grpc_max_concurrent_rpcs: int = Field(256, ge=1, description="gRPC calls in progress at once; more get RESOURCE_EXHAUSTED")
+
+    # patch extraction / submaps (the cube radius is the model's own, from model.json)
     seed: int = 0
-    radius: float = Field(lcd.RADIUS, gt=0.0)
     submap_voxel_size: float = Field(lcd.RADIUS, gt=0.0, description="keypoint grid of a stored submap (m)")
     submap_max_keypoints: int = Field(2048, ge=1, description="voxel keypoints of a submap beyond this are subsampled (seeded)")
     vlad_clusters: int = Field(64, ge=1)
     search_grid_step_px: int = Field(32, ge=1)
     search_patch_px: int = Field(64, ge=4)
+    search_k: int = Field(5, ge=1, description="hits of a submap search unless the request says")
+    max_search_k: int = Field(1000, ge=1)
     # submap index (lcd.server.submaps): exact inner product below the threshold, PCA + IVF from it on
     submap_ivf_threshold: int = Field(100_000, ge=16, description="submaps from which search uses a PCA-reduced IVF index instead of exact")
     submap_pca_dim: int = Field(256, ge=1, description="VLAD size after PCA in the IVF index")
@@ -124,11 +139,10 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _check(self) -> "Settings":
-        graphs = ("patch_encoder", "patch_decoder", "point_encoder", "point_decoder")
         for field in ("max_batch_sizes", "chunk_sizes"):
-            bad = {k: v for k, v in getattr(self, field).items() if k not in graphs or v < 1}
+            bad = {k: v for k, v in getattr(self, field).items() if k not in GRAPHS or v < 1}
             if bad:
-                raise ValueError(f"{field}: {bad} — keys must be {', '.join(graphs)} and sizes >= 1")
+                raise ValueError(f"{field}: {bad} — keys must be {', '.join(GRAPHS)} and sizes >= 1")
         if self.max_timeout_s < self.default_timeout_s:
             raise ValueError(f"max_timeout_s ({self.max_timeout_s}) must be >= default_timeout_s ({self.default_timeout_s})")
         return self

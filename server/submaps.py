@@ -55,14 +55,14 @@ from typing import Any, Iterable, Iterator
 import faiss
 import numpy as np
 
-from lcd.vlad import vlad
+from lcd.vlad import fit_dictionary as train_dictionary, vlad  # noqa: F401  (train_dictionary re-exported)
 
-from .errors import InvalidInput, NotFound
+from lcd.errors import InvalidInput, NotFound
 
 log = logging.getLogger("lcd.server")
 
 FORMAT = "lcd-submaps/1"
-ID_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 MAX_METADATA_BYTES = 64 * 1024
 
 
@@ -98,23 +98,9 @@ def atomic_write(path: Path, write) -> None:
     fsync_dir(path.parent)
 
 
-def train_dictionary(descriptors: np.ndarray, clusters: int, seed: int, niter: int = 20) -> np.ndarray:
-    """FAISS k-means dictionary.
-
-    descriptors: (K, D) float32 with K >= clusters. Returns (clusters, D) float32.
-    """
-    x = np.ascontiguousarray(descriptors, dtype=np.float32)
-    if len(x) < clusters:
-        raise InvalidInput(f"the VLAD dictionary needs at least {clusters} descriptors, got {len(x)}")
-    # min_points_per_centroid=1: training on a single submap is the documented rule, not a mistake to warn about
-    km = faiss.Kmeans(x.shape[1], clusters, niter=niter, seed=seed, verbose=False, min_points_per_centroid=1)
-    km.train(x)
-    return np.asarray(km.centroids, dtype=np.float32).reshape(clusters, x.shape[1])
-
-
 def check_id(submap_id: Any) -> str:
     """A submap id is 1-128 characters of [A-Za-z0-9._-], starting with a letter or digit."""
-    if not isinstance(submap_id, str) or not ID_PATTERN.match(submap_id):
+    if not isinstance(submap_id, str) or not ID_PATTERN.fullmatch(submap_id):
         raise InvalidInput(f"submap id must be 1-128 characters of letters, digits, '.', '_' or '-', starting with a letter or digit; got {submap_id!r}")
     return submap_id
 
@@ -524,6 +510,9 @@ class SubmapStore:
     # -- API ---------------------------------------------------------------------------
     def __len__(self) -> int:
         return len(self._records)
+
+    def __contains__(self, submap_id: object) -> bool:
+        return submap_id in self._records
 
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None) -> dict:
         """Store (or replace) a submap and index its VLAD vector.

@@ -80,11 +80,11 @@ class TestPlanDepthPatches:
 
     def test_exception(self, frame, samples):
         uv, z = samples
-        with pytest.raises(ValueError, match="sparse_z must be > 0"):
+        with pytest.raises(ValueError, match="sparse_z must be depths in metres > 0"):
             plan_depth_patches(frame.color, uv, np.zeros(len(z)), frame.intrinsics)
         with pytest.raises(ValueError, match=r"sparse_uv must have shape \(S, 2\)"):
             plan_depth_patches(frame.color, z, z, frame.intrinsics)
-        with pytest.raises(ValueError, match="at least one"):
+        with pytest.raises(ValueError, match="sparse_uv is empty"):
             plan_depth_patches(frame.color, np.zeros((0, 2)), np.zeros(0), frame.intrinsics)
         with pytest.raises(ValueError, match="intrinsics say"):
             plan_depth_patches(frame.color[:100], uv, z, frame.intrinsics)

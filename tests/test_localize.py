@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lcd.geometry import Intrinsics, project, rigid_inverse, transform
-from lcd.localize import Localization, PoseEstimate, detect_keypoints, estimate_pose, localize, match_2d3d, pose_error
+from lcd.localize import MatchedPose, PoseEstimate, detect_keypoints, estimate_pose, localize, match_2d3d, pose_error
 from lcd.synthetic import _look_at
 
 INTR = Intrinsics(300.0, 300.0, 159.5, 119.5, 320, 240)
@@ -130,7 +130,7 @@ class TestLocalize:
         desc3d = rng.normal(size=(240, 32))
         desc2d = desc3d[:140] + 0.01 * rng.normal(size=(140, 32))
         loc = localize(desc2d, uv[inl], desc3d, map_xyz, INTR)
-        assert isinstance(loc, Localization) and loc.success
+        assert isinstance(loc, MatchedPose) and loc.success
         assert loc.matches.shape == (140, 2) and (loc.matches[:, 0] == loc.matches[:, 1]).all()
         assert loc.inliers.shape == (140,) and pose_error(loc.T_wc, T_wc)[1] < 0.005
 

@@ -100,11 +100,11 @@ class TestCloudPatcher:
         assert np.array_equal(a, b)
 
     def test_exception(self):
-        with pytest.raises(ValueError, match=r"cloud must have shape \(N, 6\)"):
+        with pytest.raises(ValueError, match=r"cloud must have shape \(M, 6\)"):
             CloudPatcher(np.zeros((10, 3)))
         with pytest.raises(ValueError, match="divide by 255"):
             CloudPatcher(np.full((10, 6), 200.0))
-        with pytest.raises(ValueError, match=r"centers must have shape \(N, 3\)"):
+        with pytest.raises(ValueError, match=r"centers must have shape \(K, 3\)"):
             CloudPatcher(random_cloud(np.random.default_rng(0), 10)).patches(np.zeros(3), np.random.default_rng(0))
 
 
@@ -175,7 +175,7 @@ class TestPointPatchesFromDepth:
         frame.pose = np.full((4, 4), np.nan)
         with pytest.raises(ValueError, match="non-finite pose"):
             point_patches_from_depth(frame, np.zeros((1, 3)), np.random.default_rng(0))
-        with pytest.raises(ValueError, match=r"center_world must have shape \(3\)"):
+        with pytest.raises(ValueError, match=r"center_world must have shape \(3,\)"):
             point_patch_from_depth(synthetic_scene.frame(0), np.zeros(2), np.random.default_rng(0))
 
 
@@ -218,7 +218,7 @@ class TestImageBoxes:
             image_boxes(np.zeros((1, 2)), (480, 640), np.ones(1))
         with pytest.raises(ValueError, match="patch_size_px"):
             image_boxes(np.zeros((1, 2)), (480, 640))
-        with pytest.raises(ValueError, match=r"depth must have shape \(2\)"):
+        with pytest.raises(ValueError, match=r"depth must have shape \(2,\)"):
             image_boxes(np.zeros((2, 2)), (480, 640), np.ones(3), INTR)
 
 
@@ -250,7 +250,7 @@ class TestImagePatches:
     def test_exception(self):
         with pytest.raises(ValueError, match="uint8"):
             image_patches(np.zeros((480, 640, 3), np.float32), np.zeros((1, 2)), patch_size_px=8)
-        with pytest.raises(ValueError, match=r"color must have shape \(N, N, 3\)"):
+        with pytest.raises(ValueError, match=r"color must have shape \(H, W, 3\)"):
             image_patches(np.zeros((480, 640), np.uint8), np.zeros((1, 2)), patch_size_px=8)
         with pytest.raises(ValueError, match="intrinsics say 640x480"):
             image_patches(np.zeros((100, 100, 3), np.uint8), np.zeros((1, 2)), np.ones(1), INTR)

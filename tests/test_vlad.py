@@ -50,7 +50,7 @@ class TestVlad:
         np.testing.assert_allclose(vlad(x, c), vlad(x[::-1], c), atol=1e-6)
 
     @pytest.mark.parametrize("x,c,phrase", [(np.ones((3, 2)), np.ones((2, 3)), "descriptors must have shape"), (np.ones((0, 2)), np.ones((2, 2)), "at least one"),
-                                            (np.ones((1, 2)), np.ones((0, 2)), "C >= 1"), (np.full((1, 2), np.inf), np.ones((1, 2)), "finite")])
+                                            (np.ones((1, 2)), np.ones((0, 2)), "centers is empty"), (np.full((1, 2), np.inf), np.ones((1, 2)), "NaN or Inf")])
     def test_exception(self, x, c, phrase):
         with pytest.raises(ValueError, match=phrase):
             vlad(x, c)

@@ -66,10 +66,18 @@ def reference_point_forward(pointnet: PointNetAutoEncoder, x: torch.Tensor) -> t
     return pointnet.decoder(z), z
 
 
-def make_step(descriptor_dim: int, batch: int, conf: dict, reference: bool = False, seed: int = 0) -> Callable[[], float]:
-    """A closure running one full training step on fixed random inputs; returns the loss."""
+def make_step(
+    descriptor_dim: int, batch: int, conf: dict, reference: bool = False, seed: int = 0, bf16: bool = False, channels_last: bool = False
+) -> Callable[[], float]:
+    """A closure running one full training step on fixed random inputs; returns the loss.
+
+    bf16: the forward pass under bf16 autocast (losses in fp32, as ``lcd train --set bf16=true``);
+    channels_last: the 2D network's weights in NHWC memory format.
+    """
     torch.manual_seed(seed)
     patchnet, pointnet = build(descriptor_dim)
+    if channels_last:
+        patchnet.to(memory_format=torch.channels_last)
     patchnet.train(), pointnet.train()
     optimizer = torch.optim.SGD(
         list(patchnet.parameters()) + list(pointnet.parameters()), lr=conf["lr"], momentum=conf["momentum"], weight_decay=conf["weight_decay"]
@@ -78,8 +86,8 @@ def make_step(descriptor_dim: int, batch: int, conf: dict, reference: bool = Fal
     points = torch.rand(batch, NUM_POINTS, POINT_CHANNELS) * 2 - 1
 
     def step() -> float:
-        rec_im, z_im = patchnet(images)
         if reference:
+            rec_im, z_im = patchnet(images)
             rec_pt, z_pt = reference_point_forward(pointnet, points)
             loss = (
                 conf["alpha"] * torch.pow(images - rec_im, 2).mean()
@@ -87,7 +95,10 @@ def make_step(descriptor_dim: int, batch: int, conf: dict, reference: bool = Fal
                 + conf["gamma"] * reference_triplet_loss(z_pt, z_im, conf["margin"])
             )
         else:
-            rec_pt, z_pt = pointnet(points)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                rec_im, z_im = patchnet(images)
+                rec_pt, z_pt = pointnet(points)
+            rec_im, z_im, rec_pt, z_pt = rec_im.float(), z_im.float(), rec_pt.float(), z_pt.float()
             loss = lcd_loss(images, rec_im, z_im, points, rec_pt, z_pt, conf["alpha"], conf["beta"], conf["gamma"], conf["margin"])["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -121,6 +132,10 @@ def main(args: argparse.Namespace) -> None:
         reference = throughput(make_step(conf["descriptor_dim"], args.batch, conf, reference=True), args.batch, args.steps)
         print(f"reference (official-style) samples/s: {reference:.1f}")
     configure_cpu(threads)
+    for flag in ("bf16", "channels_last"):
+        if getattr(args, flag, False):
+            other = throughput(make_step(conf["descriptor_dim"], args.batch, conf, **{flag: True}), args.batch, args.steps)
+            print(f"{flag} samples/s: {other:.1f}")
     ours = throughput(make_step(conf["descriptor_dim"], args.batch, conf), args.batch, args.steps)
     if reference is not None:
         print(f"speed-up: {ours / reference:.2f}x")

@@ -1,255 +1,41 @@
 """Dataset builder: 2D-3D correspondences from RGB-D scans, in the official hkust-vgd/lcd h5 format.
 
-The procedure of the LCD paper (and of the official ``scripts/sample_train.py``), per pair:
-
-1. pick a scan, a frame i with a finite pose and a pixel of frame i with valid depth
-   (at most ``max_depth``); lift it to the world point q;
-2. among the frames j whose camera is at least ``min_distance`` from camera i, keep those
-   where q projects into the image with its whole 2D patch box inside; try up to
-   ``candidate_frames`` of them in random order until one sees q:
-   ``|depth_j(u, v) - z_j(q)| < visibility`` at the nearest pixel (occluded points fail);
-3. the 3D patch of q from frame i (:func:`lcd.patches.point_patch_from_depth`) and the
-   2D patch of q from frame j (:func:`lcd.patches.image_patches`) form row k.
-
-A failed attempt starts over from step 1. Pair k draws everything from
-``np.random.default_rng([seed, k])``, so the file is identical for any worker count.
-Workers (a process pool over chunks of pair indices, each with an LRU cache of decoded
-frames) return chunks in order; the main process streams them into the h5 file, written
-to a temporary name and renamed when complete.
+The sampling procedure is :mod:`lcd.pairs` (the paper's, with the pairing and 3D patch
+axes of the conf); this module streams its chunks into an h5 file, written to a
+temporary name and renamed when complete, renders contact sheets, and renders
+synthetic rooms textured with real photographs (``lcd dataset synth``).
 
 File contents (row k of every dataset belongs to pair k):
 
-- ``points`` (N, 1024, 6) float32: normalised xyz ((x - q) / radius, world axes) + rgb in [0, 1]
+- ``points`` (N, 1024, 6) float32: normalised xyz (R^T (x - q) / radius in the patch axes R of
+  ``conf.axes``) + rgb in [0, 1]
 - ``images`` (N, 64, 64, 3) float32: RGB in [0, 1], NHWC
 - extras: ``scan`` (N,) bytes, ``frame_i``, ``frame_j`` (N,) int32 (frame indices in the
   scan), ``world_point`` (N, 3) float32 (q), ``pixel_i`` (N, 2) float32, ``pixel_j`` (N, 2)
   float32 (q projected into j: the 2D patch centre), ``depth_j`` (N,) float32 (z of q in
   camera j), ``box_j`` (N, 4) int32 (inclusive crop box x0 y0 x1 y1 in frame j),
   ``pose_j`` (N, 4, 4) float32 (camera-to-world) and ``intrinsics_j`` (N, 4) float32
-  (fx fy cx cy), so a file can be checked without its scans.
+  (fx fy cx cy), ``pose_i`` (N, 4, 4) float32 (frame i's camera-to-world) and ``axes`` (N, 3, 3)
+  float32 (R: the 3D patch's axes in world), so a file can be checked without its scans.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import time
-from collections import OrderedDict
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import cv2
 import h5py
 import numpy as np
 
-from lcd import NUM_POINTS, PATCH_SIZE, RADIUS, __version__
-from lcd.geometry import backproject_pixels, rigid_inverse, transform
-from lcd.patches import cube_corners, depth_footprint, image_boxes, image_patches, point_patch_from_depth
-from lcd.scans import Frame, Scan, open_scan
-
-
-@dataclass(frozen=True)
-class BuildConf:
-    min_distance: float = 0.5  # metres between the cameras of frames i and j
-    visibility: float = 0.03  # metres, |depth_j(u, v) - z_j(q)| must be below this
-    radius: float = RADIUS  # metres, half side of the patch cube
-    num_points: int = NUM_POINTS
-    patch_size: int = PATCH_SIZE
-    min_points: int = 32  # measured points a 3D patch needs
-    max_depth: float = 4.0  # metres; farther depth is treated as invalid (Kinect noise), as officially
-    require_inside: bool = True  # the 3D patch's cube must project inside frame i, so the view does not cut it
-    candidate_frames: int = 8  # frames j checked for visibility per attempt
-    max_tries: int = 500  # attempts per pair before the build gives up
-    chunk: int = 64  # pairs per worker task and rows per h5 chunk
-    cache_mb: int = 1024  # decoded images kept per worker (a 640x480 frame is 2.1 MB); random pairs revisit frames often
-    compression_level: int = 4
-
-
-confs = {
-    # The project's release data: the issue's 0.5 m minimum baseline.
-    "default": BuildConf(),
-    # Closer to hkust-vgd/lcd scripts/sample_train.py: 1 m baseline, 5 candidate frames.
-    "official": BuildConf(min_distance=1.0, candidate_frames=5),
-}
-
-
-class BuildError(ValueError):
-    """The scans cannot give the requested pairs (no frames, no baseline, nothing visible)."""
-
-
-def parse_frames(spec: str | None) -> slice | None:
-    """'a:b' or 'a:b:c' (a Python slice over frame indices) -> slice; None -> None."""
-    if spec is None or spec == "":
-        return None
-    parts = spec.split(":")
-    if len(parts) not in (2, 3):
-        raise ValueError(f"--frames must look like a:b or a:b:c, got {spec!r}")
-    try:
-        return slice(*(int(p) if p.strip() else None for p in parts))
-    except ValueError:
-        raise ValueError(f"--frames must hold integers, got {spec!r}") from None
-
-
-def _slice_str(frames: slice | None) -> str:
-    if frames is None:
-        return ""
-    parts = [frames.start, frames.stop] + ([frames.step] if frames.step is not None else [])
-    return ":".join("" if x is None else str(x) for x in parts)
-
-
-def allowed_frames(scan: Scan, frames: slice | None) -> np.ndarray:
-    """Indices of the frames a build may use: finite pose and inside the frame range."""
-    idx = np.arange(len(scan))
-    if frames is not None:
-        idx = idx[frames]
-    return idx[scan.valid[idx]]
-
-
-class _Sampler:
-    """Draws pairs from opened scans; one per process, with an LRU cache of decoded images."""
-
-    def __init__(self, scan_paths: list[str], frames: slice | None, conf: BuildConf):
-        self.conf = conf
-        self.scans = [open_scan(p) for p in scan_paths]
-        self.allowed = [allowed_frames(s, frames) for s in self.scans]
-        self.cache: OrderedDict = OrderedDict()
-        self.cache_bytes = 0
-
-    def _cached(self, kind: str, s: int, i: int) -> np.ndarray:
-        key = (kind, s, i)
-        if key in self.cache:
-            self.cache.move_to_end(key)
-            return self.cache[key]
-        if kind == "depth":
-            img = self.scans[s].depth(i)
-            img[img > self.conf.max_depth] = 0.0
-        else:
-            img = self.scans[s].color(i)
-        self.cache[key] = img
-        self.cache_bytes += img.nbytes
-        while self.cache_bytes > self.conf.cache_mb * 2**20 and len(self.cache) > 1:
-            self.cache_bytes -= self.cache.popitem(last=False)[1].nbytes
-        return img
-
-    def sample(self, seed: int, k: int) -> dict:
-        """Pair k: a dict of the h5 row fields plus 'tries'."""
-        conf = self.conf
-        rng = np.random.default_rng([seed, k])
-        for attempt in range(1, conf.max_tries + 1):
-            s = int(rng.integers(len(self.scans)))
-            scan, allowed = self.scans[s], self.allowed[s]
-            intr = scan.intrinsics
-            i = int(allowed[rng.integers(len(allowed))])
-            depth_i = self._cached("depth", s, i)
-            pixels = np.flatnonzero(depth_i)
-            if not len(pixels):
-                continue
-            v_i, u_i = divmod(int(pixels[rng.integers(len(pixels))]), intr.width)
-            z_i = float(depth_i[v_i, u_i])
-            q = transform(scan.poses[i], backproject_pixels(np.array([[u_i, v_i]]), np.array([z_i]), intr))[0]
-            # The 3D patch's footprint must fit frame i (official rule): a pose-only test, so before any decoding.
-            if conf.require_inside and not depth_footprint(rigid_inverse(scan.poses[i]), intr, cube_corners(q[None], conf.radius)[0])[1]:
-                continue
-
-            # Geometry first (poses only), then the depth test on the few survivors.
-            cams = scan.poses[allowed, :3, 3]
-            far = allowed[(np.linalg.norm(cams - scan.poses[i, :3, 3], axis=1) >= conf.min_distance) & (allowed != i)]
-            if not len(far):
-                continue
-            q_cam = np.einsum("fji,fj->fi", scan.poses[far, :3, :3], q[None] - scan.poses[far, :3, 3])
-            z = q_cam[:, 2]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv = np.stack([intr.fx * q_cam[:, 0] / z + intr.cx, intr.fy * q_cam[:, 1] / z + intr.cy], axis=1)
-            _, box_ok = image_boxes(uv, (intr.height, intr.width), z, intr, radius=conf.radius)
-            cand = np.flatnonzero(box_ok)
-            if not len(cand):
-                continue
-            found = None
-            for c in cand[rng.permutation(len(cand))[: conf.candidate_frames]]:
-                j = int(far[c])
-                if visible(self._cached("depth", s, j), uv[c][None], z[c][None], conf.visibility)[0]:
-                    found = (j, c)
-                    break
-            if found is None:
-                continue
-            j, c = found
-
-            frame_i = Frame(i, scan.frame_names[i], self._cached("color", s, i), depth_i, scan.poses[i], intr)
-            points, ok = point_patch_from_depth(
-                frame_i, q, rng, radius=conf.radius, num_points=conf.num_points, min_points=conf.min_points, require_inside=conf.require_inside
-            )
-            if not ok:
-                continue
-            boxes, _ = image_boxes(uv[c][None], (intr.height, intr.width), z[c][None], intr, radius=conf.radius)
-            images, ok2 = image_patches(
-                self._cached("color", s, j), uv[c][None], z[c][None], intr, radius=conf.radius, out_size=conf.patch_size
-            )
-            if not ok2[0]:  # cannot happen: the box was checked above; kept as a guard
-                continue
-            return {
-                "points": points,
-                "images": images[0],
-                "scan": s,
-                "frame_i": i,
-                "frame_j": j,
-                "world_point": q,
-                "pixel_i": (u_i, v_i),
-                "pixel_j": uv[c],
-                "depth_j": z[c],
-                "box_j": boxes[0],
-                "pose_j": scan.poses[j],
-                "intrinsics_j": (intr.fx, intr.fy, intr.cx, intr.cy),
-                "tries": attempt,
-            }
-        names = ", ".join(s.name for s in self.scans)
-        raise BuildError(
-            f"pair {k}: no valid pair after {conf.max_tries} attempts from {names} "
-            f"(min_distance={conf.min_distance} m, visibility={conf.visibility} m, max_depth={conf.max_depth} m); "
-            "the frames may not overlap at that baseline"
-        )
-
-    def chunk(self, seed: int, start: int, stop: int) -> dict:
-        rows = [self.sample(seed, k) for k in range(start, stop)]
-        return {key: np.stack([np.asarray(r[key]) for r in rows]) for key in rows[0]}
-
-
-def visible(depth: np.ndarray, uv: np.ndarray, z: np.ndarray, threshold: float) -> np.ndarray:
-    """The visibility test: measured depth at the nearest pixel agrees with the point's depth.
-
-    depth: (H, W) metres (0 = invalid); uv: (K, 2) pixels; z: (K,) metres of the points in
-    this camera. Returns (K,) bool; points outside the image or on invalid depth fail.
-    """
-    uv = np.asarray(uv, np.float64)
-    z = np.asarray(z, np.float64)
-    if uv.ndim != 2 or uv.shape[1] != 2 or z.shape != (len(uv),):
-        raise ValueError(f"uv must be (K, 2) and z (K,), got {uv.shape} and {z.shape}")
-    h, w = depth.shape
-    out = np.zeros(len(uv), bool)
-    with np.errstate(invalid="ignore"):
-        r = np.floor(uv + 0.5)
-        inside = (r[:, 0] >= 0) & (r[:, 0] < w) & (r[:, 1] >= 0) & (r[:, 1] < h) & (z > 0)
-    ri = r[inside].astype(np.int64)
-    d = depth[ri[:, 1], ri[:, 0]]
-    out[inside] = (d > 0) & (np.abs(d - z[inside]) < threshold)
-    return out
-
-
-_WORKER: _Sampler | None = None
-
-
-def _init_worker(scan_paths, frames, conf) -> None:
-    global _WORKER
-    cv2.setNumThreads(1)  # one process per core already
-    _WORKER = _Sampler(scan_paths, frames, conf)
-
-
-def _run_chunk(task: tuple[int, int, int]) -> tuple[int, dict]:
-    seed, start, stop = task
-    return start, _WORKER.chunk(seed, start, stop)
-
+from lcd import RADIUS, __version__
+from lcd.geometry import rigid_inverse, transform
+from lcd.pairs import AXES, PAIRINGS, BuildConf, BuildError, allowed_frames, check_conf, check_scans, confs, iter_chunks, parse_frames, resolve  # noqa: F401
+from lcd.scans import frames_str, open_scan
 
 _FIELDS = {  # name: (per-row shape, dtype)
     "frame_i": ((), np.int32),
@@ -261,6 +47,8 @@ _FIELDS = {  # name: (per-row shape, dtype)
     "box_j": ((4,), np.int32),
     "pose_j": ((4, 4), np.float32),
     "intrinsics_j": ((4,), np.float32),
+    "pose_i": ((4, 4), np.float32),
+    "axes": ((3, 3), np.float32),
 }
 
 
@@ -279,42 +67,15 @@ def build_dataset(
     conf: a BuildConf or a name in ``confs``; frames: a slice (or 'a:b') of frame indices
     applied to every scan; workers: processes (default: all cores; 1 runs in-process).
     """
-    conf = confs[conf] if isinstance(conf, str) else conf
-    frames = parse_frames(frames) if isinstance(frames, str) else frames
-    if pairs < 1:
-        raise ValueError(f"pairs must be >= 1, got {pairs}")
-    if not scans:
-        raise ValueError("need at least one scan")
+    conf, frames, scan_paths = resolve(scans, pairs, conf, frames)
     out = Path(out)
-    scan_paths = [str(Path(p).expanduser().resolve()) for p in scans]
-    opened = [open_scan(p) for p in scan_paths]
-    for scan in opened:
-        allowed = allowed_frames(scan, frames)
-        if len(allowed) < 2:
-            raise BuildError(f"{scan.root}: only {len(allowed)} usable frames (finite pose, in range {frames})")
-        cams = scan.poses[allowed, :3, 3]
-        if np.linalg.norm(cams[:, None] - cams[None], axis=-1).max() < conf.min_distance:
-            raise BuildError(f"{scan.root}: no two usable frames are {conf.min_distance} m apart")
-    workers = max(1, min(os.cpu_count() or 1, pairs // conf.chunk + 1) if workers is None else workers)
-    tasks = [(seed, a, min(a + conf.chunk, pairs)) for a in range(0, pairs, conf.chunk)]
-
+    opened = check_scans(scan_paths, frames, conf)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     from tqdm import tqdm
 
-    pool = None
+    results = iter_chunks(scan_paths, pairs, seed, conf, frames, workers)
     try:
-        if workers > 1:
-            # An executor, not mp.Pool: a worker that dies raises BrokenProcessPool instead of
-            # being respawned forever. Not fork: a child forked from a process whose OpenCV,
-            # OpenMP or BLAS thread pools are running can deadlock in them (seen in
-            # cv2.setNumThreads); forkserver children come from a fresh, single-threaded process.
-            method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-            pool = ProcessPoolExecutor(workers, mp.get_context(method), _init_worker, (scan_paths, frames, conf))
-            results = pool.map(_run_chunk, tasks)  # ordered, like Pool.imap
-        else:
-            sampler = _Sampler(scan_paths, frames, conf)
-            results = ((t[1], sampler.chunk(*t)) for t in tasks)
         names = [s.name for s in opened]
         tries = 0
         with h5py.File(tmp, "w") as h5, tqdm(total=pairs, unit="pair", disable=not progress, desc=f"building {out.name}") as bar:
@@ -345,11 +106,13 @@ def build_dataset(
                 "seed": seed,
                 "pairs": pairs,
                 "min_distance": conf.min_distance,
+                "pairing": conf.pairing,
+                "axes": conf.axes,
                 "visibility": conf.visibility,
                 "radius": conf.radius,
                 "num_points": conf.num_points,
                 "patch_size": conf.patch_size,
-                "frames": _slice_str(frames),
+                "frames": frames_str(frames) or "",
                 "scans": json.dumps([{"name": s.name, "root": str(s.root), "layout": s.layout} for s in opened]),
                 "conf": json.dumps(asdict(conf)),
                 "mean_tries": tries / pairs,
@@ -357,8 +120,7 @@ def build_dataset(
             h5.attrs.update(attrs)
         os.replace(tmp, out)
     finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+        results.close()
         if tmp.exists():
             tmp.unlink()
     return out
@@ -367,8 +129,9 @@ def build_dataset(
 def main(args: argparse.Namespace) -> Path:
     """``lcd dataset build``."""
     conf = confs[getattr(args, "conf", None) or "default"]
-    if getattr(args, "min_distance", None) is not None:
-        conf = replace(conf, min_distance=args.min_distance)
+    for key in ("min_distance", "pairing", "axes"):
+        if getattr(args, key, None) is not None:
+            conf = replace(conf, **{key: getattr(args, key)})
     t0 = time.perf_counter()
     out = build_dataset(args.scan, args.out, args.pairs, args.seed, conf, frames=args.frames, workers=args.workers)
     dt = time.perf_counter() - t0
@@ -391,7 +154,8 @@ def render_points(points: np.ndarray, size: int, row: dict | None = None, radius
     img = np.full((size, size, 3), 40, np.uint8)
     xyz, rgb = points[:, :3].astype(np.float64), points[:, 3:]
     if row is not None:
-        world = xyz * radius + row["world_point"]
+        R = np.asarray(row.get("axes", np.eye(3)), np.float64)
+        world = (xyz * radius) @ R.T + row["world_point"]
         cam = transform(rigid_inverse(row["pose_j"].astype(np.float64)), world)
         fx, fy, cx, cy = row["intrinsics_j"]
         x0, y0, x1, y1 = row["box_j"]
@@ -427,7 +191,8 @@ def render_sheet(data: str | Path, out: str | Path, count: int = 16, cell: int =
         idx = np.unique(idx)
         points, images = h5["points"][idx], h5["images"][idx]
         extra = all(k in h5 for k in ("world_point", "pose_j", "intrinsics_j", "box_j"))
-        rows = [{k: h5[k][i] for k in ("world_point", "pose_j", "intrinsics_j", "box_j")} if extra else None for i in idx]
+        keys = ("world_point", "pose_j", "intrinsics_j", "box_j") + (("axes",) if "axes" in h5 else ())
+        rows = [{k: h5[k][i] for k in keys} if extra else None for i in idx]
         labels = [f"{i}: {h5['frame_i'][i]}>{h5['frame_j'][i]}" if "frame_i" in h5 else str(i) for i in idx]
         radius = float(h5.attrs.get("radius", RADIUS))
     gap, label_h = 8, 16
@@ -451,3 +216,52 @@ def sheet_main(args: argparse.Namespace) -> Path:
     out = render_sheet(args.data, args.out, args.count)
     print(f"wrote {out}")
     return out
+
+
+# ---------------------------------------------------------------- synthetic rooms
+
+
+def write_photo_rooms(
+    photo_scans: list[str | Path], out: str | Path, rooms: int, frames_per_room: int = 40, seed: int = 0,
+    photo_frames: slice | str | None = None, photo_stride: int = 10, width: int = 640, height: int = 480,
+) -> list[Path]:
+    """Render ``rooms`` random rooms textured with frames of ``photo_scans`` into ``out/room-NNN`` (3DMatch layout).
+
+    Room k is :func:`lcd.synthetic.random_photo_scene` with seed ``[seed, k]``; the photos are
+    every ``photo_stride``-th frame in ``photo_frames`` of each scan. Existing rooms are kept,
+    so an interrupted run resumes. Returns the room folders.
+    """
+    from lcd.synthetic import random_photo_scene, write_scene
+
+    frames = parse_frames(photo_frames) if isinstance(photo_frames, str) else photo_frames
+    photos = []
+    for path in photo_scans:
+        scan = open_scan(path)
+        photos += [scan.color(int(i)) for i in allowed_frames(scan, frames)[::photo_stride]]
+    if not photos:
+        raise BuildError(f"no photos in {photo_scans} (frames {photo_frames})")
+    out = Path(out)
+    folders = []
+    for k in range(rooms):
+        folder = out / f"room-{k:03d}"
+        if not (folder / f"frame-{frames_per_room - 1:06d}.pose.txt").is_file():
+            scene = random_photo_scene(int(np.random.default_rng([seed, k]).integers(2**31)), photos, width, height, frames_per_room)
+            tmp = out / f".room-{k:03d}.tmp"
+            write_scene(scene, tmp, "3dmatch")
+            if folder.exists():
+                import shutil
+
+                shutil.rmtree(folder)
+            os.replace(tmp, folder)
+        folders.append(folder)
+    return folders
+
+
+def synth_main(args: argparse.Namespace) -> list[Path]:
+    """``lcd dataset synth``."""
+    t0 = time.perf_counter()
+    folders = write_photo_rooms(
+        args.photos, args.out, args.rooms, args.frames_per_room, args.seed, args.photo_frames, args.photo_stride,
+    )  # fmt: skip
+    print(f"wrote {len(folders)} rooms to {args.out} in {time.perf_counter() - t0:.1f} s")
+    return folders

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import hashlib
 import io
 import json
 import sys
@@ -39,9 +38,9 @@ from torch import nn
 
 import lcd
 from lcd import NUM_POINTS, PATCH_SIZE, RADIUS
+from lcd.bundle import FORMAT, sha256_file
 from lcd.training.models import POINT_CHANNELS, build, load_official
 
-FORMAT = "lcd-onnx/1"
 METADATA_KEY = "lcd_model_json"
 PARITY_BATCHES = (1, 7, 300)
 PARITY_TOLERANCE = 1e-4
@@ -137,14 +136,6 @@ def _bn_state(*models: nn.Module) -> dict[str, torch.Tensor]:
     return {f"{i}.{k}": v.detach().clone() for i, m in enumerate(models) for k, v in m.state_dict().items()}
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _versions() -> dict[str, str]:
     import onnx
     import onnxruntime
@@ -165,7 +156,7 @@ def _run_record(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any]]:
         training = {"data": [], "config": None, "steps": None, "wall_time_s": None}
         metrics: dict[str, Any] = {}
     else:
-        training = {k: run.get(k) for k in ("data", "config", "steps", "wall_time_s", "epochs", "seed", "world_size")}
+        training = {k: run.get(k) for k in ("data", "config", "steps", "wall_time_s", "epochs", "seed", "world_size", "point_axes")}
         best, latest = run.get("best_metrics") or {}, run.get("metrics") or {}
         if checkpoint.name == "best.pth" and best:
             metrics, training["steps"] = best, best.get("step", training["steps"])
@@ -175,7 +166,7 @@ def _run_record(checkpoint: Path) -> tuple[dict[str, Any], dict[str, Any]]:
         else:
             metrics = {}
     training["checkpoint"] = checkpoint.name
-    training["checkpoint_sha256"] = _sha256(checkpoint)
+    training["checkpoint_sha256"] = sha256_file(checkpoint)
     return training, metrics
 
 
@@ -243,6 +234,8 @@ def export_models(
         "patch_size": PATCH_SIZE,
         "num_points": NUM_POINTS,
         "radius": RADIUS,
+        # The axes 3D patches are cut in (lcd.patches): "world", "camera" or "gravity".
+        "point_axes": str(training.get("point_axes") or "world"),
         "trained": bool(trained),
         "description": description or _describe(dim, trained, training, None),
         "opset": opset,
@@ -272,7 +265,7 @@ def export_models(
         entry.key, entry.value = METADATA_KEY, embedded
         path = out_dir / meta["files"][graph]["path"]
         onnx.save_model(proto, path)  # weights inline: one self-contained file per graph
-        meta["files"][graph]["sha256"] = _sha256(path)
+        meta["files"][graph]["sha256"] = sha256_file(path)
     model_json = out_dir / "model.json"
     model_json.write_text(json.dumps(meta, indent=2) + "\n")
     return model_json

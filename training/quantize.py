@@ -24,7 +24,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from lcd.server.bundle import GRAPHS, load_bundle, sha256_file
+from lcd.bundle import GRAPHS, load_bundle, sha256_file
 
 ENCODERS = {"patch_encoder": "images", "point_encoder": "points"}  # graph -> h5 dataset
 QUANTIZED_OPS = ["Conv", "Gemm", "MatMul"]
@@ -136,29 +136,3 @@ def main(args) -> None:
     """CLI entry: ``lcd quantize``."""
     out = quantize_bundle(args.model, args.calibration, args.out, count=args.count, seed=args.seed, name=args.name)
     print(f"wrote {out}")
-
-
-def encoder_throughput(model: str | Path, batch: int = 64, repeats: int = 10, threads: int | None = None, seed: int = 0) -> dict[str, float]:
-    """Rows per second of each encoder of a bundle on random inputs (onnxruntime CPU).
-
-    Returns ``{"patch_encoder": rows/s, "point_encoder": rows/s}`` over ``repeats``
-    timed calls of ``batch`` rows after one untimed warm-up call.
-    """
-    import time
-
-    from lcd.training.evaluate import OnnxEncoders
-
-    enc = OnnxEncoders(model, batch=batch, threads=threads)
-    rng = np.random.default_rng(seed)
-    inputs = {
-        "patch_encoder": (enc.patches, rng.random((batch, enc.bundle.patch_size, enc.bundle.patch_size, 3), dtype=np.float32)),
-        "point_encoder": (enc.points, rng.uniform(-1, 1, (batch, enc.bundle.num_points, 6)).astype(np.float32)),
-    }
-    out = {}
-    for graph, (fn, x) in inputs.items():
-        fn(x)
-        t0 = time.perf_counter()
-        for _ in range(repeats):
-            fn(x)
-        out[graph] = batch * repeats / (time.perf_counter() - t0)
-    return out

@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 from lcd.training.data import PairDataset, split_indices
 from lcd.training.losses import MINING, lcd_loss
-from lcd.training.metrics import fpr95, top1_accuracy
+from lcd.metrics import fpr95 as np_fpr95, pooled_top1
 from lcd.training.models import build, load_official, state_dicts
 
 _official = {
@@ -60,9 +60,18 @@ _official = {
     "symmetric": False,  # also 2D anchors in the triplet term
     "epochs": 100,
     "val_fraction": 0.1,
-    "val_pool": 1024,
+    "val_pool": 1024,  # pairs per validation pool (top-1 accuracy)
+    "val_pools": 10,  # pools averaged
+    "val_rows": 2048,  # pairs of each validation set described
     "log_every": 10,
     "checkpoint_every": 1000,  # steps; also at every epoch end
+    # Departures from the paper, off by default (the model study of models/lcd-d256/README.md):
+    "rotate_3d": 0.0,  # degrees: each 3D patch turned about a random axis by up to this much
+    "color_jitter": 0.0,  # 2D patches: brightness, contrast and saturation scaled by 1 +- this
+    "mining_after": None,  # switch triplet mining to this ...
+    "mining_switch_step": 0,  # ... from this step on (a curriculum: batch-all first, then hardest)
+    "bf16": False,  # bf16 autocast of the forward pass (CPU or CUDA)
+    "channels_last": False,  # NHWC memory format for the 2D network
 }
 
 confs: dict[str, dict[str, Any]] = {
@@ -132,8 +141,9 @@ def resolve_conf(conf: str | dict[str, Any], overrides: dict[str, Any] | None = 
         merged[key] = value
     if merged["optimizer"] not in OPTIMIZERS:
         raise ValueError(f"unknown optimizer {merged['optimizer']!r}; choose one of {sorted(OPTIMIZERS)}")
-    if merged["mining"] not in MINING:
-        raise ValueError(f"unknown triplet mining {merged['mining']!r}; choose one of {sorted(MINING)}")
+    for key in ("mining", "mining_after"):
+        if merged[key] is not None and merged[key] not in MINING:
+            raise ValueError(f"unknown triplet mining {merged[key]!r}; choose one of {sorted(MINING)}")
     return name, merged
 
 
@@ -222,44 +232,113 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 
 @torch.no_grad()
-def evaluate(patchnet, pointnet, dataset, conf: dict[str, Any], seed: int = 0, batch_size: int = 128) -> dict[str, float]:
-    """Validation metrics on at most ``conf["val_pool"]`` pairs of ``dataset`` (seeded subset).
+def evaluate(patchnet, pointnet, dataset, conf: dict[str, Any], seed: int = 0, batch_size: int = 128, device: torch.device | None = None) -> dict[str, float]:
+    """Validation metrics on at most ``conf["val_rows"]`` pairs of ``dataset`` (a seeded subset).
 
-    Returns ``{"top1_2d3d", "fpr95", "loss", "mse", "chamfer", "triplet", "pool"}``.
+    top1_2d3d: the mean 2D->3D top-1 accuracy over ``conf["val_pools"]`` random pools of
+    ``pool = min(rows, conf["val_pool"])`` pairs (:func:`lcd.metrics.pooled_top1`); fpr95
+    over all the rows. Returns ``{"top1_2d3d", "top1_3d2d", "fpr95", "loss", "mse",
+    "chamfer", "triplet", "pool", "rows"}``.
     """
     n = len(dataset)
-    pool = min(n, int(conf["val_pool"]))
-    if pool < 2:
+    rows = min(n, int(conf.get("val_rows", 2048)))
+    if rows < 2:
         raise ValueError(f"validation needs at least 2 pairs, got {n}")
-    index = np.sort(np.random.default_rng(seed).permutation(n)[:pool])
+    pool = min(rows, int(conf["val_pool"]))
+    index = np.sort(np.random.default_rng(seed).permutation(n)[:rows])
     was = patchnet.training, pointnet.training
     patchnet.eval(), pointnet.eval()
     z2, z3, sums, count = [], [], {}, 0
-    for start in range(0, pool, batch_size):
+    for start in range(0, rows, batch_size):
         items = [dataset[int(i)] for i in index[start : start + batch_size]]
-        points = torch.stack([p for p, _ in items])
-        images = torch.stack([im for _, im in items])
+        points = torch.stack([p for p, _ in items]).to(device or "cpu")
+        images = torch.stack([im for _, im in items]).to(device or "cpu")
         rec_im, z_im = patchnet(images)
         rec_pt, z_pt = pointnet(points)
-        z2.append(z_im), z3.append(z_pt)
+        z2.append(z_im.cpu()), z3.append(z_pt.cpu())
         if len(items) >= 2:
             losses = _losses(conf, images, rec_im, z_im, points, rec_pt, z_pt)
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(items)
             count += len(items)
     patchnet.train(was[0]), pointnet.train(was[1])
-    z2, z3 = torch.cat(z2), torch.cat(z3)
-    metrics = {"top1_2d3d": top1_accuracy(z2, z3), "fpr95": fpr95(z2, z3), "pool": pool}
+    z2, z3 = torch.cat(z2).double().numpy(), torch.cat(z3).double().numpy()
+    top = pooled_top1(z2, z3, pool, int(conf.get("val_pools", 10)), seed)
+    metrics = {"top1_2d3d": top["2d3d"], "top1_3d2d": top["3d2d"], "fpr95": np_fpr95(z2, z3), "pool": pool, "rows": rows}
     metrics.update({k: v / count for k, v in sums.items()})
     return metrics
 
 
-def _losses(conf: dict[str, Any], images, rec_im, z_im, points, rec_pt, z_pt) -> dict[str, torch.Tensor]:
+def _losses(conf: dict[str, Any], images, rec_im, z_im, points, rec_pt, z_pt, step: int | None = None) -> dict[str, torch.Tensor]:
+    mining = conf["mining"]
+    if step is not None and conf.get("mining_after") and step >= int(conf.get("mining_switch_step", 0)):
+        mining = conf["mining_after"]
     return lcd_loss(
-        images, rec_im, z_im, points, rec_pt, z_pt,
+        images, rec_im.float(), z_im.float(), points, rec_pt.float(), z_pt.float(),
         conf["alpha"], conf["beta"], conf["gamma"], conf["margin"],
-        mining=conf["mining"], symmetric=conf["symmetric"],
+        mining=mining, symmetric=conf["symmetric"],
     )  # fmt: skip
+
+
+def rotate_points(points: torch.Tensor, max_deg: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Turn each patch's xyz about a uniformly random axis by an angle uniform in [0, max_deg].
+
+    points: (B, P, 6) -> (B, P, 6); rgb is unchanged.
+    """
+    B = points.shape[0]
+    axis = torch.randn(B, 3, generator=generator, dtype=torch.float64)
+    axis = axis / axis.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    angle = torch.rand(B, generator=generator, dtype=torch.float64) * np.deg2rad(max_deg)
+    K = torch.zeros(B, 3, 3, dtype=torch.float64)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    K = K - K.transpose(1, 2)
+    R = torch.eye(3, dtype=torch.float64) + angle.sin()[:, None, None] * K + (1 - angle.cos())[:, None, None] * (K @ K)
+    out = points.clone()
+    out[..., :3] = points[..., :3] @ R.transpose(1, 2).to(points.dtype).to(points.device)
+    return out
+
+
+def jitter_colors(images: torch.Tensor, amount: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Brightness, contrast and saturation of each 2D patch scaled by factors uniform in [1 - amount, 1 + amount].
+
+    images: (B, H, W, 3) in [0, 1] -> (B, H, W, 3) in [0, 1].
+    """
+    B = images.shape[0]
+    f = (1 + (torch.rand(B, 3, generator=generator) * 2 - 1) * amount).to(images.device, images.dtype)
+    x = images * f[:, 0, None, None, None]
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * f[:, 1, None, None, None] + mean
+    gray = x.mean(dim=3, keepdim=True)
+    x = (x - gray) * f[:, 2, None, None, None] + gray
+    return x.clamp(0.0, 1.0)
+
+
+def resolve_device(device: str | None) -> torch.device:
+    """``cpu``, ``cuda``, ``cuda:N`` or ``auto`` (CUDA when available) -> torch.device."""
+    if device in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available on this machine")
+    return dev
+
+
+def data_axes(files: Sequence[str | Path]) -> str:
+    """The 3D patch axes (``lcd.training.build.AXES``) the h5 files share; files without the attribute are world axes."""
+    import h5py
+
+    found = {}
+    for f in files:
+        with h5py.File(f, "r") as h5:
+            found[str(f)] = str(h5.attrs.get("axes", "world"))
+    kinds = set(found.values())
+    if len(kinds) > 1:
+        raise ValueError(f"training files mix 3D patch axes: {found}")
+    return kinds.pop()
+
+
+def _set_name(path: str | Path, index: int) -> str:
+    return f"{index}:{Path(path).stem}"
 
 
 def _better(new: dict[str, float], best: dict[str, float] | None) -> bool:
@@ -279,6 +358,7 @@ def train(
     val_data: Sequence[str | Path] | None = None,
     epochs: int | None = None,
     overrides: dict[str, Any] | None = None,
+    device: str | None = "cpu",
 ) -> Path:
     """Train, checkpointing into ``out``; returns ``out``.
 
@@ -286,6 +366,8 @@ def train(
     ``overrides``: settings on top of it (``lcd train --set lr=0.01``).
     ``data``/``val_data``: official-format h5 files. ``max_steps`` stops early (after
     validating and saving); ``resume`` continues from ``out/last.state.pth``.
+    ``device``: ``cpu`` (default), ``cuda`` or ``auto``; checkpoints are always written
+    with CPU tensors, so a run can move between machines with ``--resume``.
     """
     name, conf = resolve_conf(conf, overrides)
     if epochs is not None:
@@ -293,23 +375,28 @@ def train(
     out = Path(out)
     ddp = _Distributed()
     try:
-        return _train(name, conf, [Path(d) for d in data], out, max_steps, resume, seed, workers, val_data, ddp)
+        return _train(name, conf, [Path(d) for d in data], out, max_steps, resume, seed, workers, val_data, ddp, resolve_device(device))
     finally:
         ddp.close()
 
 
-def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, ddp: _Distributed) -> Path:
+def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, ddp: _Distributed, device: torch.device) -> Path:
     configure_cpu(max(1, len(os.sched_getaffinity(0)) // ddp.world))
+    if device.type == "cuda" and ddp.enabled:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
     _seed_everything(seed)
     log = (lambda *a: print(*a, file=sys.stderr, flush=True)) if ddp.main else (lambda *a: None)
     print(f"[rank {ddp.rank}/{ddp.world}] training {name} on {len(data)} file(s)", file=sys.stderr, flush=True)
 
     full = PairDataset(data)
-    if val_data:
-        train_set, val_set = full, PairDataset(val_data)
+    point_axes = data_axes(data)
+    if val_data:  # each file its own validation set; the first one picks best.pth
+        train_set = full
+        val_sets = {_set_name(f, i): PairDataset([f]) for i, f in enumerate(val_data)}
     else:
         train_idx, val_idx = split_indices(len(full), conf["val_fraction"], seed)
-        train_set, val_set = Subset(full, train_idx.tolist()), Subset(full, val_idx.tolist())
+        train_set, val_sets = Subset(full, train_idx.tolist()), {"split": Subset(full, val_idx.tolist())}
+    val_set = next(iter(val_sets.values()))
     batch = conf["batch_size"] // ddp.world
     if batch < 2:
         raise ValueError(f"batch_size {conf['batch_size']} over {ddp.world} ranks leaves {batch} pairs per rank; need >= 2")
@@ -325,6 +412,7 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
         drop_last=True,  # BatchNorm and the in-batch negatives need full batches
         num_workers=workers,
         persistent_workers=False,
+        pin_memory=device.type == "cuda",
     )
     steps_per_epoch = len(sampler) // batch
 
@@ -349,7 +437,13 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
         log(f"resumed from {out / STATE}: step {step}, epoch {epoch}, batch {skip}")
     elif resume:
         log(f"--resume: no {out / STATE} yet, starting fresh")
+    patchnet.to(device), pointnet.to(device)
+    if device.type == "cuda":  # Adam/SGD moments loaded on the CPU follow the parameters
+        optimizer.load_state_dict(optimizer.state_dict())
+    if conf.get("channels_last"):
+        patchnet.to(memory_format=torch.channels_last)
     patchnet.train(), pointnet.train()
+    aug = torch.Generator().manual_seed(seed + 7919 * (step + 1) + ddp.rank)
     if ddp.enabled:
         from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -371,7 +465,7 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
         nonlocal best
         if not ddp.main:
             return
-        weights = state_dicts(patchnet, pointnet)
+        weights = {k: {n: t.detach().cpu() for n, t in sd.items()} for k, sd in state_dicts(patchnet, pointnet).items()}
         torch.save(weights, out / CHECKPOINT_LAST)
         if metrics is not None and _better(metrics, best):
             best = {**metrics, "step": step, "epoch": epoch}
@@ -396,6 +490,7 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
             "conf": conf,
             "data": [str(d) for d in data],
             "val_data": [str(d) for d in val_data] if val_data else None,
+            "point_axes": point_axes,
             "train_pairs": len(train_set),
             "val_pairs": len(val_set),
             "seed": seed,
@@ -413,12 +508,17 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
     def validate_and_save(batch_in_epoch: int) -> None:
         metrics = None
         if ddp.main:
-            metrics = evaluate(patchnet, pointnet, val_set, conf, seed)
-            metrics.update({"step": step, "epoch": epoch})
+            sets = {key: evaluate(patchnet, pointnet, ds, conf, seed, device=device) for key, ds in val_sets.items()}
+            metrics = {**next(iter(sets.values())), "step": step, "epoch": epoch}
+            if len(sets) > 1:
+                metrics["sets"] = sets
             history.append(metrics)
             for k in ("top1_2d3d", "fpr95", "loss", "mse", "chamfer", "triplet"):
                 writer.add_scalar(f"val/{k}", metrics[k], step)
-            log(f"step {step} epoch {epoch}: val top1_2d3d {metrics['top1_2d3d']:.3f} fpr95 {metrics['fpr95']:.3f} loss {metrics['loss']:.4f}")
+            for key, m in sets.items():
+                writer.add_scalar(f"val_{key}/top1_2d3d", m["top1_2d3d"], step)
+                writer.add_scalar(f"val_{key}/fpr95", m["fpr95"], step)
+                log(f"step {step} epoch {epoch}: val {key} top1_2d3d@{m['pool']} {m['top1_2d3d']:.3f} fpr95 {m['fpr95']:.3f} loss {m['loss']:.4f}")
         save(metrics, batch_in_epoch)
         ddp.barrier()
 
@@ -431,9 +531,16 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
         started = time.perf_counter()
         for points, images in loader:
             t0 = time.perf_counter()
-            rec_im, z_im = patchnet_t(images)
-            rec_pt, z_pt = pointnet_t(points)
-            losses = _losses(conf, images, rec_im, z_im, points, rec_pt, z_pt)
+            if conf.get("rotate_3d"):
+                points = rotate_points(points, float(conf["rotate_3d"]), aug)
+            if conf.get("color_jitter"):
+                images = jitter_colors(images, float(conf["color_jitter"]), aug)
+            points = points.to(device, non_blocking=True)
+            images = images.to(device, non_blocking=True)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(conf.get("bf16"))):
+                rec_im, z_im = patchnet_t(images)
+                rec_pt, z_pt = pointnet_t(points)
+            losses = _losses(conf, images, rec_im, z_im, points, rec_pt, z_pt, step)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             optimizer.step()
@@ -484,6 +591,7 @@ def main(args: argparse.Namespace) -> None:
         val_data=args.val_data or None,
         epochs=args.epochs,
         overrides=parse_overrides(args.set),
+        device=getattr(args, "device", "cpu"),
     )
     if int(os.environ.get("RANK", "0")) == 0:
         run = json.loads((out / RUN).read_text())

@@ -26,9 +26,13 @@ def generate(out_root: Path | None = None) -> list[Path]:
     out_root = Path(out_root) if out_root is not None else INCLUDE_ROOT
     out_root.mkdir(parents=True, exist_ok=True)
     relative = PROTO.relative_to(INCLUDE_ROOT).as_posix()
+    from importlib import resources
+
+    well_known = resources.files("grpc_tools") / "_proto"  # google/protobuf/struct.proto, as `python -m grpc_tools.protoc` adds it
     args = [
         "grpc_tools.protoc",
         f"-I{INCLUDE_ROOT}",
+        f"-I{well_known}",
         f"--python_out={out_root}",
         f"--pyi_out={out_root}",
         f"--grpc_python_out={out_root}",

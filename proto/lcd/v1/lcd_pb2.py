@@ -22,67 +22,68 @@ _runtime_version.ValidateProtobufRuntimeVersion(
 _sym_db = _symbol_database.Default()
 
 
+from google.protobuf import struct_pb2 as google_dot_protobuf_dot_struct__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x10lcd/v1/lcd.proto\x12\x06lcd.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"[\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\x12\r\n\x05width\x18\x05 \x01(\x05\x12\x0e\n\x06height\x18\x06 \x01(\x05\"\xdc\x02\n\x14\x44\x65scribeImageRequest\x12!\n\x07patches\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\x0f\n\x05image\x18\x02 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12!\n\tkeypoints\x18\x04 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x13\n\tdepth_png\x18\x05 \x01(\x0cH\x01\x12\x1f\n\x05\x64\x65pth\x18\x06 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x01\x12&\n\nintrinsics\x18\x07 \x01(\x0b\x32\x12.lcd.v1.Intrinsics\x12\x18\n\x0b\x64\x65pth_scale\x18\x08 \x01(\x01H\x02\x88\x01\x01\x12\x17\n\npatch_size\x18\t \x01(\x05H\x03\x88\x01\x01\x42\x07\n\x05inputB\r\n\x0b\x64\x65pth_inputB\x0e\n\x0c_depth_scaleB\r\n\x0b_patch_size\"W\n\x12\x44\x65scribeImageReply\x12\r\n\x05model\x18\x01 \x01(\t\x12#\n\x0b\x64\x65scriptors\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\r\n\x05valid\x18\x03 \x03(\x08\"\xe4\x01\n\x15\x44\x65scribePointsRequest\x12!\n\x07patches\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\x1f\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\x13\n\tcloud_ply\x18\x06 \x01(\x0cH\x00\x12!\n\tkeypoints\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x17\n\nvoxel_size\x18\x04 \x01(\x01H\x01\x88\x01\x01\x12\x13\n\x06radius\x18\x05 \x01(\x01H\x02\x88\x01\x01\x42\x07\n\x05inputB\r\n\x0b_voxel_sizeB\t\n\x07_radius\"{\n\x13\x44\x65scribePointsReply\x12\r\n\x05model\x18\x01 \x01(\t\x12#\n\x0b\x64\x65scriptors\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12!\n\tkeypoints\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\r\n\x05index\x18\x04 \x01(\x04\"\xae\x01\n\x0cMatchRequest\x12\x19\n\x01\x61\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x19\n\x01\x62\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x13\n\x06mutual\x18\x03 \x01(\x08H\x00\x88\x01\x01\x12\x12\n\x05ratio\x18\x04 \x01(\x01H\x01\x88\x01\x01\x12\x19\n\x0cmax_distance\x18\x05 \x01(\x01H\x02\x88\x01\x01\x42\t\n\x07_mutualB\x08\n\x06_ratioB\x0f\n\r_max_distance\"P\n\nMatchReply\x12\x1f\n\x07matches\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12!\n\tdistances\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\"I\n\x12ReconstructRequest\x12#\n\x0b\x64\x65scriptors\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x0e\n\x06\x64omain\x18\x02 \x01(\t\"B\n\x10ReconstructReply\x12\r\n\x05model\x18\x01 \x01(\t\x12\x1f\n\x07patches\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\"T\n\x10\x41\x64\x64SubmapRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12\x1d\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x15\n\rmetadata_json\x18\x03 \x01(\t\"k\n\x06Submap\x12\n\n\x02id\x18\x01 \x01(\t\x12\x15\n\rmetadata_json\x18\x02 \x01(\t\x12\x12\n\nnum_points\x18\x03 \x01(\x03\x12\x17\n\x0fnum_descriptors\x18\x04 \x01(\x03\x12\x11\n\tinfo_json\x18\x05 \x01(\t\"\x14\n\x12ListSubmapsRequest\"3\n\x10ListSubmapsReply\x12\x1f\n\x07submaps\x18\x01 \x03(\x0b\x32\x0e.lcd.v1.Submap\"\x1e\n\x10GetSubmapRequest\x12\n\n\x02id\x18\x01 \x01(\t\"!\n\x13\x44\x65leteSubmapRequest\x12\n\n\x02id\x18\x01 \x01(\t\"\x13\n\x11\x44\x65leteSubmapReply\"\xb0\x01\n\x14SearchSubmapsRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\t\n\x01k\x18\x03 \x01(\x05\x12\x17\n\npatch_size\x18\x04 \x01(\x05H\x01\x88\x01\x01\x12\x16\n\tgrid_step\x18\x05 \x01(\x05H\x02\x88\x01\x01\x42\x07\n\x05inputB\r\n\x0b_patch_sizeB\x0c\n\n_grid_step\"=\n\tSearchHit\x12\n\n\x02id\x18\x01 \x01(\t\x12\r\n\x05score\x18\x02 \x01(\x02\x12\x15\n\rmetadata_json\x18\x03 \x01(\t\"5\n\x12SearchSubmapsReply\x12\x1f\n\x04hits\x18\x01 \x03(\x0b\x32\x11.lcd.v1.SearchHit\"\x11\n\x0fGetModelRequest\"U\n\tModelCard\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x02 \x01(\x05\x12\x0f\n\x07trained\x18\x03 \x01(\x08\x12\x11\n\tcard_json\x18\x04 \x01(\t\"\xe7\x03\n\x0fLocalizeRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12&\n\nintrinsics\x18\x03 \x01(\x0b\x32\x12.lcd.v1.Intrinsics\x12\x13\n\tsubmap_id\x18\x04 \x01(\tH\x01\x12\x1f\n\x05\x63loud\x18\x05 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x01\x12\x13\n\tcloud_ply\x18\x06 \x01(\x0cH\x01\x12\x13\n\tdepth_png\x18\x07 \x01(\x0cH\x02\x12\x1f\n\x05\x64\x65pth\x18\x08 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x02\x12\x18\n\x0b\x64\x65pth_scale\x18\t \x01(\x01H\x03\x88\x01\x01\x12\x1a\n\rmax_keypoints\x18\n \x01(\x05H\x04\x88\x01\x01\x12\x17\n\npatch_size\x18\x0b \x01(\x05H\x05\x88\x01\x01\x12\x12\n\x05ratio\x18\x0c \x01(\x01H\x06\x88\x01\x01\x12\x1c\n\x0freprojection_px\x18\r \x01(\x01H\x07\x88\x01\x01\x42\r\n\x0bimage_inputB\x05\n\x03mapB\r\n\x0b\x64\x65pth_inputB\x0e\n\x0c_depth_scaleB\x10\n\x0e_max_keypointsB\r\n\x0b_patch_sizeB\x08\n\x06_ratioB\x12\n\x10_reprojection_px\"\x8c\x02\n\rLocalizeReply\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07success\x18\x02 \x01(\x08\x12\x0e\n\x06reason\x18\x03 \x01(\t\x12\x1c\n\x04pose\x18\x04 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x15\n\rnum_keypoints\x18\x05 \x01(\x03\x12\x12\n\nnum_points\x18\x06 \x01(\x03\x12\x13\n\x0bnum_matches\x18\x07 \x01(\x03\x12\x13\n\x0bnum_inliers\x18\x08 \x01(\x03\x12\x1a\n\x02uv\x18\t \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x1b\n\x03xyz\x18\n \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x1f\n\x07inliers\x18\x0b \x01(\x0b\x32\x0e.lcd.v1.Tensor\"\x84\x02\n\x14\x43ompleteDepthRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12!\n\tsparse_uv\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12 \n\x08sparse_z\x18\x04 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12&\n\nintrinsics\x18\x05 \x01(\x0b\x32\x12.lcd.v1.Intrinsics\x12\x11\n\x04grid\x18\x06 \x01(\x05H\x01\x88\x01\x01\x12\x1c\n\x04pose\x18\x07 \x01(\x0b\x32\x0e.lcd.v1.TensorB\r\n\x0bimage_inputB\x07\n\x05_grid\"B\n\x12\x43ompleteDepthReply\x12\r\n\x05model\x18\x01 \x01(\t\x12\x1d\n\x05\x64\x65pth\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor2\x9f\x06\n\x03LCD\x12I\n\rDescribeImage\x12\x1c.lcd.v1.DescribeImageRequest\x1a\x1a.lcd.v1.DescribeImageReply\x12P\n\x0e\x44\x65scribePoints\x12\x1d.lcd.v1.DescribePointsRequest\x1a\x1b.lcd.v1.DescribePointsReply(\x01\x30\x01\x12\x31\n\x05Match\x12\x14.lcd.v1.MatchRequest\x1a\x12.lcd.v1.MatchReply\x12\x43\n\x0bReconstruct\x12\x1a.lcd.v1.ReconstructRequest\x1a\x18.lcd.v1.ReconstructReply\x12\x35\n\tAddSubmap\x12\x18.lcd.v1.AddSubmapRequest\x1a\x0e.lcd.v1.Submap\x12\x43\n\x0bListSubmaps\x12\x1a.lcd.v1.ListSubmapsRequest\x1a\x18.lcd.v1.ListSubmapsReply\x12\x35\n\tGetSubmap\x12\x18.lcd.v1.GetSubmapRequest\x1a\x0e.lcd.v1.Submap\x12\x46\n\x0c\x44\x65leteSubmap\x12\x1b.lcd.v1.DeleteSubmapRequest\x1a\x19.lcd.v1.DeleteSubmapReply\x12I\n\rSearchSubmaps\x12\x1c.lcd.v1.SearchSubmapsRequest\x1a\x1a.lcd.v1.SearchSubmapsReply\x12\x36\n\x08GetModel\x12\x17.lcd.v1.GetModelRequest\x1a\x11.lcd.v1.ModelCard\x12:\n\x08Localize\x12\x17.lcd.v1.LocalizeRequest\x1a\x15.lcd.v1.LocalizeReply\x12I\n\rCompleteDepth\x12\x1c.lcd.v1.CompleteDepthRequest\x1a\x1a.lcd.v1.CompleteDepthReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x10lcd/v1/lcd.proto\x12\x06lcd.v1\x1a\x1cgoogle/protobuf/struct.proto\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"[\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\x12\r\n\x05width\x18\x05 \x01(\x05\x12\x0e\n\x06height\x18\x06 \x01(\x05\"\xdc\x02\n\x14\x44\x65scribeImageRequest\x12!\n\x07patches\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\x0f\n\x05image\x18\x02 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12!\n\tkeypoints\x18\x04 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x13\n\tdepth_png\x18\x05 \x01(\x0cH\x01\x12\x1f\n\x05\x64\x65pth\x18\x06 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x01\x12&\n\nintrinsics\x18\x07 \x01(\x0b\x32\x12.lcd.v1.Intrinsics\x12\x18\n\x0b\x64\x65pth_scale\x18\x08 \x01(\x01H\x02\x88\x01\x01\x12\x17\n\npatch_size\x18\t \x01(\x05H\x03\x88\x01\x01\x42\x07\n\x05inputB\r\n\x0b\x64\x65pth_inputB\x0e\n\x0c_depth_scaleB\r\n\x0b_patch_size\"W\n\x12\x44\x65scribeImageReply\x12\r\n\x05model\x18\x01 \x01(\t\x12#\n\x0b\x64\x65scriptors\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\r\n\x05valid\x18\x03 \x03(\x08\"\x82\x02\n\x15\x44\x65scribePointsRequest\x12!\n\x07patches\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\x1f\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\x13\n\tcloud_ply\x18\x06 \x01(\x0cH\x00\x12!\n\tkeypoints\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x17\n\nvoxel_size\x18\x04 \x01(\x01H\x01\x88\x01\x01\x12\x13\n\x06radius\x18\x05 \x01(\x01H\x02\x88\x01\x01\x12\x1c\n\x04\x61xes\x18\x07 \x01(\x0b\x32\x0e.lcd.v1.TensorB\x07\n\x05inputB\r\n\x0b_voxel_sizeB\t\n\x07_radius\"\x8a\x01\n\x13\x44\x65scribePointsReply\x12\r\n\x05model\x18\x01 \x01(\t\x12#\n\x0b\x64\x65scriptors\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12!\n\tkeypoints\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\r\n\x05index\x18\x04 \x01(\x04\x12\r\n\x05valid\x18\x05 \x03(\x08\"\xae\x01\n\x0cMatchRequest\x12\x19\n\x01\x61\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x19\n\x01\x62\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x13\n\x06mutual\x18\x03 \x01(\x08H\x00\x88\x01\x01\x12\x12\n\x05ratio\x18\x04 \x01(\x01H\x01\x88\x01\x01\x12\x19\n\x0cmax_distance\x18\x05 \x01(\x01H\x02\x88\x01\x01\x42\t\n\x07_mutualB\x08\n\x06_ratioB\x0f\n\r_max_distance\"P\n\nMatchReply\x12\x1f\n\x07matches\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12!\n\tdistances\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\"I\n\x12ReconstructRequest\x12#\n\x0b\x64\x65scriptors\x18\x01 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x0e\n\x06\x64omain\x18\x02 \x01(\t\"B\n\x10ReconstructReply\x12\r\n\x05model\x18\x01 \x01(\t\x12\x1f\n\x07patches\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\"\x8c\x01\n\x10\x41\x64\x64SubmapRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12\x1d\n\x05\x63loud\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12)\n\x08metadata\x18\x04 \x01(\x0b\x32\x17.google.protobuf.Struct\x12\x1c\n\x04\x61xes\x18\x05 \x01(\x0b\x32\x0e.lcd.v1.TensorJ\x04\x08\x03\x10\x04\"\x9f\x01\n\x06Submap\x12\n\n\x02id\x18\x01 \x01(\t\x12\x12\n\nnum_points\x18\x03 \x01(\x03\x12\x17\n\x0fnum_descriptors\x18\x04 \x01(\x03\x12)\n\x08metadata\x18\x06 \x01(\x0b\x32\x17.google.protobuf.Struct\x12%\n\x04info\x18\x07 \x01(\x0b\x32\x17.google.protobuf.StructJ\x04\x08\x02\x10\x03J\x04\x08\x05\x10\x06\"\x14\n\x12ListSubmapsRequest\"3\n\x10ListSubmapsReply\x12\x1f\n\x07submaps\x18\x01 \x03(\x0b\x32\x0e.lcd.v1.Submap\"\x1e\n\x10GetSubmapRequest\x12\n\n\x02id\x18\x01 \x01(\t\"!\n\x13\x44\x65leteSubmapRequest\x12\n\n\x02id\x18\x01 \x01(\t\"\x13\n\x11\x44\x65leteSubmapReply\"\xbb\x01\n\x14SearchSubmapsRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12\x0e\n\x01k\x18\x03 \x01(\x05H\x01\x88\x01\x01\x12\x17\n\npatch_size\x18\x04 \x01(\x05H\x02\x88\x01\x01\x12\x16\n\tgrid_step\x18\x05 \x01(\x05H\x03\x88\x01\x01\x42\x07\n\x05inputB\x04\n\x02_kB\r\n\x0b_patch_sizeB\x0c\n\n_grid_step\"W\n\tSearchHit\x12\n\n\x02id\x18\x01 \x01(\t\x12\r\n\x05score\x18\x02 \x01(\x02\x12)\n\x08metadata\x18\x04 \x01(\x0b\x32\x17.google.protobuf.StructJ\x04\x08\x03\x10\x04\"5\n\x12SearchSubmapsReply\x12\x1f\n\x04hits\x18\x01 \x03(\x0b\x32\x11.lcd.v1.SearchHit\"\x11\n\x0fGetModelRequest\"o\n\tModelCard\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x16\n\x0e\x64\x65scriptor_dim\x18\x02 \x01(\x05\x12\x0f\n\x07trained\x18\x03 \x01(\x08\x12%\n\x04\x63\x61rd\x18\x05 \x01(\x0b\x32\x17.google.protobuf.StructJ\x04\x08\x04\x10\x05\"\x85\x04\n\x0fLocalizeRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12&\n\nintrinsics\x18\x03 \x01(\x0b\x32\x12.lcd.v1.Intrinsics\x12\x13\n\tsubmap_id\x18\x04 \x01(\tH\x01\x12\x1f\n\x05\x63loud\x18\x05 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x01\x12\x13\n\tcloud_ply\x18\x06 \x01(\x0cH\x01\x12\x13\n\tdepth_png\x18\x07 \x01(\x0cH\x02\x12\x1f\n\x05\x64\x65pth\x18\x08 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x02\x12\x18\n\x0b\x64\x65pth_scale\x18\t \x01(\x01H\x03\x88\x01\x01\x12\x1a\n\rmax_keypoints\x18\n \x01(\x05H\x04\x88\x01\x01\x12\x17\n\npatch_size\x18\x0b \x01(\x05H\x05\x88\x01\x01\x12\x12\n\x05ratio\x18\x0c \x01(\x01H\x06\x88\x01\x01\x12\x1c\n\x0freprojection_px\x18\r \x01(\x01H\x07\x88\x01\x01\x12\x1c\n\x04\x61xes\x18\x0e \x01(\x0b\x32\x0e.lcd.v1.TensorB\r\n\x0bimage_inputB\x05\n\x03mapB\r\n\x0b\x64\x65pth_inputB\x0e\n\x0c_depth_scaleB\x10\n\x0e_max_keypointsB\r\n\x0b_patch_sizeB\x08\n\x06_ratioB\x12\n\x10_reprojection_px\"\x8c\x02\n\rLocalizeReply\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0f\n\x07success\x18\x02 \x01(\x08\x12\x0e\n\x06reason\x18\x03 \x01(\t\x12\x1c\n\x04pose\x18\x04 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x15\n\rnum_keypoints\x18\x05 \x01(\x03\x12\x12\n\nnum_points\x18\x06 \x01(\x03\x12\x13\n\x0bnum_matches\x18\x07 \x01(\x03\x12\x13\n\x0bnum_inliers\x18\x08 \x01(\x03\x12\x1a\n\x02uv\x18\t \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x1b\n\x03xyz\x18\n \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12\x1f\n\x07inliers\x18\x0b \x01(\x0b\x32\x0e.lcd.v1.Tensor\"\x84\x02\n\x14\x43ompleteDepthRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12%\n\x0bimage_array\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.TensorH\x00\x12!\n\tsparse_uv\x18\x03 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12 \n\x08sparse_z\x18\x04 \x01(\x0b\x32\x0e.lcd.v1.Tensor\x12&\n\nintrinsics\x18\x05 \x01(\x0b\x32\x12.lcd.v1.Intrinsics\x12\x11\n\x04grid\x18\x06 \x01(\x05H\x01\x88\x01\x01\x12\x1c\n\x04pose\x18\x07 \x01(\x0b\x32\x0e.lcd.v1.TensorB\r\n\x0bimage_inputB\x07\n\x05_grid\"B\n\x12\x43ompleteDepthReply\x12\r\n\x05model\x18\x01 \x01(\t\x12\x1d\n\x05\x64\x65pth\x18\x02 \x01(\x0b\x32\x0e.lcd.v1.Tensor2\x9f\x06\n\x03LCD\x12I\n\rDescribeImage\x12\x1c.lcd.v1.DescribeImageRequest\x1a\x1a.lcd.v1.DescribeImageReply\x12P\n\x0e\x44\x65scribePoints\x12\x1d.lcd.v1.DescribePointsRequest\x1a\x1b.lcd.v1.DescribePointsReply(\x01\x30\x01\x12\x31\n\x05Match\x12\x14.lcd.v1.MatchRequest\x1a\x12.lcd.v1.MatchReply\x12\x43\n\x0bReconstruct\x12\x1a.lcd.v1.ReconstructRequest\x1a\x18.lcd.v1.ReconstructReply\x12\x35\n\tAddSubmap\x12\x18.lcd.v1.AddSubmapRequest\x1a\x0e.lcd.v1.Submap\x12\x43\n\x0bListSubmaps\x12\x1a.lcd.v1.ListSubmapsRequest\x1a\x18.lcd.v1.ListSubmapsReply\x12\x35\n\tGetSubmap\x12\x18.lcd.v1.GetSubmapRequest\x1a\x0e.lcd.v1.Submap\x12\x46\n\x0c\x44\x65leteSubmap\x12\x1b.lcd.v1.DeleteSubmapRequest\x1a\x19.lcd.v1.DeleteSubmapReply\x12I\n\rSearchSubmaps\x12\x1c.lcd.v1.SearchSubmapsRequest\x1a\x1a.lcd.v1.SearchSubmapsReply\x12\x36\n\x08GetModel\x12\x17.lcd.v1.GetModelRequest\x1a\x11.lcd.v1.ModelCard\x12:\n\x08Localize\x12\x17.lcd.v1.LocalizeRequest\x1a\x15.lcd.v1.LocalizeReply\x12I\n\rCompleteDepth\x12\x1c.lcd.v1.CompleteDepthRequest\x1a\x1a.lcd.v1.CompleteDepthReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'lcd.v1.lcd_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_TENSOR']._serialized_start=28
-  _globals['_TENSOR']._serialized_end=80
-  _globals['_INTRINSICS']._serialized_start=82
-  _globals['_INTRINSICS']._serialized_end=173
-  _globals['_DESCRIBEIMAGEREQUEST']._serialized_start=176
-  _globals['_DESCRIBEIMAGEREQUEST']._serialized_end=524
-  _globals['_DESCRIBEIMAGEREPLY']._serialized_start=526
-  _globals['_DESCRIBEIMAGEREPLY']._serialized_end=613
-  _globals['_DESCRIBEPOINTSREQUEST']._serialized_start=616
-  _globals['_DESCRIBEPOINTSREQUEST']._serialized_end=844
-  _globals['_DESCRIBEPOINTSREPLY']._serialized_start=846
-  _globals['_DESCRIBEPOINTSREPLY']._serialized_end=969
-  _globals['_MATCHREQUEST']._serialized_start=972
-  _globals['_MATCHREQUEST']._serialized_end=1146
-  _globals['_MATCHREPLY']._serialized_start=1148
-  _globals['_MATCHREPLY']._serialized_end=1228
-  _globals['_RECONSTRUCTREQUEST']._serialized_start=1230
-  _globals['_RECONSTRUCTREQUEST']._serialized_end=1303
-  _globals['_RECONSTRUCTREPLY']._serialized_start=1305
-  _globals['_RECONSTRUCTREPLY']._serialized_end=1371
-  _globals['_ADDSUBMAPREQUEST']._serialized_start=1373
-  _globals['_ADDSUBMAPREQUEST']._serialized_end=1457
-  _globals['_SUBMAP']._serialized_start=1459
-  _globals['_SUBMAP']._serialized_end=1566
-  _globals['_LISTSUBMAPSREQUEST']._serialized_start=1568
-  _globals['_LISTSUBMAPSREQUEST']._serialized_end=1588
-  _globals['_LISTSUBMAPSREPLY']._serialized_start=1590
-  _globals['_LISTSUBMAPSREPLY']._serialized_end=1641
-  _globals['_GETSUBMAPREQUEST']._serialized_start=1643
-  _globals['_GETSUBMAPREQUEST']._serialized_end=1673
-  _globals['_DELETESUBMAPREQUEST']._serialized_start=1675
-  _globals['_DELETESUBMAPREQUEST']._serialized_end=1708
-  _globals['_DELETESUBMAPREPLY']._serialized_start=1710
-  _globals['_DELETESUBMAPREPLY']._serialized_end=1729
-  _globals['_SEARCHSUBMAPSREQUEST']._serialized_start=1732
-  _globals['_SEARCHSUBMAPSREQUEST']._serialized_end=1908
-  _globals['_SEARCHHIT']._serialized_start=1910
-  _globals['_SEARCHHIT']._serialized_end=1971
-  _globals['_SEARCHSUBMAPSREPLY']._serialized_start=1973
-  _globals['_SEARCHSUBMAPSREPLY']._serialized_end=2026
-  _globals['_GETMODELREQUEST']._serialized_start=2028
-  _globals['_GETMODELREQUEST']._serialized_end=2045
-  _globals['_MODELCARD']._serialized_start=2047
-  _globals['_MODELCARD']._serialized_end=2132
-  _globals['_LOCALIZEREQUEST']._serialized_start=2135
-  _globals['_LOCALIZEREQUEST']._serialized_end=2622
-  _globals['_LOCALIZEREPLY']._serialized_start=2625
-  _globals['_LOCALIZEREPLY']._serialized_end=2893
-  _globals['_COMPLETEDEPTHREQUEST']._serialized_start=2896
-  _globals['_COMPLETEDEPTHREQUEST']._serialized_end=3156
-  _globals['_COMPLETEDEPTHREPLY']._serialized_start=3158
-  _globals['_COMPLETEDEPTHREPLY']._serialized_end=3224
-  _globals['_LCD']._serialized_start=3227
-  _globals['_LCD']._serialized_end=4026
+  _globals['_TENSOR']._serialized_start=58
+  _globals['_TENSOR']._serialized_end=110
+  _globals['_INTRINSICS']._serialized_start=112
+  _globals['_INTRINSICS']._serialized_end=203
+  _globals['_DESCRIBEIMAGEREQUEST']._serialized_start=206
+  _globals['_DESCRIBEIMAGEREQUEST']._serialized_end=554
+  _globals['_DESCRIBEIMAGEREPLY']._serialized_start=556
+  _globals['_DESCRIBEIMAGEREPLY']._serialized_end=643
+  _globals['_DESCRIBEPOINTSREQUEST']._serialized_start=646
+  _globals['_DESCRIBEPOINTSREQUEST']._serialized_end=904
+  _globals['_DESCRIBEPOINTSREPLY']._serialized_start=907
+  _globals['_DESCRIBEPOINTSREPLY']._serialized_end=1045
+  _globals['_MATCHREQUEST']._serialized_start=1048
+  _globals['_MATCHREQUEST']._serialized_end=1222
+  _globals['_MATCHREPLY']._serialized_start=1224
+  _globals['_MATCHREPLY']._serialized_end=1304
+  _globals['_RECONSTRUCTREQUEST']._serialized_start=1306
+  _globals['_RECONSTRUCTREQUEST']._serialized_end=1379
+  _globals['_RECONSTRUCTREPLY']._serialized_start=1381
+  _globals['_RECONSTRUCTREPLY']._serialized_end=1447
+  _globals['_ADDSUBMAPREQUEST']._serialized_start=1450
+  _globals['_ADDSUBMAPREQUEST']._serialized_end=1590
+  _globals['_SUBMAP']._serialized_start=1593
+  _globals['_SUBMAP']._serialized_end=1752
+  _globals['_LISTSUBMAPSREQUEST']._serialized_start=1754
+  _globals['_LISTSUBMAPSREQUEST']._serialized_end=1774
+  _globals['_LISTSUBMAPSREPLY']._serialized_start=1776
+  _globals['_LISTSUBMAPSREPLY']._serialized_end=1827
+  _globals['_GETSUBMAPREQUEST']._serialized_start=1829
+  _globals['_GETSUBMAPREQUEST']._serialized_end=1859
+  _globals['_DELETESUBMAPREQUEST']._serialized_start=1861
+  _globals['_DELETESUBMAPREQUEST']._serialized_end=1894
+  _globals['_DELETESUBMAPREPLY']._serialized_start=1896
+  _globals['_DELETESUBMAPREPLY']._serialized_end=1915
+  _globals['_SEARCHSUBMAPSREQUEST']._serialized_start=1918
+  _globals['_SEARCHSUBMAPSREQUEST']._serialized_end=2105
+  _globals['_SEARCHHIT']._serialized_start=2107
+  _globals['_SEARCHHIT']._serialized_end=2194
+  _globals['_SEARCHSUBMAPSREPLY']._serialized_start=2196
+  _globals['_SEARCHSUBMAPSREPLY']._serialized_end=2249
+  _globals['_GETMODELREQUEST']._serialized_start=2251
+  _globals['_GETMODELREQUEST']._serialized_end=2268
+  _globals['_MODELCARD']._serialized_start=2270
+  _globals['_MODELCARD']._serialized_end=2381
+  _globals['_LOCALIZEREQUEST']._serialized_start=2384
+  _globals['_LOCALIZEREQUEST']._serialized_end=2901
+  _globals['_LOCALIZEREPLY']._serialized_start=2904
+  _globals['_LOCALIZEREPLY']._serialized_end=3172
+  _globals['_COMPLETEDEPTHREQUEST']._serialized_start=3175
+  _globals['_COMPLETEDEPTHREQUEST']._serialized_end=3435
+  _globals['_COMPLETEDEPTHREPLY']._serialized_start=3437
+  _globals['_COMPLETEDEPTHREPLY']._serialized_end=3503
+  _globals['_LCD']._serialized_start=3506
+  _globals['_LCD']._serialized_end=4305
 # @@protoc_insertion_point(module_scope)

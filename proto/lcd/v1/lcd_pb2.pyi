@@ -1,3 +1,4 @@
+from google.protobuf import struct_pb2 as _struct_pb2
 from google.protobuf.internal import containers as _containers
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
@@ -65,32 +66,36 @@ class DescribeImageReply(_message.Message):
     def __init__(self, model: _Optional[str] = ..., descriptors: _Optional[_Union[Tensor, _Mapping]] = ..., valid: _Optional[_Iterable[bool]] = ...) -> None: ...
 
 class DescribePointsRequest(_message.Message):
-    __slots__ = ("patches", "cloud", "cloud_ply", "keypoints", "voxel_size", "radius")
+    __slots__ = ("patches", "cloud", "cloud_ply", "keypoints", "voxel_size", "radius", "axes")
     PATCHES_FIELD_NUMBER: _ClassVar[int]
     CLOUD_FIELD_NUMBER: _ClassVar[int]
     CLOUD_PLY_FIELD_NUMBER: _ClassVar[int]
     KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
     VOXEL_SIZE_FIELD_NUMBER: _ClassVar[int]
     RADIUS_FIELD_NUMBER: _ClassVar[int]
+    AXES_FIELD_NUMBER: _ClassVar[int]
     patches: Tensor
     cloud: Tensor
     cloud_ply: bytes
     keypoints: Tensor
     voxel_size: float
     radius: float
-    def __init__(self, patches: _Optional[_Union[Tensor, _Mapping]] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., keypoints: _Optional[_Union[Tensor, _Mapping]] = ..., voxel_size: _Optional[float] = ..., radius: _Optional[float] = ...) -> None: ...
+    axes: Tensor
+    def __init__(self, patches: _Optional[_Union[Tensor, _Mapping]] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., keypoints: _Optional[_Union[Tensor, _Mapping]] = ..., voxel_size: _Optional[float] = ..., radius: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class DescribePointsReply(_message.Message):
-    __slots__ = ("model", "descriptors", "keypoints", "index")
+    __slots__ = ("model", "descriptors", "keypoints", "index", "valid")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
     KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
     INDEX_FIELD_NUMBER: _ClassVar[int]
+    VALID_FIELD_NUMBER: _ClassVar[int]
     model: str
     descriptors: Tensor
     keypoints: Tensor
     index: int
-    def __init__(self, model: _Optional[str] = ..., descriptors: _Optional[_Union[Tensor, _Mapping]] = ..., keypoints: _Optional[_Union[Tensor, _Mapping]] = ..., index: _Optional[int] = ...) -> None: ...
+    valid: _containers.RepeatedScalarFieldContainer[bool]
+    def __init__(self, model: _Optional[str] = ..., descriptors: _Optional[_Union[Tensor, _Mapping]] = ..., keypoints: _Optional[_Union[Tensor, _Mapping]] = ..., index: _Optional[int] = ..., valid: _Optional[_Iterable[bool]] = ...) -> None: ...
 
 class MatchRequest(_message.Message):
     __slots__ = ("a", "b", "mutual", "ratio", "max_distance")
@@ -131,28 +136,30 @@ class ReconstructReply(_message.Message):
     def __init__(self, model: _Optional[str] = ..., patches: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class AddSubmapRequest(_message.Message):
-    __slots__ = ("id", "cloud", "metadata_json")
+    __slots__ = ("id", "cloud", "metadata", "axes")
     ID_FIELD_NUMBER: _ClassVar[int]
     CLOUD_FIELD_NUMBER: _ClassVar[int]
-    METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
+    METADATA_FIELD_NUMBER: _ClassVar[int]
+    AXES_FIELD_NUMBER: _ClassVar[int]
     id: str
     cloud: Tensor
-    metadata_json: str
-    def __init__(self, id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., metadata_json: _Optional[str] = ...) -> None: ...
+    metadata: _struct_pb2.Struct
+    axes: Tensor
+    def __init__(self, id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class Submap(_message.Message):
-    __slots__ = ("id", "metadata_json", "num_points", "num_descriptors", "info_json")
+    __slots__ = ("id", "num_points", "num_descriptors", "metadata", "info")
     ID_FIELD_NUMBER: _ClassVar[int]
-    METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
     NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
     NUM_DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
-    INFO_JSON_FIELD_NUMBER: _ClassVar[int]
+    METADATA_FIELD_NUMBER: _ClassVar[int]
+    INFO_FIELD_NUMBER: _ClassVar[int]
     id: str
-    metadata_json: str
     num_points: int
     num_descriptors: int
-    info_json: str
-    def __init__(self, id: _Optional[str] = ..., metadata_json: _Optional[str] = ..., num_points: _Optional[int] = ..., num_descriptors: _Optional[int] = ..., info_json: _Optional[str] = ...) -> None: ...
+    metadata: _struct_pb2.Struct
+    info: _struct_pb2.Struct
+    def __init__(self, id: _Optional[str] = ..., num_points: _Optional[int] = ..., num_descriptors: _Optional[int] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., info: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ...) -> None: ...
 
 class ListSubmapsRequest(_message.Message):
     __slots__ = ()
@@ -195,14 +202,14 @@ class SearchSubmapsRequest(_message.Message):
     def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., k: _Optional[int] = ..., patch_size: _Optional[int] = ..., grid_step: _Optional[int] = ...) -> None: ...
 
 class SearchHit(_message.Message):
-    __slots__ = ("id", "score", "metadata_json")
+    __slots__ = ("id", "score", "metadata")
     ID_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
-    METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
+    METADATA_FIELD_NUMBER: _ClassVar[int]
     id: str
     score: float
-    metadata_json: str
-    def __init__(self, id: _Optional[str] = ..., score: _Optional[float] = ..., metadata_json: _Optional[str] = ...) -> None: ...
+    metadata: _struct_pb2.Struct
+    def __init__(self, id: _Optional[str] = ..., score: _Optional[float] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ...) -> None: ...
 
 class SearchSubmapsReply(_message.Message):
     __slots__ = ("hits",)
@@ -215,19 +222,19 @@ class GetModelRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ModelCard(_message.Message):
-    __slots__ = ("name", "descriptor_dim", "trained", "card_json")
+    __slots__ = ("name", "descriptor_dim", "trained", "card")
     NAME_FIELD_NUMBER: _ClassVar[int]
     DESCRIPTOR_DIM_FIELD_NUMBER: _ClassVar[int]
     TRAINED_FIELD_NUMBER: _ClassVar[int]
-    CARD_JSON_FIELD_NUMBER: _ClassVar[int]
+    CARD_FIELD_NUMBER: _ClassVar[int]
     name: str
     descriptor_dim: int
     trained: bool
-    card_json: str
-    def __init__(self, name: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., trained: _Optional[bool] = ..., card_json: _Optional[str] = ...) -> None: ...
+    card: _struct_pb2.Struct
+    def __init__(self, name: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., trained: _Optional[bool] = ..., card: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px")
+    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px", "axes")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
@@ -241,6 +248,7 @@ class LocalizeRequest(_message.Message):
     PATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     RATIO_FIELD_NUMBER: _ClassVar[int]
     REPROJECTION_PX_FIELD_NUMBER: _ClassVar[int]
+    AXES_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     image_array: Tensor
     intrinsics: Intrinsics
@@ -254,7 +262,8 @@ class LocalizeRequest(_message.Message):
     patch_size: int
     ratio: float
     reprojection_px: float
-    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ...) -> None: ...
+    axes: Tensor
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class LocalizeReply(_message.Message):
     __slots__ = ("model", "success", "reason", "pose", "num_keypoints", "num_points", "num_matches", "num_inliers", "uv", "xyz", "inliers")

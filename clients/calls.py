@@ -1,0 +1,260 @@
+"""The SDK surface, written once: every method of every client builds a :class:`Call` here.
+
+A :class:`Call` is a transport-neutral request: the operation name and its arguments,
+checked and normalised (numpy arrays, encoded bytes, plain values; None = the server's
+default). Each transport (:mod:`lcd.client.http`, :mod:`lcd.client.grpc_client`) writes
+once how a call goes on its wire and how the reply comes back; :class:`SyncAPI` and
+:class:`AsyncAPI` run it blocking or awaitable, with the retry policy. So the four
+clients share one list of methods, signatures and docstrings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Awaitable, Callable
+
+import numpy as np
+
+from lcd.codec import intrinsics_dict
+
+from . import inputs, retry
+from .results import Localization  # noqa: F401  (the documented result type)
+
+
+@dataclass(frozen=True)
+class Call:
+    """One request: ``op`` (the method name) and ``args`` (normalised; None values are left to the server)."""
+
+    op: str
+    args: dict[str, Any] = field(default_factory=dict)
+
+    def given(self) -> dict[str, Any]:
+        return {k: v for k, v in self.args.items() if v is not None}
+
+
+def _opt(value: Any, kind: type) -> Any:
+    return None if value is None else kind(value)
+
+
+def _image(image: Any) -> np.ndarray | bytes:
+    data = inputs.read_bytes(image, "image")
+    return data if data is not None else inputs.image_array(image)
+
+
+def _array_or_bytes(value: Any, name: str) -> np.ndarray | bytes | None:
+    if value is None:
+        return None
+    data = inputs.read_bytes(value, name) if inputs.is_encoded(value) else None
+    return data if data is not None else inputs.as_array(value, name)
+
+
+def describe_image(patches, image, keypoints, depth, intrinsics, depth_scale, patch_size) -> Call:
+    if (patches is None) == (image is None):
+        raise ValueError("describe_image needs either patches=(N, 64, 64, 3) or image= with keypoints=")
+    if patches is not None:
+        return Call("describe_image", {"patches": inputs.as_array(patches, "patches")})
+    if keypoints is None:
+        raise ValueError("describe_image(image=...) needs keypoints=(K, 2) pixel (x, y)")
+    return Call("describe_image", {
+        "image": _image(image), "keypoints": inputs.as_array(keypoints, "keypoints"), "depth": _array_or_bytes(depth, "depth"),
+        "intrinsics": None if intrinsics is None else intrinsics_dict(intrinsics), "depth_scale": _opt(depth_scale, float),
+        "patch_size": _opt(patch_size, int),
+    })  # fmt: skip
+
+
+def describe_points(patches=None, cloud=None, keypoints=None, voxel_size=None, radius=None, axes=None) -> Call:
+    if (patches is None) == (cloud is None):
+        raise ValueError("describe_points needs either patches=(N, 1024, 6) or cloud=(M, 6) with keypoints= or voxel_size=")
+    if patches is not None:
+        return Call("describe_points", {"patches": inputs.as_array(patches, "patches")})
+    return Call("describe_points", {
+        "cloud": _array_or_bytes(cloud, "cloud"), "keypoints": None if keypoints is None else inputs.as_array(keypoints, "keypoints"),
+        "voxel_size": _opt(voxel_size, float), "radius": _opt(radius, float), "axes": None if axes is None else np.asarray(axes, np.float64),
+    })  # fmt: skip
+
+
+def stream_chunk(chunk: Any) -> Call:
+    """A stream item: an array of point patches, or a dict {"cloud", "keypoints" | "voxel_size", "radius", "axes"}."""
+    if isinstance(chunk, dict):
+        unknown = set(chunk) - {"cloud", "keypoints", "voxel_size", "radius", "axes"}
+        if unknown:
+            raise ValueError(f"stream chunk: unknown keys {sorted(unknown)}; use cloud, keypoints, voxel_size, radius, axes")
+        return describe_points(**chunk)
+    return describe_points(patches=chunk)
+
+
+def match(a, b, mutual, ratio, max_distance) -> Call:
+    return Call("match", {"a": inputs.as_array(a, "a"), "b": inputs.as_array(b, "b"), "mutual": _opt(mutual, bool),
+                          "ratio": _opt(ratio, float), "max_distance": _opt(max_distance, float)})  # fmt: skip
+
+
+def localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px) -> Call:
+    if (submap_id is None) == (cloud is None):
+        raise ValueError("localize needs exactly one of submap_id= (a stored submap) or cloud= ((M, 6) array, PLY bytes or path)")
+    if intrinsics is None:
+        raise ValueError("localize needs the image's intrinsics= (fx, fy, cx, cy)")
+    return Call("localize", {
+        "image": _image(image), "intrinsics": intrinsics_dict(intrinsics), "submap_id": _opt(submap_id, str), "cloud": _array_or_bytes(cloud, "cloud"),
+        "axes": None if axes is None else np.asarray(axes, np.float64), "depth": _array_or_bytes(depth, "depth"), "depth_scale": _opt(depth_scale, float),
+        "max_keypoints": _opt(max_keypoints, int), "patch_size": _opt(patch_size, int), "ratio": _opt(ratio, float),
+        "reprojection_px": _opt(reprojection_px, float),
+    })  # fmt: skip
+
+
+def complete_depth(image, sparse_uv, sparse_z, intrinsics, grid, pose) -> Call:
+    if intrinsics is None:
+        raise ValueError("complete_depth needs the image's intrinsics= (fx, fy, cx, cy)")
+    return Call("complete_depth", {
+        "image": _image(image), "sparse_uv": inputs.as_array(sparse_uv, "sparse_uv"), "sparse_z": inputs.as_array(sparse_z, "sparse_z"),
+        "intrinsics": intrinsics_dict(intrinsics), "grid": _opt(grid, int), "pose": None if pose is None else np.asarray(pose, np.float64),
+    })  # fmt: skip
+
+
+class API:
+    """The methods of every client; ``self._call(call, timeout)`` runs one (blocking, or as an awaitable)."""
+
+    def _call(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - provided by SyncAPI / AsyncAPI
+        raise NotImplementedError
+
+    def describe_image(self, patches=None, *, image=None, keypoints=None, depth=None, intrinsics=None, depth_scale=None, patch_size=None, timeout=None):
+        """Descriptors of image patches, or of patches around image keypoints.
+
+        Args:
+            patches: (N, 64, 64, 3) uint8, or float32 in [0, 1].
+            image: (H, W, 3) uint8 RGB, encoded PNG/JPEG bytes, or a file path; with keypoints.
+            keypoints: (K, 2) pixel (x, y).
+            depth: (H, W) float32 metres or uint16 raw units, or 16-bit PNG bytes / path; with intrinsics.
+            intrinsics: dict or object with fx, fy, cx, cy (width, height).
+            depth_scale: raw depth units per metre (server default 1000).
+            patch_size: patch footprint in pixels, instead of depth.
+        Returns:
+            (N, D) float32 for patches; (descriptors (K, D) float32, valid (K,) bool) for an image:
+            one row per keypoint, zeros where no patch could be cut.
+        """
+        return self._call(describe_image(patches, image, keypoints, depth, intrinsics, depth_scale, patch_size), timeout)
+
+    def describe_points(self, patches=None, *, cloud=None, keypoints=None, voxel_size=None, radius=None, axes=None, timeout=None):
+        """Descriptors of point patches, or of cube patches of a cloud.
+
+        Args:
+            patches: (N, 1024, 6) float32, xyz normalised by the radius, rgb in [0, 1].
+            cloud: (M, 6) float32 xyz metres + rgb in [0, 1] (or PLY bytes / path); with
+                keypoints (K, 3) or voxel_size (m).
+            radius: cube half side in metres (server default: the model's, 0.15).
+            axes: the patch axes in the cloud's frame, a (3, 3) rotation or (4, 4) camera-to-cloud
+                pose (default: the cloud's own axes; see the model card's ``point_axes``).
+        Returns:
+            (N, D) float32 for patches; for a cloud (descriptors (K, D), keypoints (K, 3), valid (K,)
+            bool): one row per keypoint, zeros where the cube holds too few points.
+        """
+        return self._call(describe_points(patches, cloud, keypoints, voxel_size, radius, axes), timeout)
+
+    def match(self, a, b, mutual: bool = True, ratio: float | None = None, max_distance: float | None = None, timeout=None):
+        """Nearest-neighbour matches of a (N, D) in b (M, D): matches (L, 2) int64 [i, j], distances (L,) float32."""
+        return self._call(match(a, b, mutual, ratio, max_distance), timeout)
+
+    def reconstruct(self, descriptors, domain: str, timeout=None):
+        """Decode (N, D) descriptors to "image" patches (N, 64, 64, 3) or "points" patches (N, 1024, 6) float32."""
+        return self._call(Call("reconstruct", {"descriptors": inputs.as_array(descriptors, "descriptors"), "domain": str(domain)}), timeout)
+
+    def add_submap(self, id: str, cloud, metadata: dict | None = None, axes=None, timeout=None):
+        """Store a submap of a (M, 6) cloud (patches cut in ``axes``); returns its record (id, metadata, num_points, num_descriptors, ...)."""
+        args = {"id": str(id), "cloud": inputs.as_array(cloud, "cloud"), "metadata": dict(metadata or {}),
+                "axes": None if axes is None else np.asarray(axes, np.float64)}  # fmt: skip
+        return self._call(Call("add_submap", args), timeout)
+
+    def list_submaps(self, timeout=None):
+        """Records of every stored submap, sorted by id."""
+        return self._call(Call("list_submaps"), timeout)
+
+    def get_submap(self, id: str, timeout=None):
+        """The record of one submap."""
+        return self._call(Call("get_submap", {"id": str(id)}), timeout)
+
+    def delete_submap(self, id: str, timeout=None):
+        """Delete a submap."""
+        return self._call(Call("delete_submap", {"id": str(id)}), timeout)
+
+    def search_submaps(self, image, k: int | None = None, patch_size: int | None = None, grid_step: int | None = None, timeout=None):
+        """Submaps most similar to an image ((H, W, 3) uint8, bytes or path), best first:
+        [{"id", "score", "metadata"}]. k, patch_size, grid_step: server defaults when None."""
+        return self._call(Call("search_submaps", {"image": _image(image), "k": _opt(k, int), "patch_size": _opt(patch_size, int),
+                                                  "grid_step": _opt(grid_step, int)}), timeout)  # fmt: skip
+
+    def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, axes=None, depth=None, depth_scale: float | None = None,
+                 max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
+                 reprojection_px: float | None = None, timeout=None):  # fmt: skip
+        """The camera pose of an image in a stored submap or a given cloud (2D-3D matches + PnP RANSAC).
+
+        Args:
+            image: (H, W, 3) uint8 RGB, encoded PNG/JPEG bytes, or a file path.
+            intrinsics: dict or object with fx, fy, cx, cy (width, height).
+            submap_id: a stored submap; or
+            cloud: (M, 6) float32 xyz metres + rgb in [0, 1], PLY bytes or a path, with its patch ``axes``.
+            depth: optional (H, W) depth of the image (float metres / uint16 raw, or 16-bit PNG):
+                the 2D patch footprint from depth instead of a fixed patch_size.
+            max_keypoints, patch_size, ratio, reprojection_px: server defaults when None.
+        Returns:
+            :class:`~lcd.client.results.Localization` (``success=False`` with a ``reason`` when no pose is found).
+        """
+        return self._call(localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px), timeout)
+
+    def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None):
+        """Dense depth of an image from sparse samples, through the model's 3D decoder.
+
+        Args:
+            image: (H, W, 3) uint8 RGB, encoded PNG/JPEG bytes, or a file path.
+            sparse_uv: (S, 2) pixel (x, y); sparse_z: (S,) metres > 0.
+            intrinsics: dict or object with fx, fy, cx, cy.
+            grid: the patch grid (server default); pose: (4, 4) camera-to-map, only for a world-axes model.
+        Returns:
+            (H, W) float32 metres, 0 where unknown.
+        """
+        return self._call(complete_depth(image, sparse_uv, sparse_z, intrinsics, grid, pose), timeout)
+
+    def model_card(self, timeout=None):
+        """The served model's card (model.json)."""
+        return self._call(Call("model_card"), timeout)
+
+
+class SyncAPI(API):
+    """Runs each call blocking: ``self._send(call, timeout)`` (the transport's) with the retry policy."""
+
+    retry: retry.Retry
+
+    def _send(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - the transport's
+        raise NotImplementedError
+
+    def _call(self, call: Call, timeout: float | None) -> Any:
+        return retry.call(self.retry, lambda: self._send(call, timeout))
+
+    def close(self) -> None:  # pragma: no cover - the transport's
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class AsyncAPI(API):
+    """Runs each call as an awaitable: ``await self._send(call, timeout)`` with the retry policy."""
+
+    retry: retry.Retry
+
+    async def _send(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - the transport's
+        raise NotImplementedError
+
+    def _call(self, call: Call, timeout: float | None) -> Awaitable[Any]:
+        send: Callable[[], Awaitable[Any]] = lambda: self._send(call, timeout)  # noqa: E731
+        return retry.acall(self.retry, send)
+
+    async def close(self) -> None:  # pragma: no cover - the transport's
+        raise NotImplementedError
+
+    async def __aenter__(self):
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.close()

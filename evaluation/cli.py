@@ -1,0 +1,174 @@
+"""``lcd`` commands of the evaluation subsystem (registered through the ``lcd.commands`` entry point)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+def _eval(commands) -> None:
+    esub = commands.group("eval", help="the paper's evaluations on an RGB-D scan: tables, JSON and PNG plots")
+    m = esub.add_parser("matching", help="2D-3D patch matching: top-1 accuracy at pool sizes, FPR95, precision-recall")
+    m.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    m.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    m.add_argument("--baseline-model", default=None, help="untrained bundle of the same architecture (default models/lcd-d256-untrained; 'none' to skip)")
+    m.add_argument("--out", type=Path, default=Path("eval"), help="output folder for matching.json and matching_pr.png")
+    m.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")
+    m.add_argument("--pairs", type=int, default=2048, help="correspondences to sample")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--pool-sizes", type=int, nargs="+", default=[256, 1024])
+    m.add_argument("--pools", type=int, default=10, help="random pools averaged per pool size")
+    m.add_argument("--workers", type=int, default=None, help="dataset-builder processes (default: all cores)")
+    m.set_defaults(func=_run_eval)
+    im = esub.add_parser("image-matching", help="LCD 2D vs SIFT vs ORB descriptors on SIFT keypoints of frame pairs")
+    im.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    im.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    im.add_argument("--out", type=Path, default=Path("eval"), help="output folder for image_matching.json and image_matching.png")
+    im.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")
+    im.add_argument("--gaps", type=int, nargs="+", default=[10, 20, 30], help="frame differences of the pairs")
+    im.add_argument("--pairs-per-gap", type=int, default=10)
+    im.add_argument("--max-keypoints", type=int, default=1000, help="SIFT keypoints per frame (strongest)")
+    im.add_argument("--threshold", type=float, default=3.0, help="reprojection error (px) of a correct match")
+    im.add_argument("--extra-thresholds", type=float, nargs="*", default=[5.0, 10.0], help="also report precision at these errors (px)")
+    im.set_defaults(func=_run_eval)
+    for add in (_eval_registration, _eval_place_recognition, _eval_localization, _eval_depth):
+        add(esub)
+
+
+def _eval_registration(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval registration`` (lcd.evaluation.registration)."""
+    r = esub.add_parser("registration", help="3DMatch-style fragment registration: LCD 3D vs FPFH descriptors through RANSAC")
+    r.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    r.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    r.add_argument("--baseline-model", default=None, help="untrained bundle of the same architecture (default models/lcd-d256-untrained; 'none' to skip)")
+    r.add_argument("--out", type=Path, default=Path("eval"), help="output folder for registration.json and registration.png")
+    r.add_argument("--frames", default=None, help="frame range, e.g. 0:600 (python slice)")
+    r.add_argument("--fragment-frames", type=int, default=50, help="consecutive frames per fragment")
+    r.add_argument("--frame-stride", type=int, default=5, help="fuse every n-th frame of a fragment")
+    r.add_argument("--depth-stride", type=int, default=2, help="fuse every n-th depth row and column")
+    r.add_argument("--voxel", type=float, default=0.05, help="keypoint / FPFH voxel (m); radii and the RANSAC threshold scale with it")
+    r.add_argument("--max-keypoints", type=int, default=1000, help="keypoints per fragment (seeded random subset of the voxel cloud)")
+    r.add_argument("--min-overlap", type=float, default=0.3, help="fragment pairs evaluated: overlap at least this")
+    r.add_argument("--max-iterations", type=int, default=100_000, help="RANSAC hypotheses per pair at most")
+    r.add_argument("--no-mutual", dest="mutual", action="store_false", help="RANSAC on all nearest-neighbour matches, not only mutual ones")
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(func=_run_eval)
+
+
+def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval place-recognition`` (lcd.evaluation.place)."""
+    p = esub.add_parser("place-recognition", help="2D-3D place recognition: query images vs fused 3D submaps (VLAD + FAISS), recall@N")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for place_recognition.json and place_recognition.png")
+    p.add_argument("--frames", default=None, help="frame range, e.g. 0:300 (python slice)")
+    p.add_argument("--submap-frames", dest="submap_frames", type=int, default=None, help="consecutive frames per submap (default 100)")
+    p.add_argument("--submap-stride", dest="submap_stride", type=int, default=None, help="frames between submap starts (default 50: each frame in two submaps)")
+    p.add_argument("--query-every", dest="query_every", type=int, default=None, help="every N-th frame is a held-out query (default 10)")
+    p.add_argument("--query-offset", dest="query_offset", type=int, default=None, help="position of the query inside each run of N frames (default 5)")
+    p.add_argument("--noise", type=float, default=None, help="std of the Gaussian noise on [0, 1] query colours for the noisy run (default 0.1)")
+    p.add_argument("--voxel-size", dest="voxel_size", type=float, default=None, help="submap keypoint grid in m (default 0.15, the service's)")
+    p.add_argument("--max-keypoints", dest="max_keypoints", type=int, default=None, help="keypoints per submap (default 2048, the service's)")
+    p.add_argument("--cloud-stride", dest="cloud_stride", type=int, default=None, help="back-project every N-th pixel (default 4)")
+    p.add_argument("--cloud-voxel", dest="cloud_voxel", type=float, default=None, help="voxel size of the fused clouds in m (default 0.01)")
+    p.add_argument("--clusters", type=int, default=None, help="VLAD dictionary words (default 64, the service's)")
+    p.add_argument("--grid-step", dest="grid_step", type=int, default=None, help="query patch grid step in px (default 32, the service's)")
+    p.add_argument("--patch-size", dest="patch_size", type=int, default=None, help="query patch side in px (default 64, the service's)")
+    p.add_argument("--max-n", dest="max_n", type=int, default=None, help="largest N of recall@N (default 25, capped at the number of submaps)")
+    p.add_argument("--position-m", dest="position_m", type=float, default=None, help="a submap is a hit with a frame this close to the query (default 0.5 m)")
+    p.add_argument("--angle-deg", dest="angle_deg", type=float, default=None, help="... and at most this rotation away (default 30 degrees)")
+    p.add_argument("--max-depth", dest="max_depth", type=float, default=None, help="depth beyond this (m) is left out of the submap clouds (default 4)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: its own)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=_run_eval)
+
+
+def _eval_localization(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval localization`` (lcd.evaluation.localization)."""
+    p = esub.add_parser("localization", help="camera localization of query images against 3D maps of other frames (PnP + RANSAC)")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for localization.json and localization_cdf.png")
+    p.add_argument("--frames", default=None, help="frame range of queries and maps, e.g. 500:600 (python slice)")
+    p.add_argument("--queries", type=int, default=10, help="query frames, evenly spaced over the range")
+    p.add_argument("--map-frames", type=int, default=50, help="window of consecutive frames around a query that its map comes from")
+    p.add_argument("--exclude", type=int, default=10, help="the query's neighbours within this many frames stay out of its map")
+    p.add_argument("--map-stride", type=int, default=3, help="every n-th frame of the window goes into the map")
+    p.add_argument("--keypoint-voxel", type=float, default=0.05, help="spacing of the map's 3D keypoints (m)")
+    p.add_argument("--max-keypoints", type=int, default=1024, help="query SIFT keypoints (strongest)")
+    p.add_argument("--ratio", type=float, default=0.9, help="Lowe's ratio test of the matches (0: off)")
+    p.add_argument("--reprojection", type=float, default=8.0, help="RANSAC inlier threshold (px)")
+    p.add_argument("--no-baselines", action="store_true", help="skip the sift-map and oracle baselines")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_run_eval)
+
+
+def _eval_depth(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval depth`` (lcd.evaluation.depth)."""
+    p = esub.add_parser("depth", help="sparse-to-dense depth: LCD 2D -> 3D patch reconstruction vs nearest / linear interpolation")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for depth.json and depth_frame.png")
+    p.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")
+    p.add_argument("--queries", type=int, default=10, help="frames, evenly spaced over the range")
+    p.add_argument("--samples", type=int, default=2048, help="sparse depth samples per frame (random pixels with depth)")
+    p.add_argument("--grid", type=int, default=50, help="patch centres: a grid x grid grid")
+    p.add_argument("--fill-px", type=float, default=3.0, help="fill holes of the patch methods within this distance of a pixel with depth (0: off)")
+    p.add_argument("--no-oracle", action="store_true", help="skip the ground-truth-patch sanity bound")
+    p.add_argument("--plot-frame", type=int, default=None, help="frame of the PNG (default: the first query)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_run_eval)
+
+
+# lcd eval NAME -> its module in lcd.evaluation
+_EVAL_MODULES = {
+    "matching": "matching",
+    "image-matching": "image_matching",
+    "registration": "registration",
+    "place-recognition": "place",
+    "localization": "localization",
+    "depth": "depth",
+}
+
+
+def _run_eval(args: argparse.Namespace) -> None:
+    import importlib
+
+    from lcd.evaluation.common import DEFAULT_BASELINE
+
+    module = importlib.import_module(f"lcd.evaluation.{_EVAL_MODULES[args.eval_command]}")
+    if getattr(args, "baseline_model", "") is None:
+        args.baseline_model = DEFAULT_BASELINE
+    try:
+        module.main(args)
+    except ValueError as exc:  # bad scan, bundle or options: say what, without a traceback
+        raise SystemExit(f"lcd eval {args.eval_command}: {exc}") from None
+
+
+
+
+def _bench(commands) -> None:
+    e = commands.group("bench", help="benchmarks that print measured figures").add_parser("encoders", help="ONNX encoder throughput of model bundles (rows/s)")
+    e.add_argument("--model", required=True, nargs="+", type=Path, help="bundle folders, e.g. models/lcd-d256 models/lcd-d256-int8")
+    e.add_argument("--batch", type=int, default=64)
+    e.add_argument("--repeats", type=int, default=10)
+    e.add_argument("--threads", type=int, default=None, help="intra-op threads (default: onnxruntime's)")
+    e.set_defaults(func=_run_bench_encoders)
+
+
+def _run_bench_encoders(args: argparse.Namespace) -> None:
+    from lcd.evaluation.bench import encoder_throughput
+
+    print(f"{'model':<28} {'patch_encoder rows/s':>22} {'point_encoder rows/s':>22}   (batch {args.batch}, {args.repeats} calls)")
+    for model in args.model:
+        try:
+            r = encoder_throughput(model, args.batch, args.repeats, args.threads)
+        except ValueError as exc:
+            raise SystemExit(f"lcd bench encoders: {exc}") from None
+        print(f"{model.name:<28} {r['patch_encoder']:>22.1f} {r['point_encoder']:>22.1f}")
+
+
+def register(commands) -> None:
+    """The evaluation subsystem's commands: eval, bench encoders."""
+    _eval(commands)
+    _bench(commands)

@@ -1,0 +1,122 @@
+"""Shared pieces of the ``lcd eval`` commands: the bundle's encoders, JSON, tables and plots.
+
+The evaluations run a model bundle exactly as the service does (its exported ONNX
+graphs through onnxruntime, not the torch checkpoint), so a reported figure is the
+figure of the shipped files. Plots use matplotlib's Agg backend (no display needed).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from lcd.scans import frames_str  # noqa: F401  (re-exported for the evaluations)
+
+
+DEFAULT_BASELINE = Path(__file__).resolve().parent.parent / "models" / "lcd-d256-untrained"
+
+
+class EvalError(ValueError):
+    """An evaluation cannot run on these inputs (too few pairs or frames, bad options)."""
+
+
+def load_encoders(model, batch: int = 64, threads: int | None = None):
+    """A bundle's two encoders (a :class:`lcd.runtime.Model`, the service's wrapper), run in chunks of ``batch`` rows.
+
+    model: a bundle folder or a loaded :class:`~lcd.bundle.Bundle`; threads: intra-op threads (None: onnxruntime's).
+    """
+    from lcd.bundle import BundleError
+    from lcd.runtime import Model
+
+    if batch < 1:
+        raise EvalError(f"batch must be >= 1, got {batch}")
+    try:
+        return Model(model, graphs=("patch_encoder", "point_encoder"), threads=threads, chunk_sizes={"patch_encoder": batch, "point_encoder": batch})
+    except BundleError:
+        raise
+    except ValueError as exc:
+        raise EvalError(str(exc)) from None
+
+
+def write_json(path: str | Path, data: dict[str, Any]) -> Path:
+    """Write ``data`` as indented JSON (numpy scalars and arrays become numbers and lists)."""
+
+    def default(o):
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, Path):
+            return str(o)
+        raise TypeError(f"cannot write {type(o).__name__} to JSON")
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, default=default) + "\n")
+    return path
+
+
+def format_table(header: Sequence[str], rows: Sequence[Sequence[Any]], digits: int = 3) -> str:
+    """A fixed-width text table; floats with ``digits`` decimals, None as '-'."""
+
+    def cell(v):
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.{digits}f}"
+        return str(v)
+
+    cells = [[cell(v) for v in row] for row in rows]
+    widths = [max(len(h), *(len(r[k]) for r in cells)) if cells else len(h) for k, h in enumerate(header)]
+    lines = ["  ".join(h.ljust(w) for h, w in zip(header, widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.rjust(w) if k else c.ljust(w) for k, (c, w) in enumerate(zip(r, widths))) for r in cells]
+    return "\n".join(lines)
+
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (works without a display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
+    """Lay out, save (creating the folder) and close a matplotlib figure; returns the path."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
+    return path
+
+
+def subsample_curve(x: np.ndarray, y: np.ndarray, points: int = 200) -> tuple[list[float], list[float]]:
+    """At most ``points`` evenly spaced samples of a curve (always keeping both ends), for JSON."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(x) <= points:
+        return x.tolist(), y.tolist()
+    idx = np.unique(np.linspace(0, len(x) - 1, points).round().astype(int))
+    return x[idx].tolist(), y[idx].tolist()
+
+
+def voxel_downsample(cloud: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean xyz and rgb of the points in each occupied voxel: cloud (M, 6) -> (K, 6) float32.
+
+    :func:`lcd.registration.voxel_downsample` (Open3D's definition) on coloured clouds.
+    """
+    from lcd.registration import voxel_downsample as voxel_mean
+
+    cloud = np.asarray(cloud)
+    if cloud.ndim != 2 or cloud.shape[1] != 6:
+        raise EvalError(f"cloud must have shape (M, 6), got {cloud.shape}")
+    if not voxel > 0:
+        raise EvalError(f"voxel size must be > 0, got {voxel}")
+    return voxel_mean(cloud, voxel).astype(np.float32)
+

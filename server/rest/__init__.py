@@ -1,0 +1,86 @@
+"""REST transport (FastAPI): translates HTTP <-> :class:`~lcd.server.service.Service` calls.
+
+- :mod:`.models`: one request model per endpoint (JSON or multipart) and the replies;
+- :mod:`.body`: the dependencies (the body as its model, the deadline, the service)
+  and the OpenAPI request bodies derived from the models;
+- :mod:`.routes`: module-level routers with thin handlers;
+- :mod:`.middleware`: body limit, disconnects, metrics.
+
+Errors: every :class:`~lcd.errors.ServiceError` becomes its HTTP status with the body
+``{"error": {"code": <gRPC code name>, "message": ...}}``; request validation errors
+(bad JSON, unknown fields, bad NDArray) become 400 INVALID_ARGUMENT the same way. A
+client deadline travels in the ``X-Request-Timeout`` header (seconds).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from lcd.errors import InvalidInput, ServiceError, Unavailable
+from lcd.status import grpc_code_for_status
+
+from ..service import Service
+from ..settings import Settings
+from .body import TIMEOUT_HEADER, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
+from .middleware import BodyLimitAndMetrics
+from .routes import REQUEST_MODELS, ROUTERS
+
+log = logging.getLogger("lcd.server")
+
+
+def error_response(err: ServiceError) -> JSONResponse:
+    headers = {}
+    if isinstance(err, Unavailable):
+        headers["Retry-After"] = str(max(0, math.ceil(err.retry_after)))
+    return JSONResponse(err.to_dict(), status_code=err.http_status, headers=headers)
+
+
+def create_app(service: Service, settings: Settings) -> FastAPI:
+    """The FastAPI app over ``service`` (which may still be loading: /readyz says so)."""
+    app = FastAPI(
+        title="LCD descriptor service",
+        version="1",
+        description="Learned cross-domain descriptors for 2D image patches and 3D point patches. "
+        "Data flow: image or cloud -> patch extraction -> micro-batcher -> ONNX session -> unit descriptors -> matching / FAISS -> response.",
+    )
+    app.state.service = service
+    app.state.settings = settings
+    app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics)
+    for router in ROUTERS:
+        app.include_router(router)
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, exc: ServiceError):
+        return error_response(exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError):
+        return error_response(InvalidInput(validation_message(list(exc.errors()))))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        body = {"error": {"code": grpc_code_for_status(exc.status_code), "message": str(exc.detail)}}
+        return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception):
+        log.exception("unhandled error on %s", request.url.path, exc_info=exc)
+        return JSONResponse({"error": {"code": "INTERNAL", "message": f"internal error: {type(exc).__name__}"}}, status_code=500)
+
+    base_openapi = app.openapi
+
+    def openapi():
+        if app.openapi_schema is None:
+            schema = base_openapi()
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(json_schema_defs(*REQUEST_MODELS))
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
+    return app

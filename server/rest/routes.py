@@ -1,0 +1,170 @@
+"""The REST routes: thin translations of HTTP to :class:`~lcd.server.service.Service` calls.
+
+Each handler takes its request model (JSON or multipart, :func:`~lcd.server.rest.body.body`),
+calls one service method and wraps the reply. Errors are raised as
+:class:`~lcd.errors.ServiceError` and answered by the app's handlers.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse, Response
+
+from lcd import arrays
+from lcd.errors import InvalidInput
+
+from . import models as m
+from .body import Deadline, Service, body, error_responses, openapi_body
+
+health = APIRouter(tags=["health"])
+describe = APIRouter(tags=["descriptors"])
+submaps = APIRouter(tags=["submaps"])
+applications = APIRouter(tags=["applications"])
+
+COMMON = (400, 413, 503, 504)
+
+
+def _post(router: APIRouter, path: str, request_model: type[m.Request], response_model: Any, statuses=COMMON, **kw):
+    return router.post(path, response_model=response_model, responses=error_responses(*statuses), openapi_extra=openapi_body(request_model), **kw)
+
+
+def _reply(body: dict[str, Any], keep_none: tuple[str, ...] = ()) -> Response:
+    """The JSON reply, encoded here: arrays become NDArrays, None values are left out unless in
+    ``keep_none`` (the same JSON as the response model, without walking it on the hot path)."""
+    out = {k: (arrays.encode(v) if isinstance(v, np.ndarray) else v) for k, v in body.items() if v is not None or k in keep_none}
+    return Response(json.dumps(out, separators=(",", ":")).encode(), media_type="application/json")
+
+
+# --------------------------------------------------------------------------- health and introspection
+@health.get("/healthz", response_model=m.Health)
+async def healthz():
+    """Liveness: the process answers."""
+    return {"status": "ok"}
+
+
+@health.get("/readyz", response_model=m.Ready, responses={503: {"model": m.Ready, "description": "loading or draining"}})
+async def readyz(service=Service):
+    """Readiness: 200 once the models are loaded and warmed up, 503 before and while draining."""
+    status = "draining" if service.draining else ("ready" if service.ready else "loading")
+    body = {"ready": status == "ready", "status": status, "model": service.model_name}
+    return JSONResponse(body, status_code=200 if status == "ready" else 503)
+
+
+@health.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format"}})
+async def metrics(service=Service):
+    """Prometheus metrics (text exposition format)."""
+    return Response(service.metrics.render(), media_type=service.metrics.content_type)
+
+
+@health.get("/models", response_model=dict[str, Any], responses=error_responses(503))
+async def models(service=Service):
+    """The model card: model.json of the served bundle."""
+    return service.card
+
+
+# --------------------------------------------------------------------------- descriptors
+@_post(describe, "/describe/image", m.DescribeImageRequest, m.DescribeImageResponse)
+async def describe_image(req: m.DescribeImageRequest = body(m.DescribeImageRequest), service=Service, deadline=Deadline):
+    """Descriptors of image patches, or of patches around keypoints of an image (JSON or multipart)."""
+    if (req.patches is None) == (req.image is None):
+        raise InvalidInput("give either 'patches' or 'image' (+ 'keypoints')")
+    if req.patches is not None:
+        extra = [k for k in ("keypoints", "depth", "intrinsics", "patch_size", "depth_scale") if getattr(req, k) is not None]
+        if extra:
+            raise InvalidInput(f"{extra} only go with 'image', not with 'patches'")
+        return _reply({"model": service.model_name, "descriptors": await service.describe_image_patches(req.patches, deadline)})
+    if req.keypoints is None:
+        raise InvalidInput("'keypoints' [[x, y], ...] are required with an image")
+    descriptors, valid = await service.describe_image(
+        req.image, req.keypoints, req.depth, req.intrinsics, req.patch_size, req.depth_scale, deadline=deadline
+    )
+    return _reply({"model": service.model_name, "descriptors": descriptors, "valid": valid.tolist()})
+
+
+@_post(describe, "/describe/points", m.DescribePointsRequest, m.DescribePointsResponse)
+async def describe_points(req: m.DescribePointsRequest = body(m.DescribePointsRequest), service=Service, deadline=Deadline):
+    """Descriptors of point patches, or of cube patches of a cloud (JSON, or a PLY upload): one row per keypoint."""
+    if (req.patches is None) == (req.cloud is None):
+        raise InvalidInput("give either 'patches' or 'cloud' (+ 'keypoints' or 'voxel_size')")
+    if req.patches is not None:
+        extra = [k for k in ("keypoints", "voxel_size", "radius", "axes") if getattr(req, k) is not None]
+        if extra:
+            raise InvalidInput(f"{extra} only go with 'cloud', not with 'patches'")
+        return _reply({"model": service.model_name, "descriptors": await service.describe_point_patches(req.patches, deadline)})
+    descriptors, keypoints, valid = await service.describe_cloud(req.cloud, req.keypoints, req.voxel_size, req.radius, req.axes, deadline)
+    return _reply({"model": service.model_name, "descriptors": descriptors, "keypoints": keypoints, "valid": valid.tolist()})
+
+
+@_post(describe, "/match", m.MatchRequest, m.MatchResponse)
+async def match(req: m.MatchRequest = body(m.MatchRequest), service=Service, deadline=Deadline):
+    """Nearest-neighbour matches of descriptors a in b (mutual check, ratio test, distance limit)."""
+    matches, distances = await service.amatch(req.a, req.b, req.mutual, req.ratio, req.max_distance, deadline)
+    return {"matches": matches.tolist(), "distances": distances.tolist()}
+
+
+@_post(describe, "/reconstruct", m.ReconstructRequest, m.ReconstructResponse)
+async def reconstruct(req: m.ReconstructRequest = body(m.ReconstructRequest), service=Service, deadline=Deadline):
+    """Decode descriptors to image patches or point patches (either domain from any descriptor)."""
+    return _reply({"model": service.model_name, "patches": await service.reconstruct(req.descriptors, req.domain, deadline)})
+
+
+# --------------------------------------------------------------------------- submaps
+@_post(submaps, "/submaps", m.AddSubmapRequest, m.Submap)
+async def add_submap(req: m.AddSubmapRequest = body(m.AddSubmapRequest), service=Service, deadline=Deadline):
+    """Store a 3D submap: voxel-grid point descriptors -> VLAD -> FAISS index, persisted."""
+    return await service.add_submap(req.id, req.cloud, req.metadata, req.axes, deadline)
+
+
+@submaps.get("/submaps", response_model=m.SubmapList, responses=error_responses(503))
+async def list_submaps(service=Service):
+    """All stored submaps, and the search index in use."""
+    return {"submaps": service.list_submaps(), "index": service.submap_index()}
+
+
+@submaps.get("/submaps/{submap_id}", response_model=m.Submap, responses=error_responses(400, 404, 503))
+async def get_submap(submap_id: str, service=Service):
+    """One stored submap."""
+    return service.get_submap(submap_id)
+
+
+@submaps.delete("/submaps/{submap_id}", response_model=m.Deleted, responses=error_responses(400, 404, 503))
+async def delete_submap(submap_id: str, service=Service):
+    """Delete a stored submap."""
+    await service.delete_submap(submap_id)
+    return {"id": submap_id, "deleted": True}
+
+
+@_post(submaps, "/submaps/search", m.SearchRequest, list[m.SearchHit])
+async def search_submaps(req: m.SearchRequest = body(m.SearchRequest), service=Service, deadline=Deadline):
+    """Submaps most similar to an image: grid descriptors -> VLAD -> inner-product search."""
+    return await service.search_submaps(req.image, req.k, req.patch_size, req.grid_step, deadline)
+
+
+# --------------------------------------------------------------------------- localization and depth
+@_post(applications, "/localize", m.LocalizeRequest, m.LocalizeResponse, statuses=(400, 404, 413, 503, 504))
+async def localize(req: m.LocalizeRequest = body(m.LocalizeRequest), service=Service, deadline=Deadline):
+    """Camera pose of an image in a stored submap or a given cloud: SIFT keypoints -> 2D descriptors ->
+    2D-3D matches -> PnP + RANSAC. No pose found is ``success: false`` with a reason (200)."""
+    loc = await service.localize(
+        req.image, req.intrinsics, req.submap_id, req.cloud, req.axes, req.max_keypoints, req.patch_size, req.ratio,
+        req.reprojection_px, req.depth, req.depth_scale, deadline=deadline,
+    )  # fmt: skip
+    body = {**vars(loc), "model": service.model_name, "pose": None if loc.pose is None else loc.pose.tolist(), "inliers": loc.inliers.tolist()}
+    return _reply(body, keep_none=("pose",))
+
+
+@_post(applications, "/depth/complete", m.DepthCompleteRequest, m.DepthCompleteResponse)
+async def complete_depth(req: m.DepthCompleteRequest = body(m.DepthCompleteRequest), service=Service, deadline=Deadline):
+    """Dense depth of an image from sparse depth samples: image patches -> 2D encoder -> 3D decoder ->
+    decoded point patches placed at their depth. Reply (H, W) float32 metres, 0 where unknown."""
+    depth = await service.complete_depth(req.image, req.sparse_uv, req.sparse_z, req.intrinsics, req.grid, req.pose, deadline)
+    return _reply({"model": service.model_name, "depth": depth})
+
+
+ROUTERS = (health, describe, submaps, applications)
+REQUEST_MODELS = (m.DescribeImageRequest, m.DescribePointsRequest, m.MatchRequest, m.ReconstructRequest, m.AddSubmapRequest,
+                  m.SearchRequest, m.LocalizeRequest, m.DepthCompleteRequest)  # fmt: skip

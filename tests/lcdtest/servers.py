@@ -1,0 +1,66 @@
+"""Real ``lcd serve`` processes for the tests: free loopback ports, a temp data folder, SIGTERM to stop."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_BUNDLE = REPO / "models" / "lcd-d256-untrained"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """A running ``lcd serve``: ``url``, ``grpc_port``, ``data_dir``, ``log()``; ``stop()`` sends SIGTERM."""
+
+    def __init__(self, model: Path, data_dir: Path, log_path: Path, env: dict[str, str] | None = None):
+        self.model, self.data_dir, self.log_path = model, data_dir, log_path
+        self.port, self.grpc_port = free_port(), free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        full_env = {k: v for k, v in os.environ.items() if not k.startswith("LCD_")}
+        full_env.update({"LCD_LOG_LEVEL": "warning", **(env or {})})
+        cmd = [sys.executable, "-m", "lcd.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+               "--grpc-port", str(self.grpc_port), "--model", str(model), "--data-dir", str(data_dir)]
+        self._log = open(log_path, "ab")
+        self.proc = subprocess.Popen(cmd, env=full_env, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO)
+
+    def wait_ready(self, timeout: float = 90.0) -> "ServerProcess":
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"lcd serve exited with {self.proc.returncode}:\n{self.log()}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=1.0).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError(f"lcd serve not ready after {timeout} s:\n{self.log()}")
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, timeout: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._log.close()
+        return self.proc.returncode

@@ -1,0 +1,202 @@
+"""Tests for lcd.evaluation.place on the synthetic scene (real files, the real SubmapStore, real ONNX for the CLI)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from lcd.cli import main as cli_main
+from lcd.patches import cloud_from_frame
+from lcd.scans import open_scan
+from lcd.evaluation.matching import colour_histograms
+from lcd.evaluation.place import (
+    add_noise,
+    chance_recall,
+    evaluate_place_recognition,
+    frame_cloud,
+    plot_recall,
+    positives,
+    recall_at_n,
+    split_frames,
+    table,
+    voxel_downsample,
+)
+from lcd.evaluation.common import DEFAULT_BASELINE, EvalError
+
+PNG = b"\x89PNG\r\n\x1a\n"
+# 20 frames of 320x240: 4 submaps of 8 frames every 4, queries 2, 6, 10, 14, 18; a coarse 0.3 m keypoint grid
+TINY = dict(submap_frames=8, submap_stride=4, query_every=4, query_offset=2, voxel_size=0.3, max_keypoints=48, clusters=8, grid_step=48, patch_size=32)
+
+
+class HistogramEncoders:
+    """Colour histograms of a 2D patch's pixels and of a 3D patch's point colours: cheap, and shared across domains."""
+
+    name = "colour-histogram"
+
+    def patches(self, images):
+        return colour_histograms(images.reshape(len(images), -1, 3), 4)
+
+    def points(self, points):
+        return colour_histograms(points[:, :, 3:6], 4)
+
+
+def pose(t=(0.0, 0.0, 0.0), yaw_deg=0.0) -> np.ndarray:
+    a = np.radians(yaw_deg)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    T[:3, 3] = t
+    return T
+
+
+@pytest.fixture(scope="module")
+def result(synthetic_scan):
+    return evaluate_place_recognition(synthetic_scan, encoders=HistogramEncoders(), **TINY)
+
+
+class TestSplitFrames:
+    def test_queries_are_held_out_of_every_submap(self):
+        s = split_frames(np.arange(600), 100, 50, 10, 5)
+        assert s.queries.tolist() == list(range(5, 600, 10)) and s.starts == list(range(0, 501, 50))
+        fused = np.concatenate(s.windows)
+        assert not np.isin(s.queries, fused).any()
+        assert set(fused.tolist()) | set(s.queries.tolist()) == set(range(600))
+        assert all(len(w) == 90 for w in s.windows)
+
+    def test_last_window_reaches_the_end(self):
+        s = split_frames(np.arange(3, 130), 50, 50, 10)
+        assert s.starts == [3, 53, 80] and s.windows[-1].max() == 129
+
+    def test_short_scan_is_one_window(self):
+        s = split_frames(np.arange(20), 100, 50, 4, 1)
+        assert s.starts == [0] and len(s.windows) == 1
+
+    def test_exception(self):
+        with pytest.raises(EvalError, match="query_offset"):
+            split_frames(np.arange(10), 5, 5, 4, 4)
+        with pytest.raises(EvalError, match="at least 2 usable"):
+            split_frames(np.arange(1), 5, 5, 4)
+        with pytest.raises(EvalError, match="submap_stride"):
+            split_frames(np.arange(10), 5, 0, 4)
+
+
+class TestFrameCloud:
+    def test_same_points_as_cloud_from_frame(self, synthetic_scene):
+        frame = synthetic_scene.frame(3)
+        for stride, max_depth in ((1, None), (3, 2.5)):
+            np.testing.assert_allclose(frame_cloud(frame, stride, max_depth), cloud_from_frame(frame, stride, max_depth), atol=1e-6)
+
+
+class TestVoxelDownsample:
+    def test_mean_per_voxel(self):
+        cloud = np.array([[0.01, 0.01, 0.01, 0.2, 0.2, 0.2], [0.03, 0.05, 0.07, 0.4, 0.4, 0.4], [0.51, 0.0, 0.0, 1.0, 0.0, 0.0]], np.float32)
+        out = voxel_downsample(cloud, 0.1)
+        assert out.shape == (2, 6)
+        np.testing.assert_allclose(out[0], [0.02, 0.03, 0.04, 0.3, 0.3, 0.3], atol=1e-6)
+        np.testing.assert_allclose(out[1], cloud[2])
+
+    def test_exception(self):
+        with pytest.raises(EvalError, match=r"\(M, 6\)"):
+            voxel_downsample(np.zeros((4, 3)), 0.1)
+
+
+class TestPositives:
+    def test_position_and_angle_thresholds(self):
+        queries = np.stack([pose(), pose((2.0, 0, 0))])
+        submaps = [np.stack([pose((0.4, 0, 0), 25.0)]), np.stack([pose((0.6, 0, 0))]), np.stack([pose((0.1, 0, 0), 35.0), pose((2.3, 0, 0), -10.0)])]
+        np.testing.assert_array_equal(positives(queries, submaps, 0.5, 30.0), [[True, False, False], [False, False, True]])
+
+
+class TestRecallAtN:
+    def test_perfect_ranking_scores_one(self):
+        ranked = np.zeros((7, 5), bool)
+        ranked[:, 0] = True
+        np.testing.assert_array_equal(recall_at_n(ranked), np.ones(5))
+
+    def test_curve_counts_the_first_positive(self):
+        ranked = np.array([[False, True, False], [False, False, False], [True, False, True], [False, False, True]])
+        np.testing.assert_allclose(recall_at_n(ranked), [0.25, 0.5, 0.75])
+
+    def test_random_ranking_is_chance(self):
+        rng = np.random.default_rng(0)
+        s, q = 20, 4000
+        num_pos = rng.integers(1, 6, q)
+        ranked = np.stack([rng.permutation(np.arange(s) < p) for p in num_pos])
+        np.testing.assert_allclose(recall_at_n(ranked), chance_recall(num_pos, s, s), atol=0.02)
+
+    def test_exception(self):
+        with pytest.raises(EvalError, match=r"\(Q >= 1, K >= 1\)"):
+            recall_at_n(np.zeros((0, 3), bool))
+
+
+class TestChanceRecall:
+    def test_closed_forms(self):
+        np.testing.assert_allclose(chance_recall(np.array([1]), 10, 10), np.arange(1, 11) / 10)
+        np.testing.assert_allclose(chance_recall(np.array([10]), 10, 3), np.ones(3))
+        # two positives of four: 1 - C(2, N) / C(4, N) = 1/2, 5/6, 1
+        np.testing.assert_allclose(chance_recall(np.array([2]), 4, 3), [0.5, 5 / 6, 1.0])
+
+    def test_exception(self):
+        with pytest.raises(EvalError, match="positives"):
+            chance_recall(np.array([0, 2]), 5, 3)
+
+
+class TestAddNoise:
+    def test_sigma_on_unit_colours(self):
+        grey = np.full((64, 64, 3), 128, np.uint8)
+        noisy = add_noise(grey, 0.1, np.random.default_rng(0))
+        assert noisy.dtype == np.uint8 and (noisy.astype(float) - 128).std() / 255 == pytest.approx(0.1, rel=0.03)
+        np.testing.assert_array_equal(add_noise(grey, 0.0, np.random.default_rng(0)), grey)
+
+
+class TestEvaluatePlaceRecognition:
+    def test_protocol_and_store(self, result):
+        assert result["num_submaps"] == 4 and [s["id"] for s in result["submaps"]] == [f"submap-{s:06d}" for s in (0, 4, 8, 12)]
+        assert result["queries"]["frames"] == [2, 6, 10, 14, 18]
+        for s in result["submaps"]:  # 8-frame windows less their held-out queries
+            assert s["num_frames"] == 6 and 8 <= s["num_descriptors"] <= 48
+        assert result["index"]["kind"] == "flat" and result["index"]["size"] == 4 and result["index"]["dim"] == 8 * 64
+
+    def test_recall_curves(self, result):
+        assert result["ns"] == [1, 2, 3, 4]
+        q = result["queries"]
+        evaluated = [n > 0 for n in q["num_positives"]]
+        for kind in ("clean", "noisy"):
+            curve = np.array(result["recall"][kind])
+            assert np.all(np.diff(curve) >= 0) and curve[-1] == 1.0  # every scored query has a positive among all 4 submaps
+            ranks = [r for r, e in zip(q["first_positive_rank"][kind], evaluated) if e]
+            assert curve[0] == pytest.approx(np.mean([r == 1 for r in ranks]))
+        pos = np.array([n for n in q["num_positives"] if n > 0])
+        np.testing.assert_allclose(result["recall"]["chance"], chance_recall(pos, 4, 4))
+
+    def test_table_and_plot(self, result, tmp_path):
+        text = table(result)
+        assert "recall@1" in text and "chance (random ranking)" in text and "noisy queries (sigma 0.1)" in text
+        assert text.splitlines()[2].split()[-1] == "-"  # recall@25 above the 4 submaps
+        assert plot_recall(result, tmp_path / "pr.png").read_bytes()[:8] == PNG
+
+    def test_exception(self, synthetic_scan):
+        with pytest.raises(EvalError, match="model bundle or encoders"):
+            evaluate_place_recognition(synthetic_scan)
+        with pytest.raises(EvalError, match="unknown settings"):
+            evaluate_place_recognition(synthetic_scan, encoders=HistogramEncoders(), submap_size=3)
+        with pytest.raises(EvalError, match="needs at least"):
+            evaluate_place_recognition(open_scan(synthetic_scan), encoders=HistogramEncoders(), **{**TINY, "clusters": 64})
+
+
+class TestCli:
+    def test_smoke(self, synthetic_scan, tmp_path):
+        out = tmp_path / "eval"
+        cli_main(["eval", "place-recognition", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE), "--out", str(out), "--frames", "0:12",
+                  "--submap-frames", "6", "--submap-stride", "6", "--query-every", "4", "--query-offset", "2", "--voxel-size", "0.3",
+                  "--max-keypoints", "16", "--clusters", "8", "--grid-step", "64", "--patch-size", "32", "--quiet"])  # fmt: skip
+        r = json.loads((out / "place_recognition.json").read_text())
+        assert r["frames"] == "0:12" and r["num_submaps"] == 2 and r["queries"]["frames"] == [2, 6, 10]
+        assert r["model_name"] == "lcd-d256-untrained" and r["conf"]["max_keypoints"] == 16 and r["index"]["dim"] == 8 * 256
+        assert all(0.0 <= v <= 1.0 for v in r["recall"]["clean"] + r["recall"]["noisy"]) and len(r["ns"]) == 2
+        assert (out / "place_recognition.png").read_bytes()[:8] == PNG
+
+    def test_bad_scan(self, tmp_path):
+        with pytest.raises(SystemExit, match="lcd eval place-recognition: "):
+            cli_main(["eval", "place-recognition", "--scan", str(tmp_path / "missing"), "--model", str(DEFAULT_BASELINE), "--out", str(tmp_path)])

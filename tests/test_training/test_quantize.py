@@ -1,0 +1,75 @@
+"""Tests for lcd.training.quantize: an int8-encoder bundle of the untrained default, calibrated on synthetic pairs."""
+
+from __future__ import annotations
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from lcd.cli import main as cli_main
+from lcd.bundle import load_bundle
+from lcd.evaluation.common import DEFAULT_BASELINE, load_encoders
+from lcd.evaluation.bench import encoder_throughput
+from lcd.training.quantize import QuantizeError, calibration_batches, quantize_bundle
+
+
+@pytest.fixture(scope="module")
+def int8(synthetic_h5, tmp_path_factory):
+    return quantize_bundle(DEFAULT_BASELINE, [synthetic_h5], tmp_path_factory.mktemp("q") / "lcd-int8", count=32)
+
+
+class TestQuantizeBundle:
+    def test_loads_verified_with_int8_encoders_and_shared_decoders(self, int8):
+        bundle = load_bundle(int8)  # sha256s checked
+        src = load_bundle(DEFAULT_BASELINE)
+        assert bundle.name == "lcd-int8" and bundle.card["quantization"]["source"] == src.name
+        for graph in ("patch_decoder", "point_decoder"):
+            assert bundle.graphs[graph].path == src.graphs[graph].path  # referenced, not copied
+            assert not bundle.card["files"][graph]["path"].startswith("/")  # relative: the models/ folder can move
+        for graph in ("patch_encoder", "point_encoder"):
+            assert bundle.graphs[graph].path.parent == int8.resolve()
+            assert bundle.graphs[graph].path.stat().st_size < 0.5 * src.graphs[graph].path.stat().st_size
+
+    def test_descriptors_close_to_fp32(self, int8, synthetic_h5):
+        with h5py.File(synthetic_h5) as h5:
+            images, points = h5["images"][:32], h5["points"][:32]
+        fp32, q = load_encoders(DEFAULT_BASELINE), load_encoders(int8)
+        for a, b in ((fp32.patches(images), q.patches(images)), (fp32.points(points), q.points(points))):
+            np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-4)
+            assert np.mean(np.sum(a * b, axis=1)) > 0.9
+
+    def test_cli(self, synthetic_h5, tmp_path, capsys):
+        cli_main(["quantize", "--model", str(DEFAULT_BASELINE), "--calibration", str(synthetic_h5), "--out", str(tmp_path / "m"), "--count", "8"])
+        assert "wrote" in capsys.readouterr().out
+        assert json.loads((tmp_path / "m" / "model.json").read_text())["quantization"]["calibration"]["rows_per_encoder"] == 8
+
+    def test_exception(self, tmp_path):
+        bad = tmp_path / "bad.h5"
+        with h5py.File(bad, "w") as h5:
+            h5.create_dataset("other", data=np.zeros(3))
+        with pytest.raises(QuantizeError, match="no 'images' dataset"):
+            quantize_bundle(DEFAULT_BASELINE, [bad], tmp_path / "out")
+        with pytest.raises(QuantizeError, match="at least one calibration"):
+            quantize_bundle(DEFAULT_BASELINE, [], tmp_path / "out")
+        with pytest.raises(SystemExit, match="lcd quantize: .*no 'images' dataset"):
+            cli_main(["quantize", "--model", str(DEFAULT_BASELINE), "--calibration", str(bad), "--out", str(tmp_path / "o")])
+
+
+class TestCalibrationBatches:
+    def test_seeded_subset_in_batches(self, synthetic_h5):
+        a = calibration_batches([synthetic_h5, synthetic_h5], "points", 40, batch=16, seed=1)
+        b = calibration_batches([synthetic_h5, synthetic_h5], "points", 40, batch=16, seed=1)
+        assert [len(x) for x in a] == [16, 16, 8] and all(np.array_equal(x, y) for x, y in zip(a, b))
+        assert a[0].shape[1:] == (1024, 6) and a[0].dtype == np.float32
+
+
+class TestEncoderThroughput:
+    def test_positive_rates(self):
+        rates = encoder_throughput(DEFAULT_BASELINE, batch=4, repeats=1)
+        assert set(rates) == {"patch_encoder", "point_encoder"} and min(rates.values()) > 0
+
+    def test_cli(self, capsys):
+        cli_main(["bench", "encoders", "--model", str(DEFAULT_BASELINE), "--batch", "2", "--repeats", "1"])
+        assert "lcd-d256-untrained" in capsys.readouterr().out

@@ -1,0 +1,139 @@
+"""``lcd`` commands of the training subsystem (registered through the ``lcd.commands`` entry point)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+def _dataset(commands) -> None:
+    p = commands.add("dataset", help="build 2D-3D correspondence datasets from RGB-D scans")
+    dsub = p.add_subparsers(dest="dataset_command", required=True)
+    b = dsub.add_parser("build", help="sample 2D-3D patch pairs from scans into an official-format h5")
+    b.add_argument("--scan", action="append", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout); repeatable")
+    b.add_argument("--out", required=True, type=Path, help="output .h5 file")
+    b.add_argument("--pairs", type=int, required=True, help="number of correspondences to write")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--min-distance", type=float, default=None, help="minimum camera distance between frames i and j (m; default: the preset's, 0.5)")
+    b.add_argument("--conf", default="default", choices=["default", "official"], help="sampling preset (lcd.training.build.confs)")
+    b.add_argument("--pairing", default=None, choices=["cross-view", "same-frame"], help="2D patch from another frame (cross-view) or the 3D patch's own frame")
+    b.add_argument("--axes", default=None, choices=["world", "camera", "gravity"], help="axes the 3D patches are cut and expressed in")
+    b.add_argument("--frames", default=None, help="frame range to sample from, e.g. 0:450 (python slice, applies to every scan)")
+    b.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    b.set_defaults(func=_run_dataset_build)
+    y = dsub.add_parser("synth", help="render random rooms textured with real photographs (3DMatch layout)")
+    y.add_argument("--photos", action="append", required=True, type=Path, help="scan whose frames texture the rooms; repeatable")
+    y.add_argument("--photo-frames", default=None, help="frame range of the photo scans, e.g. 0:450 (keep validation frames out)")
+    y.add_argument("--photo-stride", type=int, default=10, help="every n-th frame of the range is a photo")
+    y.add_argument("--rooms", type=int, required=True)
+    y.add_argument("--frames-per-room", type=int, default=40)
+    y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--out", required=True, type=Path)
+    y.set_defaults(func=_run_dataset_synth)
+    s = dsub.add_parser("sheet", help="save a PNG contact sheet of pairs from an h5 file")
+    s.add_argument("data", type=Path)
+    s.add_argument("--out", required=True, type=Path)
+    s.add_argument("--count", type=int, default=16)
+    s.set_defaults(func=_run_dataset_sheet)
+
+
+def _run_dataset_build(args: argparse.Namespace) -> None:
+    from lcd.training import build
+
+    build.main(args)
+
+
+def _run_dataset_synth(args: argparse.Namespace) -> None:
+    from lcd.training import build
+
+    build.synth_main(args)
+
+
+def _run_dataset_sheet(args: argparse.Namespace) -> None:
+    from lcd.training import build
+
+    build.sheet_main(args)
+
+
+def _train(commands) -> None:
+    p = commands.add("train", help="train the LCD dual auto-encoder")
+    p.add_argument("--data", nargs="+", required=True, type=Path, help="official-format h5 files")
+    p.add_argument("--config", default="lcd-d256", help="preset: lcd-d256, lcd-d128, lcd-d64 (official), release-d256 (shipped model), tiny")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override preset settings, e.g. lr=0.01 mining=all")
+    p.add_argument("--out", required=True, type=Path, help="run folder (checkpoints, TensorBoard logs)")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N or auto")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None, help="DataLoader workers")
+    p.add_argument("--val-data", nargs="*", type=Path, default=None, help="validation h5 files (default: a split of --data)")
+    p.set_defaults(func=_run_train)
+
+
+def _run_train(args: argparse.Namespace) -> None:
+    from lcd.training import train
+
+    train.main(args)
+
+
+def _export(commands) -> None:
+    p = commands.add("export", help="export a checkpoint to four ONNX graphs + model.json")
+    p.add_argument("--checkpoint", type=Path, default=None, help='{"patchnet", "pointnet"} .pth (ours or official)')
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--name", default=None, help="model name in model.json (default: the --out folder name)")
+    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--untrained", action="store_true", help="export a seeded random-weight placeholder instead")
+    p.add_argument("--dim", type=int, default=256, help="descriptor size for --untrained")
+    p.add_argument("--seed", type=int, default=0, help="torch.manual_seed for --untrained")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args: argparse.Namespace) -> None:
+    from lcd.training import export
+
+    export.main(args)
+
+
+def _quantize(commands) -> None:
+    p = commands.add("quantize", help="int8 encoders (static QDQ) of a bundle, calibrated on training pairs")
+    p.add_argument("--model", required=True, type=Path, help="fp32 bundle folder")
+    p.add_argument("--calibration", required=True, nargs="+", type=Path, help="official-format h5 pairs (training split)")
+    p.add_argument("--out", required=True, type=Path, help="new bundle folder (decoders are referenced, not copied)")
+    p.add_argument("--count", type=int, default=512, help="calibration rows per encoder")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--name", default=None, help="model name (default: the --out folder name)")
+    p.set_defaults(func=_run_quantize)
+
+
+def _run_quantize(args: argparse.Namespace) -> None:
+    from lcd.training import quantize
+
+    try:
+        quantize.main(args)
+    except ValueError as exc:
+        raise SystemExit(f"lcd quantize: {exc}") from None
+
+
+def _bench(commands) -> None:
+    t = commands.group("bench", help="benchmarks that print measured figures").add_parser("train-step", help="training-step throughput")
+    t.add_argument("--batch", type=int, default=64)
+    t.add_argument("--steps", type=int, default=10)
+    t.add_argument("--config", default="lcd-d256")
+    t.add_argument("--reference", action="store_true", help="also time the reference (official-style) loss math")
+    t.add_argument("--bf16", action="store_true", help="also time the step under bf16 autocast")
+    t.add_argument("--channels-last", action="store_true", help="also time the 2D network in channels_last memory format")
+    t.set_defaults(func=_run_bench_train_step)
+
+
+def _run_bench_train_step(args: argparse.Namespace) -> None:
+    from lcd.training import bench
+
+    bench.main(args)
+
+
+
+
+def register(commands) -> None:
+    """The training subsystem's commands: dataset, train, export, quantize, bench train-step."""
+    for add in (_dataset, _train, _export, _quantize, _bench):
+        add(commands)
