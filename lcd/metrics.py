@@ -2,7 +2,7 @@
 
 Row ``i`` of ``z_2d`` and row ``i`` of ``z_3d`` describe the same surface patch; every
 other pairing is a negative. Distances are Euclidean, computed in float64.
-:mod:`lcd.training.metrics` (validation during training) and ``lcd eval matching``
+The trainer's validation (:func:`lcd.training.train.evaluate`) and ``lcd eval matching``
 both use these functions, so a figure means the same thing in both places.
 """
 
