@@ -10,7 +10,8 @@
     lcd localize query.png --submap room-1 --intrinsics '{"fx": 525, "fy": 525, "cx": 319.5, "cy": 239.5}' --out pose.npz
     lcd complete-depth query.png --samples samples.npz --intrinsics K.json --grid 50 --out depth.png
 
-``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC.
+``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC; ``$LCD_API_KEY``
+is sent as the API key when set.
 Results print as JSON on stdout; ``--out`` writes arrays (.npy: the descriptors / matches,
 .npz: every array of the result). Errors print the server's status and message and exit 1.
 The parsers are :func:`register`'s (the ``lcd.commands`` entry point of the SDK).
@@ -35,7 +36,7 @@ def _client(args: argparse.Namespace):
     from lcd.client import connect
 
     server = args.server or os.environ.get("LCD_SERVER") or DEFAULT_SERVER
-    return connect(server, timeout=args.timeout)
+    return connect(server, timeout=args.timeout, api_key=os.environ.get("LCD_API_KEY") or None)
 
 
 def _load_array(path: Path, name: str) -> np.ndarray:

@@ -23,6 +23,7 @@ COPY server server
 COPY clients clients
 COPY proto proto
 COPY training training
+COPY evaluation evaluation
 RUN python -m venv /opt/venv \
  && /opt/venv/bin/pip install --upgrade pip wheel \
  && /opt/venv/bin/pip wheel --no-deps --wheel-dir /wheels . \

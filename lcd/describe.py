@@ -128,6 +128,7 @@ def describe_cloud(
     max_keypoints: int | None = None,
     patcher: CloudPatcher | None = None,
     chunk: int = CHUNK,
+    max_patch_points: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Descriptors of cube patches of a coloured cloud.
 
@@ -139,6 +140,7 @@ def describe_cloud(
     each cube's points.
     Returns descriptors (K, D) float32 (zeros where invalid), keypoints (K, 3) float32
     and valid (K,) bool (False where the cube holds fewer than ``min_points`` points).
+    max_patch_points: cubes holding more points are subsampled to this many first (bounds the work).
     """
     cloud = checks.cloud(cloud)
     checks.exactly_one(keypoints=keypoints, voxel_size=voxel_size)
@@ -152,7 +154,9 @@ def describe_cloud(
 
     def chunks():
         for s in range(0, len(keypoints), chunk):
-            patches, ok = patcher.patches(keypoints[s : s + chunk], rng, radius=spec.radius, num_points=spec.num_points, min_points=min_points, axes=axes)
+            patches, ok = patcher.patches(
+                keypoints[s : s + chunk], rng, radius=spec.radius, num_points=spec.num_points, min_points=min_points, axes=axes, max_points=max_patch_points
+            )
             valid[s : s + len(ok)] = ok
             yield s, patches, ok
 
@@ -170,11 +174,14 @@ def voxel_grid(cloud: np.ndarray, voxel_size: float, max_keypoints: int | None =
 
 
 def describe_map(
-    encode: Encode, spec: ModelSpec, cloud: np.ndarray, voxel_size: float, max_keypoints: int | None = None, axes: np.ndarray | None = None, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray]:
+    encode: Encode, spec: ModelSpec, cloud: np.ndarray, voxel_size: float, max_keypoints: int | None = None, axes: np.ndarray | None = None, seed: int = 0,
+    max_patch_points: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The 3D side of a map (a submap, a localization map): descriptors (P, D) and xyz (P, 3) float32 of the
     valid patches on a voxel grid of ``cloud`` (see :func:`describe_cloud`)."""
-    desc, kp, valid = describe_cloud(encode, spec, cloud, voxel_size=voxel_size, max_keypoints=max_keypoints, axes=axes, seed=seed)
+    desc, kp, valid = describe_cloud(
+        encode, spec, cloud, voxel_size=voxel_size, max_keypoints=max_keypoints, axes=axes, seed=seed, max_patch_points=max_patch_points
+    )
     return desc[valid], kp[valid]
 
 

@@ -100,10 +100,12 @@ class CloudPatcher:
         num_points: int = NUM_POINTS,
         min_points: int = MIN_POINTS,
         axes: np.ndarray | None = None,
+        max_points: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Cube patches around centers (K, 3), cut and expressed in ``axes`` (see the module docstring).
 
-        axes: None (the cloud's axes), (3, 3) or (K, 3, 3) rotations.
+        axes: None (the cloud's axes), (3, 3) or (K, 3, 3) rotations; max_points: a cube holding
+        more points is first subsampled to this many (seeded), which bounds the work per patch.
         Returns patches (K, num_points, 6) float32 and valid (K,) bool.
         """
         centers = checks.array(np.asarray(centers), "centers", ("K", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
@@ -121,6 +123,8 @@ class CloudPatcher:
             if R is not None and len(idx):
                 local = (self.cloud[idx, :3] - centers[k]) @ R[k]
                 idx = np.asarray(idx)[(np.abs(local) <= radius).all(axis=1)]
+            if max_points is not None and len(idx) > max_points:
+                idx = np.sort(np.asarray(idx)[rng.choice(len(idx), max_points, replace=False)])
             if len(idx) >= max(min_points, 1):
                 out[k] = _normalise(self.cloud[idx], centers[k], radius, num_points, rng, None if R is None else R[k])
                 valid[k] = True

@@ -113,13 +113,21 @@ async def serve(settings: Settings) -> None:
     log.info("ready: REST http://%s:%d%s, model %s%s", settings.host, settings.port, grpc_where, service.model_name, trained)
 
     await asyncio.wait([http_task, stopping], return_when=asyncio.FIRST_COMPLETED)
-    # drain: readiness off and new work refused, then the transports finish in-flight calls
-    service.ready = False
-    service.draining = True
+    # drain: readiness off first; new requests get 503 / UNAVAILABLE from the service while the
+    # transports still accept them; the requests in flight finish; only then do the transports close
+    t0 = loop.time()
+    service.begin_drain()
+    if grpc_server is not None:
+        await grpc_server.set_serving(False)
+    in_flight = service.in_flight
+    done = await service.wait_idle(settings.drain_timeout_s)
+    log.info("drain: %d requests in flight at the signal; %s", in_flight,
+             "all completed" if done else f"{service.in_flight} still running after {settings.drain_timeout_s} s")  # fmt: skip
+    grace = max(0.1, settings.drain_timeout_s - (loop.time() - t0))
     http.should_exit = True
     stops = [http_task]
     if grpc_server is not None:
-        stops.append(asyncio.create_task(grpc_server.stop(settings.drain_timeout_s)))
+        stops.append(asyncio.create_task(grpc_server.stop(grace)))
     await asyncio.gather(*stops, return_exceptions=True)
     await service.stop()
     log.info("stopped")

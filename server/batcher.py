@@ -113,6 +113,7 @@ class Batcher:
         self._running: set[asyncio.Task] = set()  # batches handed to run, not finished
         self._queue: deque[_Request] = deque()
         self._pending = 0  # rows queued and not yet taken
+        self._hurry = False
         self._wakeup = asyncio.Event()
         self._idle = asyncio.Event()
         self._idle.set()
@@ -169,14 +170,36 @@ class Batcher:
             return await asyncio.wait_for(req.future, timeout=max(0.0, deadline - time.monotonic()))
         except TimeoutError:
             self._count_outcome("deadline")
+            self._forget(req)
             raise DeadlineExceeded(f"deadline exceeded after {time.monotonic() - req.enqueued:.3f} s waiting for {n} {self.name} patches") from None
         except asyncio.CancelledError:
             self._count_outcome("cancelled")
+            self._forget(req)
             raise
 
+    def _forget(self, req: _Request) -> None:
+        """A caller that stopped waiting: its rows not yet handed to a batch leave the queue now (not when a batch is cut)."""
+        try:
+            self._queue.remove(req)
+        except ValueError:  # already taken in full
+            return
+        self._pending -= req.n - req.taken
+        self._set_depth()
+        self._check_idle()
+
+    def hurry(self) -> None:
+        """Cut every batch at once from now on, without refusing work (the service refuses new requests
+        while it drains; the ones it admitted still submit their later chunks here)."""
+        self._hurry = True
+        self._wakeup.set()
+
     async def drain(self, timeout: float) -> None:
-        """Refuse new work, let queued and running work finish (up to ``timeout`` s), stop."""
+        """Refuse new work, let queued and running work finish (up to ``timeout`` s), stop.
+
+        Queued requests are cut into batches at once: no new request can join them.
+        """
         self._accepting = False
+        self._wakeup.set()
         try:
             await asyncio.wait_for(self._idle.wait(), timeout)
         except TimeoutError:
@@ -251,6 +274,8 @@ class Batcher:
         while self._pending < self.max_batch_size:
             if self.dispatch_when_idle and not self._running:
                 return  # the submitters of this loop pass are all queued already: one batch
+            if not self._accepting or self._hurry:
+                return  # draining: nothing new will join, so waiting for company only delays the drain
             remaining = cut_at - time.monotonic()
             if remaining <= 0:
                 return

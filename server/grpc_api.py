@@ -119,7 +119,8 @@ def _unary(method: Callable) -> Callable:
     async def handler(self: "LCDServicer", request: Any, context: grpc.aio.ServicerContext) -> Any:
         code = "OK"
         try:
-            return await method(self, request, context)
+            with self.service.track():
+                return await method(self, request, context)
         except asyncio.CancelledError:  # the client went away: the awaited batcher request is dropped
             code = "CANCELLED"
             raise
@@ -200,6 +201,11 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
     async def DescribePoints(self, request_iterator: AsyncIterator[lcd_pb2.DescribePointsRequest], context) -> AsyncIterator[lcd_pb2.DescribePointsReply]:
         """Up to ``window`` chunks run at once (so the batcher can coalesce them); replies
         leave in request order. The first failing chunk ends the stream with its status."""
+        with self.service.track():
+            async for reply in self._describe_stream(request_iterator, context):
+                yield reply
+
+    async def _describe_stream(self, request_iterator, context) -> AsyncIterator[lcd_pb2.DescribePointsReply]:
         deadline = _deadline(context)
         window: asyncio.Queue = asyncio.Queue(maxsize=self.window)
         code = "OK"
@@ -329,6 +335,69 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         )  # fmt: skip
 
 
+# -- registration: requests that do not parse are INVALID_ARGUMENT, not INTERNAL ---------
+class Malformed:
+    """What a request that is not a valid protobuf message decodes to (the handler then says so)."""
+
+    def __init__(self, kind: str, error: Exception):
+        self.message = f"the request is not a valid {kind} message ({type(error).__name__}: {error})"
+
+
+def _safe_parser(cls):
+    def parse(data: bytes):
+        try:
+            return cls.FromString(data)
+        except Exception as exc:  # noqa: BLE001 - DecodeError, RuntimeWarning on deep nesting, ...
+            return Malformed(cls.DESCRIPTOR.full_name, exc)
+
+    return parse
+
+
+def _checked(handler: Callable) -> Callable:
+    """A unary handler that answers a Malformed request with INVALID_ARGUMENT."""
+
+    @functools.wraps(handler)
+    async def run(request, context):
+        if isinstance(request, Malformed):
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+        return await handler(request, context)
+
+    return run
+
+
+async def _parsed(request_iterator) -> AsyncIterator:
+    async for request in request_iterator:
+        if isinstance(request, Malformed):
+            raise InvalidInput(request.message)  # the stream reports it in order, naming the chunk
+        yield request
+
+
+def _streaming(handler: Callable) -> Callable:
+    @functools.wraps(handler)
+    async def run(request_iterator, context):
+        async for reply in handler(_parsed(request_iterator), context):
+            yield reply
+
+    return run
+
+
+def add_servicer(servicer: LCDServicer, server: grpc.aio.Server) -> None:
+    """Register ``lcd.v1.LCD`` like the generated ``add_LCDServicer_to_server``, with parsers that never raise."""
+    service = lcd_pb2.DESCRIPTOR.services_by_name["LCD"]
+    handlers = {}
+    for method in service.methods:
+        req_cls = getattr(lcd_pb2, method.input_type.name)
+        rep_cls = getattr(lcd_pb2, method.output_type.name)
+        impl = getattr(servicer, method.name)
+        kwargs = {"request_deserializer": _safe_parser(req_cls), "response_serializer": rep_cls.SerializeToString}
+        if method.client_streaming and method.server_streaming:
+            handlers[method.name] = grpc.stream_stream_rpc_method_handler(_streaming(impl), **kwargs)
+        else:
+            handlers[method.name] = grpc.unary_unary_rpc_method_handler(_checked(impl), **kwargs)
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name, handlers),))
+    server.add_registered_method_handlers(service.full_name, handlers)
+
+
 # -- the server -------------------------------------------------------------------------
 class GrpcServer:
     """A bound (not yet started) ``grpc.aio.Server`` with its health servicer; see the module docstring."""
@@ -381,9 +450,12 @@ def create_grpc_server(service: "Service", settings: "Settings") -> GrpcServer:
         # fail loudly on a taken port instead of sharing it with another process
         ("grpc.so_reuseport", 0),
     ]
-    server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs)
+    from .auth import GrpcAuth
+    from .settings import keys_of
+
+    server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs, interceptors=[GrpcAuth(keys_of(settings))])
     servicer = LCDServicer(service)
-    lcd_pb2_grpc.add_LCDServicer_to_server(servicer, server)
+    add_servicer(servicer, server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

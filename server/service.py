@@ -28,6 +28,7 @@ from now); a deadline error says how long the request took and where the time we
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import logging
@@ -149,6 +150,8 @@ class Service:
         self._prep = ThreadPoolExecutor(max_workers=settings.prep_threads, thread_name_prefix="lcd-prep")
         self._prep_jobs = 0
         self._store_lock: asyncio.Lock | None = None
+        self.in_flight = 0  # requests the transports are serving (see track)
+        self._idle: asyncio.Event | None = None
 
     # -- life cycle --------------------------------------------------------------------
     async def start(self) -> None:
@@ -185,6 +188,14 @@ class Service:
         )  # fmt: skip
         return bundle, engine, store
 
+    def begin_drain(self) -> None:
+        """Readiness off, new requests refused (503 / UNAVAILABLE); admitted ones run on, their batches cut at once."""
+        self.ready = False
+        self.draining = True
+        self.metrics.ready.set(0)
+        for b in self.batchers.values():
+            b.hurry()
+
     async def stop(self, timeout: float | None = None) -> None:
         """Refuse new work, finish what is queued (up to ``timeout`` s), release threads."""
         timeout = self.settings.drain_timeout_s if timeout is None else timeout
@@ -192,9 +203,35 @@ class Service:
         self.draining = True
         self.metrics.ready.set(0)
         await asyncio.gather(*(b.drain(timeout) for b in self.batchers.values()))
+        if self.store is not None:
+            await asyncio.to_thread(self.store.close, timeout)
         if self.engine is not None:
             self.engine.close()
         self._prep.shutdown(wait=True, cancel_futures=True)
+
+    @contextlib.contextmanager
+    def track(self):
+        """Count one request as in flight while the block runs (the transports wrap every call in it)."""
+        if self._idle is None:
+            self._idle = asyncio.Event()
+        self.in_flight += 1
+        self._idle.clear()
+        try:
+            yield
+        finally:
+            self.in_flight -= 1
+            if self.in_flight == 0:
+                self._idle.set()
+
+    async def wait_idle(self, timeout: float) -> bool:
+        """Wait until no request is in flight (at most ``timeout`` s); True when none is."""
+        if self.in_flight == 0:
+            return True
+        try:
+            await asyncio.wait_for(self._idle.wait(), timeout)
+        except TimeoutError:
+            return False
+        return True
 
     @property
     def card(self) -> dict:
@@ -390,7 +427,7 @@ class Service:
 
             keypoints = await self._prep_run(voxel_keypoints, cloud, voxel_size)
             self.limit(len(keypoints), self.settings.max_keypoints, f"{len(keypoints)} voxel keypoints (voxel_size {voxel_size} m)", "max_keypoints")
-        return await self._pipeline(d, describe_cloud, cloud, keypoints, axes=axes, seed=self.settings.seed, spec=spec)
+        return await self._pipeline(d, describe_cloud, cloud, keypoints, axes=axes, seed=self.settings.seed, max_patch_points=self.settings.max_patch_points, spec=spec)
 
     # -- matching / decoding -----------------------------------------------------------
     async def amatch(
@@ -445,7 +482,7 @@ class Service:
         if id not in self.store:
             self.limit(len(self.store) + 1, s.max_submaps, f"{len(self.store) + 1} submaps", "max_submaps")
         cloud = await self._cloud(cloud)
-        descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed)
+        descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
         if len(descriptors) == 0:
             raise InvalidInput(f"submap {id!r}: no voxel of the cloud has enough points for a {self.spec.radius} m patch")
         extra = {"voxel_size": s.submap_voxel_size}
@@ -542,7 +579,7 @@ class Service:
             desc3d, xyz = await self._prep_run(self.store.arrays, submap_id)
         else:
             cloud = await self._cloud(cloud)
-            desc3d, xyz = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed)
+            desc3d, xyz = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
         return await self._pipeline(
             d, localize_image, image, intr, desc3d, xyz, max_keypoints=max_keypoints, patch_size=patch_size, depth=depth, ratio=ratio,
             reprojection_px=reprojection_px, iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed,

@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 import lcd
@@ -60,6 +60,9 @@ class Settings(BaseSettings):
     grpc_max_receive_bytes: int = Field(64 * 2**20, gt=0)
     log_level: str = "info"
     access_log: bool = False
+    # API keys (lcd.server.auth): set them whenever the service binds to anything but loopback
+    api_keys: SecretStr = Field(SecretStr(""), description="comma-separated API keys; empty = no authentication")
+    api_keys_file: Path | None = Field(None, description="a file with one API key a line")
 
     # model and data
     model: Path | None = Field(None, description="bundle folder; default models/lcd-d256")
@@ -173,3 +176,10 @@ class Settings(BaseSettings):
     @property
     def max_queue_delay_s(self) -> float:
         return self.max_queue_delay_ms / 1000.0
+
+
+def keys_of(settings: Settings):
+    """The service's API keys (:class:`lcd.server.auth.Keys`) from ``api_keys`` and ``api_keys_file``."""
+    from .auth import Keys
+
+    return Keys.from_settings(settings.api_keys.get_secret_value(), settings.api_keys_file)

@@ -42,6 +42,7 @@ A store is tied to the model that wrote it: opening it with another model fails.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -50,7 +51,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import faiss
 import numpy as np
@@ -322,22 +323,189 @@ def build_index(kind: str, dim: int, chunks: Iterable[tuple[np.ndarray, np.ndarr
     return index
 
 
+class VladIndex:
+    """The searchable side of a store: one VLAD vector per submap id, in a FAISS index chosen by size.
+
+    Thread-safe. ``put`` / ``delete`` / ``search`` run on the caller's thread (the service's
+    compute thread). When the size calls for another index kind (or an IVF index has
+    doubled), a background thread builds the new index from a snapshot while the old one
+    keeps serving; the writes that arrive meanwhile are journaled and replayed onto the new
+    index before it is swapped in, so no write is lost and inference never waits for a
+    rebuild. ``vectors(ids)`` (the store's) supplies full VLADs for an IVF rebuild, whose
+    index keeps only the reduced ones.
+    """
+
+    def __init__(self, dim: int, conf: dict, seed: int, vectors: Callable[[list[str]], Iterator[tuple[str, np.ndarray]]], background: bool = True):
+        self.dim, self.conf, self.seed, self._vectors, self.background = dim, conf, seed, vectors, background
+        self._lock = threading.RLock()
+        self._labels: dict[str, int] = {}
+        self._ids: dict[int, str] = {}
+        self._next = 0
+        self.index: FlatIndex | IvfIndex = FlatIndex(dim)
+        self._journal: list[tuple[str, str, np.ndarray | None]] | None = None  # writes during a rebuild
+        self._builder: threading.Thread | None = None
+        self.rebuilds = 0
+
+    def __len__(self) -> int:
+        return len(self._labels)
+
+    @property
+    def info(self) -> dict:
+        with self._lock:
+            return {**self.index.info(), "threshold": self.conf["ivf_threshold"], "rebuilding": self._builder is not None}
+
+    def load(self, items: Iterable[tuple[str, np.ndarray]], count: int) -> None:
+        """Start-up: index ``count`` (id, VLAD) pairs at once, in the kind their number calls for."""
+        kind = choose_kind(count, None, self.conf["ivf_threshold"])
+
+        def chunks():
+            labels, vecs = [], []
+            for sid, v in items:
+                labels.append(self._label(sid))
+                vecs.append(v)
+                if len(labels) == BUILD_CHUNK:
+                    yield np.array(labels, np.int64), np.stack(vecs)
+                    labels, vecs = [], []
+            if labels:
+                yield np.array(labels, np.int64), np.stack(vecs)
+
+        with self._lock:
+            self.index = build_index(kind, self.dim, chunks(), self.conf, self.seed)
+
+    def _label(self, sid: str) -> int:
+        label = self._next
+        self._next += 1
+        self._labels[sid] = label
+        self._ids[label] = sid
+        return label
+
+    def put(self, sid: str, vector: np.ndarray) -> None:
+        """Index (or re-index) one submap's VLAD (dim,)."""
+        with self._lock:
+            old = self._labels.pop(sid, None)
+            if old is not None:
+                del self._ids[old]
+                self.index.remove(np.array([old], np.int64))
+            label = self._label(sid)
+            self.index.add(np.array([label], np.int64), np.asarray(vector, np.float32)[None])
+            if self._journal is not None:
+                self._journal.append(("put", sid, np.asarray(vector, np.float32)))
+        self._maybe_rebuild()
+
+    def delete(self, sid: str) -> None:
+        with self._lock:
+            label = self._labels.pop(sid, None)
+            if label is None:
+                return
+            del self._ids[label]
+            self.index.remove(np.array([label], np.int64))
+            if self._journal is not None:
+                self._journal.append(("delete", sid, None))
+        self._maybe_rebuild()
+
+    def search(self, vector: np.ndarray, k: int) -> list[tuple[str, float]]:
+        """The ``k`` best (id, score) for one VLAD (dim,), best first."""
+        with self._lock:
+            if self.index.ntotal == 0:
+                return []
+            scores, labels = self.index.search(np.asarray(vector, np.float32)[None], k)
+            return [(self._ids[int(lab)], float(sc)) for sc, lab in zip(scores[0], labels[0]) if lab >= 0 and int(lab) in self._ids]
+
+    # -- rebuilds ----------------------------------------------------------------------
+    def _maybe_rebuild(self) -> None:
+        with self._lock:
+            if self._builder is not None:
+                return
+            n, current = len(self._labels), self.index
+            kind = choose_kind(n, current.kind, self.conf["ivf_threshold"])
+            regrow = kind == current.kind == "ivf" and n >= 2 * current.built_size
+            if kind == current.kind and not regrow:
+                return
+            snapshot = dict(self._labels)
+            flat_copy = list(current.chunks(np.random.default_rng(self.seed + n))) if current.kind == "flat" else None
+            self._journal = []
+            self._builder = threading.Thread(target=self._rebuild, args=(kind, snapshot, flat_copy), name="lcd-index-rebuild", daemon=True)
+            builder = self._builder
+        if self.background:
+            builder.start()
+        else:
+            builder.run()
+
+    def _rebuild(self, kind: str, snapshot: dict[str, int], flat_copy: list | None) -> None:
+        t0 = time.monotonic()
+        old_kind = self.index.kind
+        try:
+            if flat_copy is not None:  # the exact index holds every full VLAD
+                chunks = iter(flat_copy)
+            else:  # a reduced one does not: read them from the store
+                ids = list(snapshot)
+                order = np.random.default_rng(self.seed + len(ids)).permutation(len(ids))
+
+                def from_store():
+                    for start in range(0, len(ids), BUILD_CHUNK):
+                        part = [ids[i] for i in order[start : start + BUILD_CHUNK]]
+                        got = list(self._vectors(part))
+                        if got:
+                            yield np.array([snapshot[sid] for sid, _ in got], np.int64), np.stack([v for _, v in got])
+
+                chunks = from_store()
+            new = build_index(kind, self.dim, chunks, self.conf, self.seed)
+        except Exception:  # the old index is complete and correct: keep serving with it
+            log.exception("submaps: rebuilding the %s index as %s failed; keeping the %s index", old_kind, kind, old_kind)
+            with self._lock:
+                self._journal, self._builder = None, None
+            return
+        with self._lock:
+            for op, sid, vector in self._journal or ():  # the writes that came during the build
+                old = snapshot.pop(sid, None)
+                if old is not None:
+                    new.remove(np.array([old], np.int64))
+                if op == "put":
+                    label = self._labels[sid] if sid in self._labels else None
+                    if label is not None:
+                        new.add(np.array([label], np.int64), vector[None])
+                        snapshot[sid] = label
+            self.index = new
+            self._journal, self._builder = None, None
+            self.rebuilds += 1
+        log.info("submaps: %s index -> %s index over %d submaps in %.1f s (off the compute thread)", old_kind, new.kind, new.ntotal, time.monotonic() - t0)
+        self._maybe_rebuild()  # the size may have crossed again meanwhile
+
+    def wait(self, timeout: float | None = None) -> None:
+        """Block until no rebuild is running (tests, shutdown)."""
+        t_end = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._lock:
+                builder = self._builder
+            if builder is None:
+                return
+            builder.join(None if t_end is None else max(0.0, t_end - time.monotonic()))
+            if t_end is not None and time.monotonic() >= t_end:
+                return
+
+
+def file_name(submap_id: str) -> str:
+    """The file of a submap: its id in lower case plus a hash of the exact id, so ids that differ only
+    in case ("Room", "room") never share a file on a case-insensitive volume."""
+    return f"{submap_id.lower()}.{hashlib.sha256(submap_id.encode()).hexdigest()[:12]}.npz"
+
+
 class SubmapStore:
     """Submaps of one data folder, searchable by VLAD inner product.
 
-    Not async and not thread-safe for writers: the service calls ``add``, ``remove``
-    and ``search`` one at a time on its compute thread; ``list``/``get`` may run
-    on the event loop meanwhile (they read under a lock).
+    Writers (``add``, ``remove``) are serialised by the service (one at a time, on its
+    compute thread); ``search``, ``list``, ``get`` may run at any time.
 
     Args:
         root: the data folder (created if missing).
         descriptor_dim: D of the served model.
         model_id: identifies the served model ({"model": name, "point_encoder_sha256": ...}).
-        clusters: dictionary size C.
+        clusters: dictionary size C (the vocabulary's rows when one is given).
         seed: k-means, PCA and IVF seed.
-        ivf_threshold: submaps from which the index is PCA + IVF instead of exact (>= 16).
-        pca_dim, nprobe, pca_train: the IVF index's reduced size, lists probed per search and
-            PCA sample size (``index_confs["default"]`` when None).
+        vocabulary: (C, D) float32 VLAD dictionary that ships with the model (``model.json``
+            ``vocabulary``); None: fitted on the first submap of an empty store (older bundles).
+        ivf_threshold, pca_dim, nprobe, pca_train: the index settings (``index_confs["default"]``).
+        background_rebuilds: build a new index kind off the caller's thread (False in some tests).
     """
 
     def __init__(
@@ -348,16 +516,25 @@ class SubmapStore:
         clusters: int = 64,
         seed: int = 0,
         *,
+        vocabulary: np.ndarray | None = None,
         ivf_threshold: int | None = None,
         pca_dim: int | None = None,
         nprobe: int | None = None,
         pca_train: int | None = None,
+        background_rebuilds: bool = True,
     ):
         self.root = Path(root)
         self.dim = descriptor_dim
-        self.clusters = clusters
         self.seed = seed
         self.model_id = model_id
+        self.vocabulary_given = vocabulary is not None
+        if vocabulary is not None:
+            vocabulary = np.ascontiguousarray(vocabulary, np.float32)
+            if vocabulary.ndim != 2 or vocabulary.shape[1] != descriptor_dim:
+                raise StoreError(f"the vocabulary must be (C, {descriptor_dim}), got {vocabulary.shape}")
+            clusters = len(vocabulary)
+        self.clusters = clusters
+        self.centers: np.ndarray | None = vocabulary
         given = {"ivf_threshold": ivf_threshold, "pca_dim": pca_dim, "nprobe": nprobe, "pca_train": pca_train}
         self.index_conf = {**index_confs["default"], **{k: int(v) for k, v in given.items() if v is not None}}
         minima = {"ivf_threshold": MIN_IVF_THRESHOLD, "pca_dim": 1, "nprobe": 1, "pca_train": 2}
@@ -366,11 +543,8 @@ class SubmapStore:
             raise ValueError(f"submap index settings {bad} too small; minima: {minima}")
         self._lock = threading.Lock()
         self._records: dict[str, dict] = {}
-        self._labels: dict[str, int] = {}
-        self._ids: dict[int, str] = {}
-        self._next_label = 0
-        self.centers: np.ndarray | None = None
-        self.index: FlatIndex | IvfIndex = FlatIndex(self.vlad_dim)
+        self._files: dict[str, Path] = {}
+        self.vlads = VladIndex(self.vlad_dim, self.index_conf, seed, self._read_vlads, background_rebuilds)
         (self.root / "submaps").mkdir(parents=True, exist_ok=True)
         self._open()
 
@@ -380,107 +554,86 @@ class SubmapStore:
         return self.clusters * self.dim
 
     @property
+    def index(self) -> FlatIndex | IvfIndex:
+        return self.vlads.index
+
+    @property
     def index_info(self) -> dict:
-        """Which index is in use: {"kind": "flat"|"ivf", "size", "dim", "threshold"[, "reduced_dim", "nlist", "nprobe", "trained_on"]}."""
-        index = self.index
-        return {**index.info(), "threshold": self.index_conf["ivf_threshold"]}
+        """Which index is in use: {"kind": "flat"|"ivf", "size", "dim", "threshold", "rebuilding"[, "reduced_dim", "nlist", "nprobe", "trained_on"]}."""
+        return self.vlads.info
 
     # -- start-up ----------------------------------------------------------------------
+    def _expected_meta(self) -> dict:
+        meta = {"format": FORMAT, **self.model_id, "descriptor_dim": self.dim, "clusters": self.clusters}
+        if self.vocabulary_given:
+            meta["vocabulary_sha256"] = hashlib.sha256(self.centers.tobytes()).hexdigest()
+        return meta
+
     def _open(self) -> None:
         meta_path = self.root / "store.json"
-        expected = {"format": FORMAT, **self.model_id, "descriptor_dim": self.dim, "clusters": self.clusters}
+        expected = self._expected_meta()
         if meta_path.exists():
             meta = json.loads(meta_path.read_text())
             diff = {k: (meta.get(k), v) for k, v in expected.items() if meta.get(k) != v}
             if diff:
-                raise StoreError(f"{self.root} holds submaps of another model or layout ({diff}: stored vs served); use another --data-dir")
+                raise StoreError(
+                    f"{self.root} holds submaps of another model, vocabulary or layout ({diff}: stored vs served); "
+                    "use another --data-dir (its VLADs cannot be compared with this model's)"
+                )
         else:
             atomic_write(meta_path, lambda f: f.write(json.dumps(expected, indent=2).encode()))
         dict_path = self.root / "dictionary.npy"
-        if dict_path.exists():
+        if not self.vocabulary_given and dict_path.exists():
             centers = np.load(dict_path)
             if centers.shape != (self.clusters, self.dim):
                 raise StoreError(f"{dict_path}: shape {centers.shape}, expected {(self.clusters, self.dim)}")
             self.centers = centers.astype(np.float32)
         for leftover in self.root.rglob(".*.tmp"):  # a crash mid-write; never acknowledged
             leftover.unlink(missing_ok=True)
-        paths = sorted((self.root / "submaps").glob("*.npz"))
-        kind = choose_kind(len(paths), None, self.index_conf["ivf_threshold"])
-        # read in a seeded random order: an IVF build fits its PCA on the first vectors it sees
-        order = np.random.default_rng(self.seed).permutation(len(paths))
-        self.index = build_index(kind, self.vlad_dim, self._load(paths[i] for i in order), self.index_conf, self.seed)
+        # start-up reads each file's record and stored VLAD, not its descriptors
+        entries: dict[str, tuple[dict, Path, np.ndarray]] = {}
+        for path in sorted((self.root / "submaps").glob("*.npz")):
+            try:
+                record, vector = self._read_head(path)
+            except Exception as exc:  # atomic writes make this a foreign or damaged file
+                log.error("submaps: skipping unreadable %s (%s)", path, exc)
+                continue
+            if self.centers is None:
+                raise StoreError(f"{path} exists but {dict_path} does not; the folder was not written by this service")
+            sid = record["id"]
+            if sid in entries:  # a crash between writing a renamed file and removing the old one: the newest wins
+                keep, drop = sorted([entries[sid], (record, path, vector)], key=lambda e: e[0].get("version", 0), reverse=True)
+                drop[1].unlink(missing_ok=True)
+                entries[sid] = keep
+            else:
+                entries[sid] = (record, path, vector)
+        for sid, (record, path, _) in entries.items():
+            self._records[sid], self._files[sid] = record, path
+        order = np.random.default_rng(self.seed).permutation(len(entries))  # an IVF build fits its PCA on the first vectors
+        ids = list(entries)
+        self.vlads.load(((ids[i], entries[ids[i]][2]) for i in order), len(ids))
         log.info("submaps: %d loaded from %s (%s index)", len(self._records), self.root, self.index.kind)
 
-    def _chunks(self, items: Iterable[tuple[int, np.ndarray]]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """(label, descriptors) pairs -> (labels, VLADs) chunks of at most BUILD_CHUNK for the index builder."""
-        labels, vectors = [], []
-        for label, descriptors in items:
-            labels.append(label)
-            vectors.append(vlad(descriptors, self.centers))
-            if len(labels) == BUILD_CHUNK:
-                yield np.array(labels, np.int64), np.stack(vectors)
-                labels, vectors = [], []
-        if labels:
-            yield np.array(labels, np.int64), np.stack(vectors)
+    def _read_head(self, path: Path) -> tuple[dict, np.ndarray]:
+        """The record and the VLAD of a submap file (files from before VLADs were stored get theirs computed)."""
+        with np.load(path, allow_pickle=False) as z:
+            record = json.loads(bytes(z["record"]).decode())
+            if "vlad" in z.files and z["vlad"].shape == (self.vlad_dim,):
+                return record, z["vlad"].astype(np.float32)
+            descriptors = z["descriptors"].astype(np.float32)
+        if self.centers is None:
+            raise StoreError(f"{path} has no VLAD and the store has no dictionary")
+        return record, vlad(descriptors, self.centers)
 
-    def _load(self, paths: Iterable[Path]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """Register the records of ``paths`` and yield (labels, VLADs) chunks for the index builder."""
-
-        def read():
-            for path in paths:
-                try:
-                    record, descriptors, _ = self._read(path)
-                except Exception as exc:  # atomic writes make this a foreign or damaged file
-                    log.error("submaps: skipping unreadable %s (%s)", path, exc)
-                    continue
-                if self.centers is None:
-                    raise StoreError(f"{path} exists but {self.root / 'dictionary.npy'} does not; the folder was not written by this service")
-                label = self._next_label
-                self._next_label += 1
-                with self._lock:
-                    self._records[record["id"]] = record
-                    self._labels[record["id"]] = label
-                    self._ids[label] = record["id"]
-                yield label, descriptors
-
-        return self._chunks(read())
-
-    def _stored_vectors(self, rng: np.random.Generator) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """(labels, VLADs) of every indexed submap recomputed from its file, in a random order."""
-        with self._lock:
-            items = sorted(self._labels.items())
-
-        def read():
-            for k in rng.permutation(len(items)):
-                sid, label = items[k]
-                try:
-                    _, descriptors, _ = self._read(self._path(sid))
-                except Exception as exc:
-                    log.error("submaps: %r left out of the rebuilt index: its file is unreadable (%s)", sid, exc)
-                    continue
-                yield label, descriptors
-
-        return self._chunks(read())
-
-    def _maybe_rebuild(self) -> None:
-        """Switch the index kind when the size calls for it, or re-train an IVF index that has doubled."""
-        n = len(self._records)
-        current = self.index
-        kind = choose_kind(n, current.kind, self.index_conf["ivf_threshold"])
-        regrow = kind == current.kind == "ivf" and n >= 2 * current.built_size
-        if kind == current.kind and not regrow:
-            return
-        t0 = time.monotonic()
-        rng = np.random.default_rng(self.seed + n)
-        # the exact index holds every full VLAD; a reduced one does not, so recompute them from the files
-        chunks = current.chunks(rng) if current.kind == "flat" else self._stored_vectors(rng)
-        try:
-            new = build_index(kind, self.vlad_dim, chunks, self.index_conf, self.seed)
-        except Exception:  # the old index is complete and correct: keep serving with it
-            log.exception("submaps: rebuilding the %s index as %s failed; keeping the %s index", current.kind, kind, current.kind)
-            return
-        self.index = new
-        log.info("submaps: %s index -> %s index over %d submaps in %.1f s", current.kind, new.kind, new.ntotal, time.monotonic() - t0)
+    def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
+        for sid in ids:
+            path = self._files.get(sid)
+            if path is None:
+                continue
+            try:
+                yield sid, self._read_head(path)[1]
+            except Exception as exc:
+                log.error("submaps: %r left out of the rebuilt index: its file is unreadable (%s)", sid, exc)
 
     @staticmethod
     def _read(path: Path) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -489,23 +642,7 @@ class SubmapStore:
             return record, z["descriptors"].astype(np.float32), z["keypoints"].astype(np.float32)
 
     def _path(self, submap_id: str) -> Path:
-        return self.root / "submaps" / f"{submap_id}.npz"
-
-    def _index(self, record: dict, descriptors: np.ndarray) -> None:
-        v = vlad(descriptors, self.centers)[None, :]
-        label = self._next_label
-        self._next_label += 1
-        with self._lock:
-            old = self._labels.get(record["id"])
-            if old is not None:
-                del self._ids[old]
-        if old is not None:
-            self.index.remove(np.array([old], np.int64))
-        self.index.add(np.array([label], np.int64), v)
-        with self._lock:
-            self._records[record["id"]] = record
-            self._labels[record["id"]] = label
-            self._ids[label] = record["id"]
+        return self.root / "submaps" / file_name(submap_id)
 
     # -- API ---------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -515,10 +652,11 @@ class SubmapStore:
         return submap_id in self._records
 
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None) -> dict:
-        """Store (or replace) a submap and index its VLAD vector.
+        """Store (or replace) a submap and index its VLAD vector; returns once the file is durable.
 
         Args:
-            descriptors: (K, D) float32 point descriptors, K >= 1 (>= C for the first submap).
+            descriptors: (K, D) float32 point descriptors, K >= 1 (>= C for the first submap
+                of a store without a vocabulary).
             keypoints: (K, 3) float32 where they were computed.
             metadata: JSON object, stored as given.
         Returns:
@@ -543,29 +681,36 @@ class SubmapStore:
             "num_points": int(num_points),
             "num_descriptors": int(len(descriptors)),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "version": time.time_ns(),
             **(extra or {}),
         }
         payload = np.frombuffer(json.dumps(record).encode(), dtype=np.uint8)
+        vector = vlad(descriptors, self.centers)
 
         def write(f):
-            np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload)
+            np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload, vlad=vector)
 
-        atomic_write(self._path(submap_id), write)
-        self._index(record, descriptors.astype(np.float32))
-        self._maybe_rebuild()
+        path = self._path(submap_id)
+        atomic_write(path, write)
+        old = self._files.get(submap_id)
+        if old is not None and old != path:  # a file of an older layout: the new one replaces it
+            old.unlink(missing_ok=True)
+            fsync_dir(old.parent)
+        with self._lock:
+            self._records[submap_id], self._files[submap_id] = record, path
+        self.vlads.put(submap_id, vector)
         return record
 
     def remove(self, submap_id: str) -> None:
         """Delete a submap (file and index entry). Raises NotFound."""
         record = self.get(submap_id)
-        self._path(record["id"]).unlink(missing_ok=True)
-        fsync_dir(self.root / "submaps")
+        path = self._files[record["id"]]
+        path.unlink(missing_ok=True)
+        fsync_dir(path.parent)
         with self._lock:
-            label = self._labels.pop(submap_id)
             del self._records[submap_id]
-            del self._ids[label]
-        self.index.remove(np.array([label], np.int64))
-        self._maybe_rebuild()
+            del self._files[submap_id]
+        self.vlads.delete(submap_id)
 
     def get(self, submap_id: str) -> dict:
         """The record of a submap. Raises NotFound."""
@@ -578,10 +723,10 @@ class SubmapStore:
     def arrays(self, submap_id: str) -> tuple[np.ndarray, np.ndarray]:
         """Stored descriptors (K, D) float32 and keypoints (K, 3) float32 of a submap (read
         from its file: they are not kept in memory). Raises NotFound."""
-        record = self.get(submap_id)
+        self.get(submap_id)
         try:
-            _, descriptors, keypoints = self._read(self._path(record["id"]))
-        except FileNotFoundError:  # deleted since get()
+            _, descriptors, keypoints = self._read(self._files[submap_id])
+        except (FileNotFoundError, KeyError):  # deleted since get()
             raise NotFound(f"no submap with id {submap_id!r}") from None
         return descriptors, keypoints
 
@@ -593,19 +738,19 @@ class SubmapStore:
     def search(self, descriptors: np.ndarray, k: int) -> list[dict]:
         """Submaps nearest to the VLAD of ``descriptors`` (Q, D), best first.
 
-        Returns [{"id", "score", "metadata"}] with at most ``k`` entries (none
-        when the store is empty). score: inner product of the two VLADs, in [-1, 1]
-        (exact with the flat index; with the IVF index, that of their PCA projections,
-        see :class:`IvfIndex`).
+        Returns [{"id", "score", "metadata"}] with at most ``k`` entries (none when the
+        store is empty). score: inner product of the two VLADs, in [-1, 1] (exact with the
+        flat index; with the IVF index, that of their PCA projections, see :class:`IvfIndex`).
         """
-        if self.centers is None or self.index.ntotal == 0 or len(descriptors) == 0:
+        if self.centers is None or len(descriptors) == 0:
             return []
-        v = vlad(descriptors, self.centers)[None, :]
-        scores, labels = self.index.search(v, k)
         hits = []
-        with self._lock:
-            for score, label in zip(scores[0], labels[0]):
-                sid = self._ids.get(int(label))
-                if label >= 0 and sid is not None:
-                    hits.append({"id": sid, "score": float(score), "metadata": self._records[sid]["metadata"]})
+        for sid, score in self.vlads.search(vlad(descriptors, self.centers), k):
+            record = self._records.get(sid)
+            if record is not None:
+                hits.append({"id": sid, "score": score, "metadata": record["metadata"]})
         return hits
+
+    def close(self, timeout: float | None = 30.0) -> None:
+        """Let a running index rebuild finish (the files are durable either way)."""
+        self.vlads.wait(timeout)

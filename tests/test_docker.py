@@ -89,7 +89,19 @@ def service(compose):
     return compose["services"]["lcd"]
 
 
+@pytest.fixture(scope="module")
+def compose_text():
+    return COMPOSE.read_text()
+
+
 class TestDockerfile:
+    def test_builder_copies_every_package_folder(self):
+        import tomllib
+
+        folders = {v.split("/")[0] for v in tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"].values()}
+        copied = {line.split()[1] for line in DOCKERFILE.read_text().splitlines() if line.startswith("COPY ") and "--from" not in line}
+        assert folders <= copied, folders - copied
+
     def test_multi_stage(self, stages):
         assert len(stages) >= 2
         assert re.search(r"\bAS\s+builder\b", stages[0][0][1], re.I)
@@ -170,6 +182,11 @@ class TestCompose:
         pairs = {tuple(int(x) for x in str(p).split(":")[-2:]) for p in service["ports"]}
         assert {container for _, container in pairs} == {default("port"), default("grpc_port")}
 
+    def test_published_on_loopback_unless_keys_are_set(self, service, compose_text):
+        # without API keys the ports must not reach other hosts; the file says how to open them safely
+        assert all(str(p).startswith("127.0.0.1:") for p in service["ports"])
+        assert "LCD_API_KEYS" in service["environment"] and "set API keys" in compose_text
+
     def test_named_volume_at_the_data_dir(self, compose, service, workdir):
         data_dir = workdir / default("data_dir").as_posix()
         mounts = [str(v).split(":") for v in service["volumes"]]
@@ -189,7 +206,7 @@ class TestCompose:
         for key in env:
             assert key.startswith("LCD_") and key[4:].lower() in Settings.model_fields, key
         # the values parse as settings
-        Settings(**{k[4:].lower(): v for k, v in env.items()})
+        Settings(**{k[4:].lower(): v for k, v in env.items() if "${" not in str(v)})
 
     def test_stop_grace_covers_the_drain(self, service):
         grace = service["stop_grace_period"]

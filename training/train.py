@@ -222,12 +222,17 @@ def _seed_everything(seed: int) -> None:
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    """Every RNG's state as tensors and plain Python values, so ``torch.load(weights_only=True)`` reads it back."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    return {"python": random.getstate(), "numpy": [name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(gauss)],
+            "torch": torch.get_rng_state()}  # fmt: skip
 
 
 def _set_rng_state(state: dict[str, Any]) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    name, keys, pos, has_gauss, gauss_np = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, np.int64).astype(np.uint32), pos, has_gauss, gauss_np))
     torch.set_rng_state(state["torch"])
 
 
@@ -421,8 +426,8 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
     step, epoch, skip, best, history, wall = 0, 0, 0, None, [], 0.0
     curve, window = [], []  # curve: mean training loss per log_every steps
     if resume and (out / STATE).is_file():
-        # Our own sidecar; it holds numpy/python RNG states, which weights_only refuses.
-        state = torch.load(out / STATE, map_location="cpu", weights_only=False)
+        # weights_only: a state file is never unpickled into arbitrary objects (RNG states are stored as tensors and lists)
+        state = torch.load(out / STATE, map_location="cpu", weights_only=True)
         for key in ("descriptor_dim", "batch_size", "optimizer"):
             if state["conf"].get(key, _official.get(key)) != conf[key]:
                 raise ValueError(f"--resume: {out} was trained with {key}={state['conf'].get(key)}, this run asks for {conf[key]}")

@@ -25,8 +25,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from lcd.errors import InvalidInput, ServiceError, Unavailable
 from lcd.status import grpc_code_for_status
 
+from ..auth import RestAuth
 from ..service import Service
-from ..settings import Settings
+from ..settings import Settings, keys_of
 from .body import TIMEOUT_HEADER, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
 from .middleware import BodyLimitAndMetrics
 from .routes import REQUEST_MODELS, ROUTERS
@@ -51,7 +52,8 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
     )
     app.state.service = service
     app.state.settings = settings
-    app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics)
+    app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics, service=service)
+    app.add_middleware(RestAuth, keys=keys_of(settings))  # outermost: no body is read for a caller without a key
     for router in ROUTERS:
         app.include_router(router)
 

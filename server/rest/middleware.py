@@ -20,10 +20,11 @@ from ..telemetry import Metrics
 
 
 class BodyLimitAndMetrics:
-    def __init__(self, app, max_bytes: int, metrics: Metrics):
+    def __init__(self, app, max_bytes: int, metrics: Metrics, service=None):
         self.app = app
         self.max_bytes = max_bytes
         self.metrics = metrics
+        self.service = service  # counts in-flight requests for the drain
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -45,7 +46,11 @@ class BodyLimitAndMetrics:
             if isinstance(body, TooLarge):
                 await self._send_error(send_wrapper, body)
                 return
-            await self._run(scope, receive, send_wrapper, body, status)
+            if self.service is None:
+                await self._run(scope, receive, send_wrapper, body, status)
+            else:
+                with self.service.track():
+                    await self._run(scope, receive, send_wrapper, body, status)
         finally:
             route = scope.get("route")
             label = getattr(route, "path", None) or "unmatched"

@@ -95,7 +95,7 @@ class TestDrain:
     @pytest.mark.slow
     def test_sigterm_finishes_in_flight_work(self, bundle_dir, reference, card, tmp_path):
         """SIGTERM while a request is being computed: it still gets its full, correct answer; then exit 0."""
-        env = {"LCD_MAX_BATCH_SIZE": "8", "LCD_GRPC_ENABLED": "false"}
+        env = {"LCD_MAX_BATCH_SIZE": "8", "LCD_GRPC_ENABLED": "false", "LCD_DRAIN_TIMEOUT_S": "300"}  # any machine load fits the drain
         srv = ServerProcess(bundle_dir, tmp_path / "data", tmp_path / "serve.log", env).wait_ready()
         x = rand_point_patches(np.random.default_rng(1), 160, card["num_points"])
         result = {}

@@ -364,3 +364,39 @@ class TestMetrics:
         assert m.queue_depth.labels("point_encoder")._value.get() == 0
         text = m.render().decode()
         assert 'lcd_batch_size_sum{model="point_encoder"} 16.0' in text
+
+
+class TestDrainAndCancel:
+    def test_a_cancelled_request_leaves_the_queue_at_once(self):
+        async def main():
+            b = Batcher("m", Compute(), max_batch_size=64, max_queue_delay=600.0, dispatch_when_idle=False)  # nothing would cut a batch
+            b.start()
+            task = asyncio.create_task(b.submit(rows(5), later()))
+            while b.pending != 5:
+                await asyncio.sleep(0)
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
+            pending = b.pending
+            await b.close()
+            return pending
+
+        assert run(main()) == 0
+
+    def test_hurry_cuts_a_waiting_batch_and_keeps_accepting(self):
+        async def main():
+            compute = Compute()
+            b = Batcher("m", compute, max_batch_size=64, max_queue_delay=600.0, dispatch_when_idle=False)
+            b.start()
+            waiting = asyncio.create_task(b.submit(rows(3), later()))
+            while b.pending != 3:
+                await asyncio.sleep(0)
+            b.hurry()
+            first = await waiting  # cut without the ten-minute wait
+            second = await b.submit(rows(2, 10), later())  # admitted work may still submit later chunks
+            await b.close()
+            return first, second, compute.sizes
+
+        first, second, sizes = run(main())
+        np.testing.assert_array_equal(first, rows(3) * 2 + 1)
+        np.testing.assert_array_equal(second, rows(2, 10) * 2 + 1)
+        assert sizes == [3, 2]

@@ -2,7 +2,7 @@
 
 Shared ``server`` fixture for the RPCs; a ``tight`` server (64-patch queue, 400 ms
 batching delay, 1 MiB receive limit) for limits, queue-full, deadlines and
-cancellation; a throw-away server for SIGTERM draining; in-process servers for
+a throw-away server for SIGTERM draining (cancellation: test_limits.py); in-process servers for
 ``create_grpc_server`` itself.
 """
 
@@ -286,22 +286,11 @@ class TestLimits:
         assert tight_stub.DescribeImage(lcd_pb2.DescribeImageRequest(patches=to_tensor(image_patches(2))), timeout=10).descriptors.shape[0] == 2
 
 
-class TestCancellation:
-    def test_cancelled_call_never_runs(self, tight, tight_stub):
-        ran = lambda: metric(tight.url, "lcd_inference_count_total", model="point_encoder")  # noqa: E731
-        depth = lambda: metric(tight.url, "lcd_queue_depth", model="point_encoder")  # noqa: E731
-        before = ran()
-        call = tight_stub.DescribePoints(iter([lcd_pb2.DescribePointsRequest(patches=to_tensor(point_patches(8)))]))
-        wait_for(lambda: depth() == 8, what="the call's 8 patches to be queued")
-        call.cancel()
-        wait_for(lambda: depth() == 0, what="the batcher to drop the cancelled rows")
-        points_call(tight_stub, [lcd_pb2.DescribePointsRequest(patches=to_tensor(point_patches(3)))])
-        assert ran() == before + 3  # only the later call's patches ran
-
-
 class TestDrain:
     def test_sigterm_drains_in_flight_calls(self, bundle_dir, tmp_path):
-        srv = ServerProcess(bundle_dir, tmp_path / "data", tmp_path / "serve.log", TIGHT).wait_ready()
+        """The call's rows wait in a batch that would only be cut after ten minutes: the drain runs them at once."""
+        hold = {"LCD_MAX_QUEUE_DELAY_MS": "600000", "LCD_DISPATCH_WHEN_IDLE": "false", "LCD_DRAIN_TIMEOUT_S": "120"}
+        srv = ServerProcess(bundle_dir, tmp_path / "data", tmp_path / "serve.log", hold).wait_ready()
         try:
             with grpc.insecure_channel(f"127.0.0.1:{srv.grpc_port}", options=OPTIONS) as ch:
                 watch = health_pb2_grpc.HealthStub(ch).Watch(health_pb2.HealthCheckRequest(service=SERVICE_NAME))

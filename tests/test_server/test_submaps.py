@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -164,8 +166,9 @@ def place_views(seed: int, n: int, k: int = 40) -> list[tuple[int, np.ndarray]]:
     return out
 
 
-def ivf_store(root, threshold: int = 24) -> SubmapStore:
-    return SubmapStore(root, D, MODEL, clusters=8, seed=0, ivf_threshold=threshold, pca_dim=24, nprobe=4)
+def ivf_store(root, threshold: int = 24, background: bool = False) -> SubmapStore:
+    """Rebuilds on the caller's thread by default, so each test sees the switch at the write that makes it."""
+    return SubmapStore(root, D, MODEL, clusters=8, seed=0, ivf_threshold=threshold, pca_dim=24, nprobe=4, background_rebuilds=background)
 
 
 def fill(s: SubmapStore, views) -> dict[str, np.ndarray]:
@@ -174,6 +177,39 @@ def fill(s: SubmapStore, views) -> dict[str, np.ndarray]:
         sets[f"s{i:03d}"] = desc
         add(s, f"s{i:03d}", desc, {"place": place})
     return sets
+
+
+class TestIds:
+    def test_whole_match_only(self):
+        for bad in ("room\n", "room\n1", " room", "-room", "room/../x", "", "x" * 129):
+            with pytest.raises(InvalidInput):
+                check_id(bad)
+        assert check_id("Room-1.a_b") == "Room-1.a_b"
+
+    def test_ids_that_differ_in_case_never_share_a_file(self, tmp_path):
+        s = store(tmp_path)
+        views = place_views(9, 2)
+        add(s, "Room", views[0][1], {"k": "upper"})
+        add(s, "room", views[1][1], {"k": "lower"})
+        files = sorted(p.name.lower() for p in (tmp_path / "submaps").glob("*.npz"))
+        assert len(files) == len(set(files)) == 2  # distinct even on a case-insensitive volume
+        again = store(tmp_path)
+        assert again.get("Room")["metadata"] == {"k": "upper"} and again.get("room")["metadata"] == {"k": "lower"}
+
+    def test_files_of_the_older_layout_load_and_are_replaced(self, tmp_path):
+        s = store(tmp_path)
+        views = place_views(10, 2)
+        add(s, "old", views[0][1])
+        new_path = next((tmp_path / "submaps").glob("*.npz"))
+        with np.load(new_path) as z:  # an older file: named <id>.npz, no stored VLAD
+            legacy = {k: z[k] for k in ("descriptors", "keypoints", "record")}
+        new_path.unlink()
+        np.savez(tmp_path / "submaps" / "old.npz", **legacy)
+        again = store(tmp_path)
+        assert again.search(views[0][1], k=1)[0]["id"] == "old"
+        add(again, "old", views[1][1], {"v": 2})
+        assert [p.name for p in (tmp_path / "submaps").glob("*.npz")] != ["old.npz"] and len(list((tmp_path / "submaps").glob("*.npz"))) == 1
+        assert store(tmp_path).get("old")["metadata"] == {"v": 2}
 
 
 class TestIndexChoice:
@@ -254,6 +290,36 @@ class TestIndexChoice:
             if i + 1 == 31:
                 assert s.index_info["trained_on"] == 16 and s.index_info["nlist"] == 16
         assert s.index_info["trained_on"] == 32 and s.index_info["nlist"] == round(4 * np.sqrt(32)) and s.index.ntotal == 33
+
+    def test_background_rebuild_keeps_the_writes_made_meanwhile(self, tmp_path, one_faiss_thread):
+        """The regrow of an IVF index runs on its own thread; puts and deletes during it end up in the new index."""
+        s = ivf_store(tmp_path, threshold=16, background=True)
+        views = place_views(8, 40)
+        sets = fill(s, views[:31])
+        s.close()
+        assert s.index_info["kind"] == "ivf" and s.index_info["trained_on"] == 16
+        gate, entered = threading.Event(), threading.Event()
+        read = s.vlads._vectors
+
+        def slow(ids):  # the rebuild reads the stored VLADs here: hold it until the writes below are done
+            entered.set()
+            gate.wait(30)
+            return read(ids)
+
+        s.vlads._vectors = slow
+        add(s, "s031", views[31][1])  # 32 submaps: twice the trained size, so a regrow starts
+        assert entered.wait(30) and s.index_info["rebuilding"]
+        add(s, "late-a", views[32][1], {"late": True})
+        s.remove("s000")
+        add(s, "s001", views[33][1], {"replaced": True})
+        assert s.search(views[32][1], k=1)[0]["id"] == "late-a"  # the old index serves meanwhile
+        gate.set()
+        s.close()
+        assert s.vlads.rebuilds >= 1 and not s.index_info["rebuilding"] and s.index_info["trained_on"] >= 31  # s000 went meanwhile
+        assert s.index.ntotal == len(s) == 32
+        assert s.search(views[32][1], k=1)[0]["id"] == "late-a"
+        assert s.search(views[33][1], k=1)[0]["metadata"] == {"replaced": True}
+        assert "s000" not in {h["id"] for h in s.search(sets["s000"], k=32)}
 
     def test_bad_settings(self, tmp_path):
         with pytest.raises(ValueError, match="ivf_threshold"):
