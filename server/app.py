@@ -123,7 +123,11 @@ async def serve(settings: Settings) -> None:
     done = await service.wait_idle(settings.drain_timeout_s)
     log.info("drain: %d requests in flight at the signal; %s", in_flight,
              "all completed" if done else f"{service.in_flight} still running after {settings.drain_timeout_s} s")  # fmt: skip
-    grace = max(0.1, settings.drain_timeout_s - (loop.time() - t0))
+    # a moment more of 503 / UNAVAILABLE answers, so clients that sent right now hear "retry elsewhere"
+    # rather than find a closed port or a call cut by the transport's own stop
+    await asyncio.sleep(min(0.5, max(0.0, settings.drain_timeout_s - (loop.time() - t0))))
+    # what is still open now is not ours to wait for (health Watch streams); our calls are done or timed out
+    grace = 1.0 if done else max(0.1, settings.drain_timeout_s - (loop.time() - t0))
     http.should_exit = True
     stops = [http_task]
     if grpc_server is not None:

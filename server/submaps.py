@@ -591,10 +591,10 @@ class SubmapStore:
         for leftover in self.root.rglob(".*.tmp"):  # a crash mid-write; never acknowledged
             leftover.unlink(missing_ok=True)
         # start-up reads each file's record and stored VLAD, not its descriptors
-        entries: dict[str, tuple[dict, Path, np.ndarray]] = {}
+        entries: dict[str, tuple[dict, Path, np.ndarray, int]] = {}
         for path in sorted((self.root / "submaps").glob("*.npz")):
             try:
-                record, vector = self._read_head(path)
+                record, vector, version = self._read_head(path)
             except Exception as exc:  # atomic writes make this a foreign or damaged file
                 log.error("submaps: skipping unreadable %s (%s)", path, exc)
                 continue
@@ -602,28 +602,29 @@ class SubmapStore:
                 raise StoreError(f"{path} exists but {dict_path} does not; the folder was not written by this service")
             sid = record["id"]
             if sid in entries:  # a crash between writing a renamed file and removing the old one: the newest wins
-                keep, drop = sorted([entries[sid], (record, path, vector)], key=lambda e: e[0].get("version", 0), reverse=True)
+                keep, drop = sorted([entries[sid], (record, path, vector, version)], key=lambda e: e[3], reverse=True)
                 drop[1].unlink(missing_ok=True)
                 entries[sid] = keep
             else:
-                entries[sid] = (record, path, vector)
-        for sid, (record, path, _) in entries.items():
+                entries[sid] = (record, path, vector, version)
+        for sid, (record, path, _, _) in entries.items():
             self._records[sid], self._files[sid] = record, path
         order = np.random.default_rng(self.seed).permutation(len(entries))  # an IVF build fits its PCA on the first vectors
         ids = list(entries)
         self.vlads.load(((ids[i], entries[ids[i]][2]) for i in order), len(ids))
         log.info("submaps: %d loaded from %s (%s index)", len(self._records), self.root, self.index.kind)
 
-    def _read_head(self, path: Path) -> tuple[dict, np.ndarray]:
-        """The record and the VLAD of a submap file (files from before VLADs were stored get theirs computed)."""
+    def _read_head(self, path: Path) -> tuple[dict, np.ndarray, int]:
+        """The record, the VLAD and the write version (ns) of a submap file (older files get their VLAD computed)."""
         with np.load(path, allow_pickle=False) as z:
             record = json.loads(bytes(z["record"]).decode())
+            version = int(z["version"]) if "version" in z.files else 0
             if "vlad" in z.files and z["vlad"].shape == (self.vlad_dim,):
-                return record, z["vlad"].astype(np.float32)
+                return record, z["vlad"].astype(np.float32), version
             descriptors = z["descriptors"].astype(np.float32)
         if self.centers is None:
             raise StoreError(f"{path} has no VLAD and the store has no dictionary")
-        return record, vlad(descriptors, self.centers)
+        return record, vlad(descriptors, self.centers), version
 
     def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
         for sid in ids:
@@ -681,14 +682,14 @@ class SubmapStore:
             "num_points": int(num_points),
             "num_descriptors": int(len(descriptors)),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "version": time.time_ns(),
             **(extra or {}),
         }
         payload = np.frombuffer(json.dumps(record).encode(), dtype=np.uint8)
         vector = vlad(descriptors, self.centers)
 
         def write(f):
-            np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload, vlad=vector)
+            np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload, vlad=vector,
+                     version=np.int64(time.time_ns()))  # fmt: skip
 
         path = self._path(submap_id)
         atomic_write(path, write)

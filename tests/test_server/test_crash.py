@@ -135,7 +135,7 @@ class TestShutdownUnderLoad:
         srv = ServerProcess(bundle_dir, tmp_path / "data", tmp_path / "serve.log", {"LCD_DRAIN_TIMEOUT_S": "60", "LCD_CHUNK_TUNE_S": "0", "LCD_LOG_LEVEL": "info"}).wait_ready()
         x = point_patches(4, seed=5)
         want = reference("point_encoder", x)
-        failures, admitted, refused = [], [0], [0]
+        failures, admitted, refused, late_cancelled, t_term = [], [0], [0], [0], [None]
         stop = threading.Event()
         lock = threading.Lock()
 
@@ -163,12 +163,16 @@ class TestShutdownUnderLoad:
             with grpc.insecure_channel(f"127.0.0.1:{srv.grpc_port}") as ch:
                 stub = lcd_pb2_grpc.LCDStub(ch)
                 while not stop.is_set():
+                    started = time.monotonic()
                     try:
                         (reply,) = list(stub.DescribePoints(iter([lcd_pb2.DescribePointsRequest(patches=to_tensor(x))]), timeout=60))
                     except grpc.RpcError as exc:
                         with lock:
                             if exc.code() == grpc.StatusCode.UNAVAILABLE:
                                 refused[0] += 1
+                            elif exc.code() == grpc.StatusCode.CANCELLED and t_term[0] is not None and started > t_term[0]:
+                                # sent after the signal and cut by the transport's own stop: never admitted
+                                late_cancelled[0] += 1
                             else:
                                 failures.append(f"gRPC {exc.code().name}: {exc.details()}")
                         return
@@ -187,11 +191,11 @@ class TestShutdownUnderLoad:
                 for t in threads:
                     t.start()
                 wait_for(lambda: admitted[0] >= 30, timeout=120, what="the load to flow")
-                t_term = time.monotonic()
+                t_term[0] = time.monotonic()
                 srv.proc.send_signal(signal.SIGTERM)
                 assert next(watch).status == health_pb2.HealthCheckResponse.NOT_SERVING  # readiness goes first
                 code = srv.proc.wait(90)
-                took = time.monotonic() - t_term
+                took = time.monotonic() - t_term[0]
                 watch.cancel()
         finally:
             stop.set()
@@ -203,6 +207,8 @@ class TestShutdownUnderLoad:
         assert "all completed" in srv.log(), srv.log()  # the server's own count: nothing in flight was dropped
         assert not failures, failures[:5]
         assert admitted[0] >= 30
+        print(f"\nSIGTERM under load: {admitted[0]} admitted and correct, {refused[0]} refused (503 / UNAVAILABLE / port closed), "
+              f"{late_cancelled[0]} sent after the signal and cancelled by the gRPC transport's stop; exit in {took:.1f} s")  # fmt: skip
 
 
 @pytest.mark.slow
