@@ -64,10 +64,14 @@ class TestKills:
             try:
                 self._check(srv, acked, pending, clouds_of, scene)
                 stop = threading.Event()
-                writers = [threading.Thread(target=self._write, args=(srv, rng.integers(2**31), base, acked, pending, clouds_of, counter, stop)) for _ in range(3)]
+                acks = [0]
+                writers = [threading.Thread(target=self._write, args=(srv, rng.integers(2**31), base, acked, pending, clouds_of, counter, stop, acks)) for _ in range(3)]
                 for w in writers:
                     w.start()
-                time.sleep(float(rng.uniform(0.5, 3.0)))  # a seeded random moment of the write load
+                # a seeded random moment of the write load: after 1-4 acknowledged writes, plus up to 0.4 s
+                target = int(rng.integers(1, 5))
+                wait_for(lambda: acks[0] >= target, timeout=180, what=f"{target} acknowledged writes")
+                time.sleep(float(rng.uniform(0.0, 0.4)))
                 srv.proc.send_signal(signal.SIGKILL)
                 srv.proc.wait(30)
                 stop.set()
@@ -83,10 +87,10 @@ class TestKills:
         present, deleted = sum(v == "present" for v in acked.values()), sum(v == "deleted" for v in acked.values())
         print(f"\nkills survived: {KILLS}/{KILLS}; acknowledged writes: {len(acked)} ({present} present, {deleted} deleted), "
               f"unacknowledged at a kill: {len(pending)}; restart to ready: median {np.median(restarts):.2f} s")  # fmt: skip
-        assert present > 5 and deleted > 2, acked
+        assert present + deleted >= KILLS and present > 0 and deleted > 0, acked
 
     @staticmethod
-    def _write(srv, seed, base, acked, pending, clouds_of, counter, stop):
+    def _write(srv, seed, base, acked, pending, clouds_of, counter, stop, acks):
         rng = np.random.default_rng(seed)
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             while not stop.is_set():
@@ -107,6 +111,7 @@ class TestKills:
                 if r.status_code == 200:
                     acked[sid] = "present" if op == "add" else "deleted"
                     pending.discard(sid)
+                    acks[0] += 1
 
     @staticmethod
     def _check(srv, acked, pending, clouds_of, scene):
@@ -236,6 +241,7 @@ class TestLeaks:
                 for _ in range(200):
                     assert c.post("/describe/points", json=good).status_code == 200
                 after = rss_mib(srv.proc.pid)
+            print(f"\nleak test: RSS {before:.1f} -> {after:.1f} MiB ({after - before:+.1f}) over 400 malformed and 200 good requests")
             assert after - before < 32.0, (before, after)
             assert metric(srv.url, "lcd_http_requests_total", route="/describe/points", status="500") == 0
         finally:

@@ -41,6 +41,13 @@ def fuzz_server(bundle_dir, tmp_path_factory):
     # a small body limit keeps generated uploads cheap; the rest are the defaults
     srv = ServerProcess(bundle_dir, root / "data", root / "serve.log", {"LCD_MAX_REQUEST_BYTES": str(2**20), "LCD_GRPC_MAX_RECEIVE_BYTES": str(2**20)}).wait_ready()
     yield srv
+    from lcdtest.helpers import metric
+
+    rest = metric(srv.url, "lcd_http_requests_total")
+    rest_5xx = sum(metric(srv.url, "lcd_http_requests_total", status=str(code)) for code in range(500, 600))
+    calls = metric(srv.url, "lcd_grpc_requests_total")
+    bad = metric(srv.url, "lcd_grpc_requests_total", code="INTERNAL") + metric(srv.url, "lcd_grpc_requests_total", code="UNKNOWN")
+    print(f"\nfuzz: {rest:.0f} REST requests ({rest_5xx:.0f} 5xx), {calls:.0f} gRPC calls reaching a handler ({bad:.0f} INTERNAL / UNKNOWN)")
     assert srv.stop() == 0, srv.log()
     assert "Traceback" not in srv.log(), srv.log()  # no handler ever failed unexpectedly
 
