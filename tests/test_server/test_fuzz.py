@@ -45,6 +45,7 @@ def fuzz_server(bundle_dir, tmp_path_factory):
 
     rest = metric(srv.url, "lcd_http_requests_total")
     rest_5xx = sum(metric(srv.url, "lcd_http_requests_total", status=str(code)) for code in range(500, 600))
+    rest_5xx -= metric(srv.url, "lcd_http_requests_total", route="/readyz", status="503")  # the start-up probes of wait_ready
     calls = metric(srv.url, "lcd_grpc_requests_total")
     bad = metric(srv.url, "lcd_grpc_requests_total", code="INTERNAL") + metric(srv.url, "lcd_grpc_requests_total", code="UNKNOWN")
     print(f"\nfuzz: {rest:.0f} REST requests ({rest_5xx:.0f} 5xx), {calls:.0f} gRPC calls reaching a handler ({bad:.0f} INTERNAL / UNKNOWN)")
