@@ -1,25 +1,33 @@
-"""Benchmark of the descriptor service; prints figures (not a test).
+"""Benchmark of the descriptor service against in-process onnxruntime; prints figures (not a test).
 
-1. In-process engine: patches/s and ms per batch of each graph at batch 1, 16, 256
-   (onnxruntime sessions exactly as the server creates them: same thread budget,
-   same warm-up chunk tuning, so a batch runs as the server would run it; the
-   chosen chunk sizes are printed; ``--no-chunks`` measures whole batches).
-2. Served: a real ``lcd serve`` subprocess on free loopback ports; closed-loop clients
-   (the async SDK, retries off) at concurrency 1, 8, 32 over REST and gRPC, each
-   request carrying ``--request-patches`` point patches: throughput (patches/s) and
-   p50 / p99 request latency. The clients share the machine's cores with the
-   server, so the CPU each side used is printed too (% of one core).
+One run, one machine, in this order:
 
-    python benchmarks/bench_service.py [--model PATH] [--duration 8] [--request-patches 1]
+1. Reference: in-process onnxruntime with every core (``lcd.runtime.Model``, intra-op
+   threads = cores, no spinning), each graph at batches 1, 16 and 256: patches/s and ms per
+   batch; the best point-encoder rate is the reference of the served figures.
+2. Served: a real ``lcd serve`` subprocess per thread-budget configuration (``--configs``:
+   inference workers x intra-op threads), closed-loop clients (the async SDK, retries off)
+   at concurrency 1, 8 and 32 over REST and gRPC, each request carrying 1 or 16 point
+   patches: throughput, p50 / p99 latency, and the ratio to the reference.
+3. The big fragment: a cloud of ``--fragment-points`` points with ``--fragment-keypoints``
+   voxel keypoints (a fused synthetic room, or ``--fragment-scan`` frames of a real scan),
+   described in-process (:func:`lcd.describe.describe_cloud` with the all-core model:
+   extraction then encoding, each timed) and served (``/describe/points`` with the cloud and
+   the keypoints, REST and gRPC), with the extraction rate of ``CloudPatcher`` alone.
 
-Goals (issue 3): at concurrency 32 the served point-patch throughput >= 85% of the
-engine's best; p50 of a single request within 5 ms of the engine's batch-1 latency.
+    python benchmarks/bench_service.py [--model PATH] [--duration 5] [--configs 1x2 2x1 1x1]
+
+Goals (speed issue): served point-patch throughput at concurrency 32 >= 0.85 of the reference
+for REST and gRPC; the big-fragment request >= 0.85 of in-process extraction + encoding;
+a single small request's p50 within 5 ms of the reference's batch-1 latency; extraction
+>= 5000 patches/s.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import os
 import platform
 import signal
@@ -33,7 +41,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-GRAPH_INPUTS = {"patch_encoder": "image", "point_encoder": "points", "patch_decoder": "desc", "point_decoder": "desc"}
+GRAPHS = ("patch_encoder", "point_encoder", "patch_decoder", "point_decoder")
 
 
 def free_port() -> int:
@@ -42,47 +50,44 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def inputs_for(name: str, n: int, card: dict, rng: np.random.Generator) -> np.ndarray:
+def inputs_for(name: str, n: int, spec, rng: np.random.Generator) -> np.ndarray:
     if name == "patch_encoder":
-        return rng.random((n, card["patch_size"], card["patch_size"], 3), dtype=np.float32)
+        return rng.random((n, spec.patch_size, spec.patch_size, 3), dtype=np.float32)
     if name == "point_encoder":
-        x = rng.uniform(-1, 1, (n, card["num_points"], 6)).astype(np.float32)
+        x = rng.uniform(-1, 1, (n, spec.num_points, 6)).astype(np.float32)
         x[..., 3:] = (x[..., 3:] + 1) / 2
         return x
-    d = rng.standard_normal((n, card["descriptor_dim"])).astype(np.float32)
+    d = rng.standard_normal((n, spec.descriptor_dim)).astype(np.float32)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def bench_engine(model: Path, batches: list[int], min_seconds: float, chunks: bool = True) -> dict:
-    """{graph: {batch: (patches/s, ms per batch)}} for the in-process engine."""
-    from lcd.bundle import load_bundle
-    from lcd.server.engine import Engine
-    from lcd.server.settings import Settings
+def cores() -> int:
+    return len(os.sched_getaffinity(0))
 
-    settings = Settings(model=model)
-    engine = Engine(load_bundle(model), settings)
-    if chunks and settings.chunk_tune_s > 0:
-        engine.tune_chunks(settings.chunk_tune_s, max_size=settings.max_batch_size)
+
+def bench_reference(model_dir: Path, batches: list[int], min_seconds: float) -> dict:
+    """{graph: {batch: (patches/s, ms per batch)}} of in-process onnxruntime with every core."""
+    from lcd.runtime import Model
+
+    model = Model(model_dir, threads=cores())
     rng = np.random.default_rng(0)
     out = {}
-    print(f"\n== in-process engine ({engine.threads} ORT intra-op threads of {settings.threads} cores, {','.join(engine.providers)}), "
-          f"chunk sizes {engine.chunk_sizes if chunks else 'off (whole batches)'}")
+    print(f"\n== reference: in-process onnxruntime, {cores()} intra-op threads (every core), whole batches")
     print(f"{'graph':<15}{'batch':>6}{'patches/s':>12}{'ms/batch':>11}")
-    for name in GRAPH_INPUTS:
+    for name in GRAPHS:
         out[name] = {}
         for b in batches:
-            x = inputs_for(name, b, engine.bundle.card, rng)
-            engine.run(name, x)  # warm
+            x = inputs_for(name, b, model.spec, rng)
+            model.run(name, x)  # warm
             n, t0 = 0, time.perf_counter()
             while True:
-                engine.run(name, x)
+                model.run(name, x)
                 n += 1
                 elapsed = time.perf_counter() - t0
                 if elapsed >= min_seconds and n >= 3:
                     break
             out[name][b] = (n * b / elapsed, 1000 * elapsed / n)
             print(f"{name:<15}{b:>6}{out[name][b][0]:>12.1f}{out[name][b][1]:>11.2f}")
-    engine.close()
     return out
 
 
@@ -90,7 +95,8 @@ class Server:
     def __init__(self, model: Path, data_dir: Path, env: dict[str, str]):
         self.port, self.grpc_port = free_port(), free_port()
         cmd = [sys.executable, "-m", "lcd.cli", "serve", "--port", str(self.port), "--grpc-port", str(self.grpc_port), "--model", str(model), "--data-dir", str(data_dir)]
-        self.proc = subprocess.Popen(cmd, env={**os.environ, "LCD_LOG_LEVEL": "warning", **env}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        clean = {k: v for k, v in os.environ.items() if not k.startswith("LCD_")}
+        self.proc = subprocess.Popen(cmd, env={**clean, "LCD_LOG_LEVEL": "warning", **env}, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         self.url = f"http://127.0.0.1:{self.port}"
         t_end = time.monotonic() + 120
         while time.monotonic() < t_end:
@@ -109,16 +115,13 @@ class Server:
         self.proc.wait(60)
 
 
-async def closed_loop(make_client, x: np.ndarray, concurrency: int, duration: float) -> tuple[float, list[float], int]:
-    """``concurrency`` workers each sending ``x`` back to back for ``duration`` s.
-
-    Returns (patches/s, latencies in s, errors).
-    """
+async def closed_loop(make_client, call, concurrency: int, duration: float) -> tuple[int, list[float], int, float]:
+    """``concurrency`` workers each repeating ``call(client)`` for ``duration`` s: (calls, latencies s, errors, elapsed s)."""
     latencies: list[float] = []
     errors = 0
     clients = [make_client() for _ in range(concurrency)]
     for c in clients:  # connect and warm every client
-        await c.describe_points(patches=x)
+        await call(c)
     t_end = time.perf_counter() + duration
 
     async def worker(client):
@@ -126,104 +129,179 @@ async def closed_loop(make_client, x: np.ndarray, concurrency: int, duration: fl
         while time.perf_counter() < t_end:
             t0 = time.perf_counter()
             try:
-                await client.describe_points(patches=x)
+                await call(client)
                 latencies.append(time.perf_counter() - t0)
             except Exception:  # counted, not hidden
                 errors += 1
 
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    t0 = time.perf_counter()
     await asyncio.gather(*(worker(c) for c in clients))
     elapsed = time.perf_counter() - t0
-    CPU["client"] = (time.process_time() - cpu0) / elapsed
     for c in clients:
         await c.close()
-    return len(latencies) * len(x) / elapsed, latencies, errors
+    return len(latencies), latencies, errors, elapsed
 
 
-CPU: dict[str, float] = {}  # the client's CPU of the last closed_loop, in cores
-
-
-def process_cpu(pid: int) -> float:
-    """CPU seconds (user + system) process ``pid`` used so far (Linux /proc)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return float("nan")
-
-
-def bench_served(model: Path, concurrencies: list[int], duration: float, request_patches: int, card: dict, env: dict[str, str]) -> dict:
+def transports(server: Server) -> dict:
     from lcd.client import AsyncLCDClient, AsyncLCDGrpcClient
 
+    return {
+        "REST": lambda: AsyncLCDClient(server.url, timeout=120, retries=0),
+        "gRPC": lambda: AsyncLCDGrpcClient(f"127.0.0.1:{server.grpc_port}", timeout=120, retries=0),
+    }
+
+
+def bench_served(model: Path, config: str, concurrencies: list[int], sizes: list[int], duration: float, spec, reference: float) -> dict:
+    workers, threads = (int(v) for v in config.split("x"))
+    env = {"LCD_INFERENCE_WORKERS": str(workers), "LCD_INTRA_OP_THREADS": str(threads)}
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         server = Server(model, Path(tmp), env)
         try:
-            x = inputs_for("point_encoder", request_patches, card, np.random.default_rng(1))
-            transports = {
-                "REST": lambda: AsyncLCDClient(server.url, timeout=60, retries=0),
-                "gRPC": lambda: AsyncLCDGrpcClient(f"127.0.0.1:{server.grpc_port}", timeout=60, retries=0),
-            }
-            print(f"\n== served point_encoder, {request_patches} patch(es) per request, {duration:.0f} s per point, server env {env or 'default (batch 256, delay 2 ms)'}")
-            print(f"{'transport':<10}{'conc':>5}{'patches/s':>12}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}{'client cpu':>12}{'server cpu':>12}")
-            for name, make in transports.items():
-                for c in concurrencies:
-                    s0, t0 = process_cpu(server.proc.pid), time.perf_counter()
-                    tput, lat, err = asyncio.run(closed_loop(make, x, c, duration))
-                    server_cpu = (process_cpu(server.proc.pid) - s0) / (time.perf_counter() - t0)  # includes warm-up calls: a slight overestimate
-                    lat_ms = np.array(lat) * 1000 if lat else np.array([np.nan])
-                    results[(name, c)] = (tput, float(np.percentile(lat_ms, 50)), float(np.percentile(lat_ms, 99)), err)
-                    print(f"{name:<10}{c:>5}{tput:>12.1f}{results[(name, c)][1]:>9.2f}{results[(name, c)][2]:>9.2f}{err:>8}"
-                          f"{100 * CPU['client']:>11.0f}%{100 * server_cpu:>11.0f}%")
-            with httpx.Client(base_url=server.url) as client:
-                text = client.get("/metrics").text
-            count = _sample(text, 'lcd_inference_count_total{model="point_encoder"}')
-            execs = _sample(text, 'lcd_inference_exec_count_total{model="point_encoder"}')
-            print(f"server: {count:.0f} point patches in {execs:.0f} executions (mean batch {count / max(execs, 1):.1f})")
+            print(f"\n== served point_encoder, {workers} inference worker(s) x {threads} intra-op thread(s), {duration:.0f} s per point")
+            print(f"{'transport':<10}{'patches':>8}{'conc':>5}{'patches/s':>12}{'x ref':>7}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}")
+            for n in sizes:
+                x = inputs_for("point_encoder", n, spec, np.random.default_rng(1))
+                for name, make in transports(server).items():
+                    for c in concurrencies:
+                        calls, lat, err, elapsed = asyncio.run(closed_loop(make, lambda cl: cl.describe_points(patches=x), c, duration))
+                        lat_ms = np.array(lat) * 1000 if lat else np.array([np.nan])
+                        tput = calls * n / elapsed
+                        results[(name, n, c)] = (tput, float(np.percentile(lat_ms, 50)), float(np.percentile(lat_ms, 99)), err)
+                        print(f"{name:<10}{n:>8}{c:>5}{tput:>12.1f}{tput / reference:>7.2f}{results[(name, n, c)][1]:>9.2f}{results[(name, n, c)][2]:>9.2f}{err:>8}")
         finally:
             server.stop()
     return results
 
 
-def _sample(text: str, series: str) -> float:
-    for line in text.splitlines():
-        if line.startswith(series + " "):
-            return float(line.split()[-1])
-    return 0.0
+def fragment(points: int, keypoints: int, scan: Path | None, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A fused cloud (points, 6) and about ``keypoints`` voxel keypoints of it."""
+    from lcd.patches import cloud_from_frame, voxel_keypoints
+
+    if scan is not None:
+        from lcd.scans import open_scan
+
+        sc = open_scan(scan)
+        frames = [sc.frame(i) for i in range(0, min(len(sc), 50), 5) if sc.valid[i]]
+    else:
+        from lcd.synthetic import make_scene
+
+        scene = make_scene(seed=seed, width=320, height=240, num_frames=12)
+        frames = [scene.frame(i) for i in range(len(scene))]
+    cloud = np.concatenate([cloud_from_frame(f, stride=1, max_depth=4.0) for f in frames])
+    rng = np.random.default_rng(seed)
+    cloud = cloud[rng.choice(len(cloud), min(points, len(cloud)), replace=False)]
+    voxel = 0.05
+    for _ in range(30):  # the voxel size that gives about the asked number of keypoints
+        kp = voxel_keypoints(cloud, voxel)
+        if abs(len(kp) - keypoints) < 0.05 * keypoints:
+            break
+        voxel *= (len(kp) / keypoints) ** (1 / 2)
+    return cloud.astype(np.float32), kp.astype(np.float32)
+
+
+def bench_fragment(model: Path, config: str, points: int, keypoints: int, scan: Path | None, repeats: int, chunk: int) -> dict:
+    from lcd.describe import describe_cloud
+    from lcd.patches import CloudPatcher
+    from lcd.runtime import Model
+
+    cloud, kp = fragment(points, keypoints, scan)
+    # the reference encodes in its fastest batch size (one batch of thousands of patches thrashes memory)
+    model_ = Model(model, graphs=("point_encoder",), threads=cores(), chunk_sizes={"point_encoder": chunk})
+    spec = model_.spec
+    print(f"\n== big fragment: {len(cloud)} points, {len(kp)} keypoints ({'scan ' + str(scan) if scan else 'a fused synthetic room'}); "
+          f"the reference encodes in batches of {chunk}")
+    best = {"extract": np.inf, "encode": np.inf, "total": np.inf}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        patcher = CloudPatcher(cloud)
+        patches, valid = patcher.patches(kp, np.random.default_rng(0), radius=spec.radius, num_points=spec.num_points)
+        t1 = time.perf_counter()
+        model_.run("point_encoder", patches[valid])
+        t2 = time.perf_counter()
+        best["extract"], best["encode"] = min(best["extract"], t1 - t0), min(best["encode"], t2 - t1)
+        t0 = time.perf_counter()
+        describe_cloud(model_, spec, cloud, kp)
+        best["total"] = min(best["total"], time.perf_counter() - t0)
+    print(f"in-process (all cores): extraction {best['extract']:.2f} s ({len(kp) / best['extract']:.0f} patches/s), encoding {best['encode']:.2f} s "
+          f"({valid.sum() / best['encode']:.0f} patches/s); describe_cloud end to end {best['total']:.2f} s")
+    workers, threads = (int(v) for v in config.split("x"))
+    served = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        server = Server(model, Path(tmp), {"LCD_INFERENCE_WORKERS": str(workers), "LCD_INTRA_OP_THREADS": str(threads)})
+        try:
+            for name, make in transports(server).items():
+                async def once():
+                    c = make()
+                    try:
+                        await c.describe_points(cloud=cloud[:2000], keypoints=kp[:8])  # connect, warm
+                        times = []
+                        for _ in range(repeats):
+                            t0 = time.perf_counter()
+                            d, _, ok = await c.describe_points(cloud=cloud, keypoints=kp)
+                            times.append(time.perf_counter() - t0)
+                        return min(times), int(ok.sum())
+                    finally:
+                        await c.close()
+
+                seconds, n_ok = asyncio.run(once())
+                served[name] = seconds
+                print(f"served {name} ({workers}x{threads}): {seconds:.2f} s ({len(kp) / seconds:.0f} keypoints/s, {n_ok} valid) = "
+                      f"{best['extract'] + best['encode']:.2f} / {seconds:.2f} = {(best['extract'] + best['encode']) / seconds:.2f} of in-process extraction + encoding")
+        finally:
+            server.stop()
+    return {"in_process": best, "served": served, "keypoints": len(kp), "points": len(cloud)}
 
 
 def main() -> None:
+    from lcd.bundle import load_bundle
     from lcd.server.settings import resolve_model_path
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, default=None, help="bundle folder (default: the shipped default bundle)")
-    p.add_argument("--duration", type=float, default=8.0, help="seconds per served measurement")
-    p.add_argument("--engine-seconds", type=float, default=2.0, help="minimum seconds per engine measurement")
-    p.add_argument("--request-patches", type=int, default=1, help="point patches per served request")
+    p.add_argument("--duration", type=float, default=5.0, help="seconds per served measurement")
+    p.add_argument("--engine-seconds", type=float, default=2.0, help="minimum seconds per reference measurement")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256])
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--request-patches", type=int, nargs="+", default=[1, 16])
+    p.add_argument("--configs", nargs="+", default=["1x2", "2x1"], help="server thread budgets, WORKERSxTHREADS")
+    p.add_argument("--fragment-points", type=int, default=107_000)
+    p.add_argument("--fragment-keypoints", type=int, default=3350)
+    p.add_argument("--fragment-scan", type=Path, default=None, help="fuse the fragment from this scan's first 50 frames instead")
+    p.add_argument("--fragment-repeats", type=int, default=2)
     p.add_argument("--skip-served", action="store_true")
-    p.add_argument("--no-chunks", action="store_true", help="engine: run whole batches (no warm-up chunk tuning)")
-    p.add_argument("--server-env", action="append", default=[], metavar="LCD_X=V", help="environment of the served process, e.g. LCD_MAX_BATCH_SIZES={\"point_encoder\":4}")
+    p.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = p.parse_args()
     model = resolve_model_path(args.model)
-    import json
-
-    card = json.loads((model / "model.json").read_text())
-    print(f"model {card['name']} (D={card['descriptor_dim']}, trained={card.get('trained')}) on {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
-    engine = bench_engine(model, args.batches, args.engine_seconds, chunks=not args.no_chunks)
-    if args.skip_served:
-        return
-    env = dict(kv.split("=", 1) for kv in args.server_env)
-    served = bench_served(model, args.concurrency, args.duration, args.request_patches, card, env)
-    best = max(v[0] for v in engine["point_encoder"].values())
-    b1_ms = engine["point_encoder"][1][1] if 1 in engine["point_encoder"] else float("nan")
-    print("\n== goals")
-    for name in ("REST", "gRPC"):
-        top = max(c for t, c in served if t == name)
-        tput, p50 = served[(name, top)][0], served[(name, 1)][1] if (name, 1) in served else float("nan")
-        print(f"{name}: concurrency {top} throughput {tput:.1f} patches/s = {100 * tput / best:.0f}% of the engine's best {best:.1f} (goal >= 85%); "
-              f"single-request p50 {p50:.2f} ms vs engine batch-1 {b1_ms:.2f} ms: +{p50 - b1_ms:.2f} ms (goal <= 5 ms)")
+    spec = load_bundle(model).spec
+    print(f"model {model.name} (D={spec.descriptor_dim}) on {platform.processor() or platform.machine()}, {cores()} cores")
+    ref = bench_reference(model, args.batches, args.engine_seconds)
+    best = max(v[0] for v in ref["point_encoder"].values())
+    figures = {"reference": {g: {str(b): v for b, v in d.items()} for g, d in ref.items()}, "served": {}}
+    if not args.skip_served:
+        for config in args.configs:
+            served = bench_served(model, config, args.concurrency, args.request_patches, args.duration, spec, best)
+            figures["served"][config] = {f"{t} {n} {c}": v for (t, n, c), v in served.items()}
+        fastest = max(ref["point_encoder"], key=lambda b: ref["point_encoder"][b][0])
+        frag = bench_fragment(model, args.configs[0], args.fragment_points, args.fragment_keypoints, args.fragment_scan, args.fragment_repeats, fastest)
+        figures["fragment"] = frag
+        print("\n== goals")
+        b1 = ref["point_encoder"][1][1] if 1 in ref["point_encoder"] else float("nan")
+        for config, served in figures["served"].items():
+            for t in ("REST", "gRPC"):
+                top = max(args.concurrency)
+                for n in args.request_patches:
+                    tput = served[f"{t} {n} {top}"][0]
+                    print(f"{config} {t}: concurrency {top}, {n} patch(es)/request: {tput:.1f} patches/s = {tput / best:.2f} of the reference {best:.1f} (goal >= 0.85)")
+                if 1 in args.concurrency and 1 in args.request_patches:
+                    p50 = served[f"{t} 1 1"][1]
+                    print(f"{config} {t}: single-request p50 {p50:.2f} ms vs reference batch-1 {b1:.2f} ms: +{p50 - b1:.2f} ms (goal <= 5 ms)")
+        inproc = frag["in_process"]["extract"] + frag["in_process"]["encode"]
+        for t, s in frag["served"].items():
+            print(f"big fragment {t}: {s:.2f} s served vs {inproc:.2f} s in-process extraction + encoding = {inproc / s:.2f} (goal >= 0.85)")
+        print(f"extraction: {frag['keypoints'] / frag['in_process']['extract']:.0f} patches/s (goal >= 5000)")
+    if args.out:
+        args.out.write_text(json.dumps(figures, indent=2, default=float) + "\n")
 
 
 if __name__ == "__main__":

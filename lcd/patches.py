@@ -22,6 +22,8 @@ OpenCV; the server reuses it, so there is no torch here.
 
 from __future__ import annotations
 
+import itertools
+
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
@@ -83,11 +85,13 @@ class CloudPatcher:
     cloud: (M, 6) xyz (metres, any frame) + rgb in [0, 1].
     """
 
-    def __init__(self, cloud: np.ndarray, leafsize: int = 32):
+    def __init__(self, cloud: np.ndarray, leafsize: int = 64):
         self.cloud = np.ascontiguousarray(checks.cloud(np.asarray(cloud)), dtype=np.float64)
         if not len(self.cloud):
             raise ValueError("cloud is empty")
-        self.tree = cKDTree(self.cloud[:, :3], leafsize=leafsize)
+        self.xyz = np.ascontiguousarray(self.cloud[:, :3])
+        self.rgb = self.cloud[:, 3:].astype(np.float32)
+        self.tree = cKDTree(self.xyz, leafsize=leafsize)
 
     def __len__(self) -> int:
         return len(self.cloud)
@@ -101,34 +105,62 @@ class CloudPatcher:
         min_points: int = MIN_POINTS,
         axes: np.ndarray | None = None,
         max_points: int | None = None,
+        chunk: int = 1024,
+        workers: int = -1,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Cube patches around centers (K, 3), cut and expressed in ``axes`` (see the module docstring).
 
         axes: None (the cloud's axes), (3, 3) or (K, 3, 3) rotations; max_points: a cube holding
-        more points is first subsampled to this many (seeded), which bounds the work per patch.
+        more points is first subsampled to this many (seeded), which bounds the work per patch;
+        chunk: centers per neighbour query (bounds memory); workers: threads of the query (-1: all).
         Returns patches (K, num_points, 6) float32 and valid (K,) bool.
+
+        Vectorised: one KD-tree ball query per chunk, the per-patch point choice (the same
+        ``rng`` draws in the same order as a patch-by-patch loop, so a seed gives the same
+        patches), then one gather and one normalisation of all patches of the chunk.
         """
         centers = checks.array(np.asarray(centers), "centers", ("K", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
         R = patch_axes(axes, len(centers))
         out = np.zeros((len(centers), num_points, 6), np.float32)
         valid = np.zeros(len(centers), bool)
-        if not len(centers):
-            return out, valid
+        for s in range(0, len(centers), chunk):
+            self._chunk(centers[s : s + chunk], None if R is None else R[s : s + chunk], rng, radius, num_points, min_points, max_points, workers,
+                        out[s : s + chunk], valid[s : s + chunk])  # fmt: skip
+        return out, valid
+
+    def _chunk(self, centers, R, rng, radius, num_points, min_points, max_points, workers, out, valid) -> None:
         if R is None:
             # p=inf makes the ball a cube: exactly the official |x - p|_inf <= r membership.
-            balls = self.tree.query_ball_point(centers, r=radius, p=np.inf, return_sorted=True)
+            balls = self.tree.query_ball_point(centers, r=radius, p=np.inf, return_sorted=True, workers=workers)
         else:  # a rotated cube lies in the ball through its corners
-            balls = self.tree.query_ball_point(centers, r=radius * np.sqrt(3.0) * (1 + 1e-9), return_sorted=True)
-        for k, idx in enumerate(balls):
+            balls = self.tree.query_ball_point(centers, r=radius * np.sqrt(3.0) * (1 + 1e-9), return_sorted=True, workers=workers)
+        lengths = np.fromiter(map(len, balls), np.int64, len(balls))
+        flat = np.fromiter(itertools.chain.from_iterable(balls), np.int64, int(lengths.sum()))
+        starts = np.concatenate([[0], np.cumsum(lengths)])
+        del balls
+        rows, picks = [], []
+        for k in range(len(centers)):
+            idx = flat[starts[k] : starts[k + 1]]
             if R is not None and len(idx):
-                local = (self.cloud[idx, :3] - centers[k]) @ R[k]
-                idx = np.asarray(idx)[(np.abs(local) <= radius).all(axis=1)]
+                local = (np.take(self.xyz, idx, axis=0) - centers[k]) @ R[k]
+                idx = idx[(np.abs(local) <= radius).all(axis=1)]
             if max_points is not None and len(idx) > max_points:
-                idx = np.sort(np.asarray(idx)[rng.choice(len(idx), max_points, replace=False)])
+                idx = np.sort(idx[rng.choice(len(idx), max_points, replace=False)])
             if len(idx) >= max(min_points, 1):
-                out[k] = _normalise(self.cloud[idx], centers[k], radius, num_points, rng, None if R is None else R[k])
-                valid[k] = True
-        return out, valid
+                rows.append(k)
+                picks.append(idx[resample_indices(len(idx), num_points, rng)])
+        if not rows:
+            return
+        rows = np.asarray(rows)
+        sel = np.stack(picks)  # (R, num_points) indices into the cloud
+        local = np.take(self.xyz, sel, axis=0)  # float64, as a patch-by-patch loop computes it
+        local -= centers[rows][:, None, :]
+        local /= radius
+        if R is not None:
+            local = np.matmul(local, R[rows])
+        out[rows, :, :3] = local
+        out[rows, :, 3:] = np.take(self.rgb, sel, axis=0)
+        valid[rows] = True
 
 
 def cloud_from_frame(frame, stride: int = 1, max_depth: float | None = None) -> np.ndarray:

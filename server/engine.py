@@ -1,17 +1,18 @@
-"""The service's inference engine: a :class:`lcd.runtime.Model` on one compute thread.
+"""The service's inference engine: :class:`lcd.runtime.Model` s on compute threads.
 
-All inference runs on ONE compute thread (``Engine.executor``), shared by the four
-graphs: the cores are the bottleneck, so running two graphs at once would only split
-them, and a single thread keeps ``ORT intra-op threads + FAISS threads <=
-settings.threads`` true at every instant. The event loop never runs a session; it
-awaits :meth:`Engine.arun`. Chunking and its warm-up tuning are the runtime's
-(``settings.chunk_sizes`` / ``settings.chunk_tune_s``).
+``settings.inference_workers`` compute threads (``Engine.executor``), each with its own
+sessions of the four graphs (``settings.ort_threads`` intra-op threads each, no
+spin-waiting), so up to that many batches run at once; the batchers hand them
+batches. The event loop never runs a session; it awaits :meth:`Engine.arun`. FAISS
+work of the submap store runs on the same threads. Chunking and its warm-up tuning
+are the runtime's (``settings.chunk_sizes`` / ``settings.chunk_tune_s``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import queue
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -37,18 +38,29 @@ class Engine:
     def __init__(self, bundle: Bundle, settings: Settings):
         self.bundle = bundle
         self.threads = settings.ort_threads
-        self.model = Model(bundle, threads=self.threads, providers=settings.providers, chunk_sizes=settings.chunk_sizes)
+        self.workers = settings.inference_workers
+        self.models = [Model(bundle, threads=self.threads, providers=settings.providers, chunk_sizes=settings.chunk_sizes) for _ in range(self.workers)]
+        self.model = self.models[0]
         self.providers = self.model.providers
         self.item_shapes = self.model.item_shapes
         self.sessions = self.model.sessions
         self.chunk_sizes = self.model.chunk_sizes
+        for m in self.models[1:]:
+            m.chunk_sizes = self.chunk_sizes  # one tuning for every worker
         self._fixed_chunks = tuple(settings.chunk_sizes)
-        self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lcd-compute")
-        log.info("engine: %s on %s, %d intra-op threads", bundle.name, ",".join(self.providers), self.threads)
+        self._free: queue.SimpleQueue = queue.SimpleQueue()
+        for m in self.models:
+            self._free.put(m)
+        self.executor = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="lcd-compute")
+        log.info("engine: %s on %s, %d inference worker(s) x %d intra-op threads", bundle.name, ",".join(self.providers), self.workers, self.threads)
 
     def run(self, name: str, batch: np.ndarray) -> np.ndarray:
-        """Graph ``name`` on ``batch`` (N, *item_in) -> (N, *item_out) float32; call it on the compute thread."""
-        return self.model.run(name, batch)
+        """Graph ``name`` on ``batch`` (N, *item_in) -> (N, *item_out) float32, on a free worker's sessions; call it on a compute thread."""
+        model = self._free.get()
+        try:
+            return model.run(name, batch)
+        finally:
+            self._free.put(model)
 
     async def arun(self, name: str, batch: np.ndarray) -> np.ndarray:
         """:meth:`run` on the compute thread, awaited from the event loop."""

@@ -70,8 +70,11 @@ class Settings(BaseSettings):
     providers: Literal["auto", "cpu", "cuda"] = "auto"
     warmup: bool = True
 
-    # thread budget: ORT intra-op threads + FAISS (OpenMP) threads <= threads
+    # thread budget (lcd.server.engine): inference_workers batches run at once, each on its own
+    # sessions with intra_op_threads threads; FAISS runs on those same compute threads, never beside them
     threads: int = Field(default_factory=lambda: _cores(), ge=1, description="cores this process may use (default: its CPU affinity)")
+    inference_workers: int = Field(1, ge=1, description="batches executed at once, each on its own ORT sessions")
+    intra_op_threads: int | None = Field(None, ge=1, description="ORT threads per execution (default: threads / inference_workers)")
     faiss_threads: int = Field(1, ge=1)
 
     # micro-batching (Triton dynamic-batcher semantics, counted in patches)
@@ -162,12 +165,12 @@ class Settings(BaseSettings):
 
     @property
     def ort_threads(self) -> int:
-        """ORT intra-op threads: what the budget leaves after FAISS (at least 1).
+        """ORT intra-op threads of each session: ``intra_op_threads``, else the cores shared by the workers.
 
-        With ``threads == 1`` both get one thread; they never run at the same
-        time then because FAISS work runs on the same single compute thread.
+        FAISS work runs on the same compute threads between executions, so ORT and FAISS
+        never hold cores at the same instant.
         """
-        return max(1, self.threads - self.faiss_threads)
+        return self.intra_op_threads or max(1, self.threads // self.inference_workers)
 
     def batch_size_for(self, graph: str) -> int:
         """max_batch_size of one graph (its override, else the global one)."""

@@ -62,10 +62,30 @@ class TestChunking:
 
 
 class TestThreadBudget:
-    def test_ort_plus_faiss_within_threads(self):
+    def test_workers_share_the_cores(self):
         for threads in (2, 4, 16):
-            s = Settings(threads=threads, faiss_threads=1)
-            assert s.ort_threads + s.faiss_threads <= threads
+            for workers in (1, 2):
+                s = Settings(threads=threads, inference_workers=workers)
+                assert s.ort_threads * workers <= threads and s.ort_threads >= 1
+        assert Settings(threads=4, intra_op_threads=3).ort_threads == 3
+
+    def test_two_workers_run_batches_at_once(self, bundle_dir, reference):
+        import threading
+
+        e = Engine(load_bundle(bundle_dir), Settings(threads=2, inference_workers=2))
+        try:
+            assert e.workers == 2 and e.threads == 1 and len(e.models) == 2
+            x = np.random.default_rng(0).random((3, 64, 64, 3), dtype=np.float32)
+            outs = [None, None]
+            ts = [threading.Thread(target=lambda i=i: outs.__setitem__(i, e.run("patch_encoder", x))) for i in range(2)]
+            for t in ts:
+                t.start()
+            for t in ts:
+                t.join()
+            for o in outs:
+                np.testing.assert_allclose(o, reference("patch_encoder", x), atol=1e-5)
+        finally:
+            e.close()
 
     def test_session_options(self):
         so = session_options(3)
@@ -74,7 +94,7 @@ class TestThreadBudget:
         assert so.get_session_config_entry("session.inter_op.allow_spinning") == "0"
 
     def test_engine_uses_the_budget(self, engine):
-        assert engine.threads == 1
+        assert engine.threads == 2  # one worker: every core of the budget
 
 
 class TestProviders:
