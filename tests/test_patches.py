@@ -50,6 +50,82 @@ class TestResampleIndices:
             resample_indices(0, 1024, np.random.default_rng(0))
 
 
+def reference_patches(patcher, centers, rng, radius=0.15, num_points=1024, min_points=32, axes=None, max_points=None):
+    """The patch-by-patch loop the vectorised CloudPatcher replaced (kept here as the reference)."""
+    from lcd.patches import patch_axes, resample_indices
+
+    R = patch_axes(axes, len(centers))
+    out = np.zeros((len(centers), num_points, 6), np.float32)
+    valid = np.zeros(len(centers), bool)
+    r = radius if R is None else radius * np.sqrt(3.0) * (1 + 1e-9)
+    balls = patcher.tree.query_ball_point(centers, r=r, p=np.inf if R is None else 2, return_sorted=True)
+    for k, idx in enumerate(balls):
+        idx = np.asarray(idx, np.int64)
+        if R is not None and len(idx):
+            idx = idx[(np.abs((patcher.cloud[idx, :3] - centers[k]) @ R[k]) <= radius).all(axis=1)]
+        if max_points is not None and len(idx) > max_points:
+            idx = np.sort(idx[rng.choice(len(idx), max_points, replace=False)])
+        if len(idx) >= max(min_points, 1):
+            points = patcher.cloud[idx]
+            pick = resample_indices(len(points), num_points, rng)
+            out[k] = points[pick].astype(np.float32)
+            local = (points[pick, :3] - centers[k]) / radius
+            out[k, :, :3] = (local if R is None else local @ R[k]).astype(np.float32)
+            valid[k] = True
+    return out, valid
+
+
+class TestVectorisedExtraction:
+    """The vectorised CloudPatcher cuts the same patches as the loop it replaced, for the same seed."""
+
+    def test_identical_to_the_loop(self):
+        rng = np.random.default_rng(11)
+        cloud = random_cloud(rng, 60_000, 1.0)
+        centers = np.concatenate([rng.uniform(-0.45, 0.45, (300, 3)), [[5.0, 5.0, 5.0]]])  # the last one is empty
+        patcher = CloudPatcher(cloud)
+        got, ok = patcher.patches(centers, np.random.default_rng(3), chunk=64)
+        want, ok_want = reference_patches(patcher, centers, np.random.default_rng(3))
+        assert np.array_equal(ok, ok_want) and not ok[-1] and ok[:-1].sum() > 250
+        np.testing.assert_array_equal(got, want)  # bit for bit
+
+    def test_identical_with_a_cap_on_points(self):
+        rng = np.random.default_rng(12)
+        cloud = random_cloud(rng, 200_000, 0.5)  # ~10k points per cube
+        centers = rng.uniform(-0.3, 0.3, (20, 3))
+        patcher = CloudPatcher(cloud)
+        got, _ = patcher.patches(centers, np.random.default_rng(4), max_points=2000)
+        want, _ = reference_patches(patcher, centers, np.random.default_rng(4), max_points=2000)
+        np.testing.assert_array_equal(got, want)
+
+    def test_rotated_axes_match_the_loop(self):
+        from lcd.geometry import random_rotations
+
+        rng = np.random.default_rng(13)
+        cloud = random_cloud(rng, 60_000, 1.0)
+        centers = rng.uniform(-0.4, 0.4, (40, 3))
+        axes = random_rotations(rng, 40, 90.0)
+        patcher = CloudPatcher(cloud)
+        got, ok = patcher.patches(centers, np.random.default_rng(5), axes=axes)
+        want, ok_want = reference_patches(patcher, centers, np.random.default_rng(5), axes=axes)
+        assert np.array_equal(ok, ok_want)
+        np.testing.assert_allclose(got, want, atol=1e-6)  # the same points; a batched matmul may round differently
+
+    def test_rotated_cube_membership(self):
+        from lcd.geometry import random_rotations
+
+        rng = np.random.default_rng(14)
+        cloud = random_cloud(rng, 20_000)
+        c = np.array([[0.05, -0.02, 0.1]])
+        R = random_rotations(rng, 1, 60.0)[0]
+        patches, ok = CloudPatcher(cloud).patches(c, rng, axes=R)
+        local = (cloud[:, :3] - c) @ R / 0.15
+        inside = cloud[(np.abs(local) <= 1.0).all(axis=1)]
+        assert ok[0] and np.abs(patches[0, :, :3]).max() <= 1.0 + 1e-6
+        back = patches[0, :, :3].astype(np.float64) * 0.15 @ R.T + c
+        d = np.abs(back[:, None, :] - inside[None, :, :3]).max(axis=2).min(axis=1)
+        assert d.max() < 1e-5  # every patch point is a cloud point inside the rotated cube
+
+
 class TestCloudPatcher:
     def test_shape_dtype_range(self):
         rng = np.random.default_rng(0)
