@@ -61,6 +61,15 @@ def inputs_for(name: str, n: int, spec, rng: np.random.Generator) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+def process_cpu(pid: int) -> float:
+    """CPU seconds (user + system) process ``pid`` used so far (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
+
+
 def cores() -> int:
     return len(os.sched_getaffinity(0))
 
@@ -151,24 +160,28 @@ def transports(server: Server) -> dict:
     }
 
 
-def bench_served(model: Path, config: str, concurrencies: list[int], sizes: list[int], duration: float, spec, reference: float) -> dict:
+def bench_served(model: Path, config: str, concurrencies: list[int], sizes: list[int], duration: float, spec, reference: float, extra_env: dict) -> dict:
     workers, threads = (int(v) for v in config.split("x"))
-    env = {"LCD_INFERENCE_WORKERS": str(workers), "LCD_INTRA_OP_THREADS": str(threads)}
+    env = {"LCD_INFERENCE_WORKERS": str(workers), "LCD_INTRA_OP_THREADS": str(threads), **extra_env}
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         server = Server(model, Path(tmp), env)
         try:
-            print(f"\n== served point_encoder, {workers} inference worker(s) x {threads} intra-op thread(s), {duration:.0f} s per point")
-            print(f"{'transport':<10}{'patches':>8}{'conc':>5}{'patches/s':>12}{'x ref':>7}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}")
+            print(f"\n== served point_encoder, {workers} inference worker(s) x {threads} intra-op thread(s), {duration:.0f} s per point{', ' + str(extra_env) if extra_env else ''}")
+            print(f"{'transport':<10}{'patches':>8}{'conc':>5}{'patches/s':>12}{'x ref':>7}{'p50 ms':>9}{'p99 ms':>9}{'errors':>8}{'client cpu':>12}{'server cpu':>12}")
             for n in sizes:
                 x = inputs_for("point_encoder", n, spec, np.random.default_rng(1))
                 for name, make in transports(server).items():
                     for c in concurrencies:
+                        s0, c0, t0 = process_cpu(server.proc.pid), time.process_time(), time.perf_counter()
                         calls, lat, err, elapsed = asyncio.run(closed_loop(make, lambda cl: cl.describe_points(patches=x), c, duration))
+                        wall = time.perf_counter() - t0  # includes the warm-up calls: CPU shares are slight overestimates
+                        server_cpu, client_cpu = (process_cpu(server.proc.pid) - s0) / wall, (time.process_time() - c0) / wall
                         lat_ms = np.array(lat) * 1000 if lat else np.array([np.nan])
                         tput = calls * n / elapsed
-                        results[(name, n, c)] = (tput, float(np.percentile(lat_ms, 50)), float(np.percentile(lat_ms, 99)), err)
-                        print(f"{name:<10}{n:>8}{c:>5}{tput:>12.1f}{tput / reference:>7.2f}{results[(name, n, c)][1]:>9.2f}{results[(name, n, c)][2]:>9.2f}{err:>8}")
+                        results[(name, n, c)] = (tput, float(np.percentile(lat_ms, 50)), float(np.percentile(lat_ms, 99)), err, client_cpu, server_cpu)
+                        print(f"{name:<10}{n:>8}{c:>5}{tput:>12.1f}{tput / reference:>7.2f}{results[(name, n, c)][1]:>9.2f}{results[(name, n, c)][2]:>9.2f}{err:>8}"
+                              f"{100 * client_cpu:>11.0f}%{100 * server_cpu:>11.0f}%")
         finally:
             server.stop()
     return results
@@ -264,13 +277,14 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256])
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
     p.add_argument("--request-patches", type=int, nargs="+", default=[1, 16])
-    p.add_argument("--configs", nargs="+", default=["1x2", "2x1"], help="server thread budgets, WORKERSxTHREADS")
+    p.add_argument("--configs", nargs="+", default=["1x2", "2x1", "1x1"], help="server thread budgets, WORKERSxTHREADS (1x1: the old default on 2 cores)")
     p.add_argument("--fragment-points", type=int, default=107_000)
     p.add_argument("--fragment-keypoints", type=int, default=3350)
     p.add_argument("--fragment-scan", type=Path, default=None, help="fuse the fragment from this scan's first 50 frames instead")
     p.add_argument("--fragment-repeats", type=int, default=2)
     p.add_argument("--skip-served", action="store_true")
     p.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    p.add_argument("--server-env", action="append", default=[], metavar="LCD_X=V", help="more environment of the served process")
     args = p.parse_args()
     model = resolve_model_path(args.model)
     spec = load_bundle(model).spec
@@ -280,7 +294,7 @@ def main() -> None:
     figures = {"reference": {g: {str(b): v for b, v in d.items()} for g, d in ref.items()}, "served": {}}
     if not args.skip_served:
         for config in args.configs:
-            served = bench_served(model, config, args.concurrency, args.request_patches, args.duration, spec, best)
+            served = bench_served(model, config, args.concurrency, args.request_patches, args.duration, spec, best, dict(kv.split("=", 1) for kv in args.server_env))
             figures["served"][config] = {f"{t} {n} {c}": v for (t, n, c), v in served.items()}
         fastest = max(ref["point_encoder"], key=lambda b: ref["point_encoder"][b][0])
         frag = bench_fragment(model, args.configs[0], args.fragment_points, args.fragment_keypoints, args.fragment_scan, args.fragment_repeats, fastest)
