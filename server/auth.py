@@ -11,13 +11,14 @@ Liveness and readiness stay open (``/healthz``, ``/readyz``, ``/v2/health/*``, g
 from __future__ import annotations
 
 import hmac
-import json
 from pathlib import Path
 from typing import Iterable
 
 import grpc
 
 from lcd.errors import Unauthenticated
+
+from .http_errors import error_bytes
 
 OPEN_PATHS = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
 OPEN_GRPC_PREFIXES = ("/grpc.health.v1.Health/", "/inference.GRPCInferenceService/ServerLive", "/inference.GRPCInferenceService/ServerReady")
@@ -72,7 +73,7 @@ class RestAuth:
         if self.keys.accepts(Keys.bearer(header)):
             return await self.app(scope, receive, send)
         err = Unauthenticated("a valid API key is required: send 'Authorization: Bearer <key>'")
-        body = json.dumps(err.to_dict()).encode()
+        body = error_bytes(err, scope.get("path", ""))
         headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"www-authenticate", b"Bearer")]
         await send({"type": "http.response.start", "status": 401, "headers": headers})
         await send({"type": "http.response.body", "body": body})

@@ -17,8 +17,9 @@ API (used by ``app.py``)::
                                       # finish for up to `grace` s, then cancel the rest
     grpc_server.server                # the underlying grpc.aio.Server
 
-Besides ``lcd.v1.LCD`` the server answers ``grpc.health.v1.Health`` (overall "" and
-"lcd.v1.LCD") and server reflection. Messages over ``settings.grpc_max_receive_bytes``
+Besides ``lcd.v1.LCD`` the server answers the Open Inference Protocol's
+``inference.GRPCInferenceService`` (:mod:`lcd.server.oip.grpc_api`), ``grpc.health.v1.Health``
+(overall "" and "lcd.v1.LCD") and server reflection (of ``lcd.v1.LCD`` and health). Messages over ``settings.grpc_max_receive_bytes``
 are refused by gRPC itself with RESOURCE_EXHAUSTED.
 """
 
@@ -456,6 +457,9 @@ def create_grpc_server(service: "Service", settings: "Settings") -> GrpcServer:
     server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs, interceptors=[GrpcAuth(keys_of(settings))])
     servicer = LCDServicer(service)
     add_servicer(servicer, server)
+    from .oip.grpc_api import InferenceServicer, add_inference_servicer
+
+    add_inference_servicer(InferenceServicer(service), server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

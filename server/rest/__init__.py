@@ -7,39 +7,40 @@
 - :mod:`.middleware`: body limit, disconnects, metrics.
 
 Errors: every :class:`~lcd.errors.ServiceError` becomes its HTTP status with the body
-``{"error": {"code": <gRPC code name>, "message": ...}}``; request validation errors
-(bad JSON, unknown fields, bad NDArray) become 400 INVALID_ARGUMENT the same way. A
+``{"error": {"code": <gRPC code name>, "message": ...}}`` (``{"error": <message>}`` on the
+Open Inference Protocol's ``/v2`` paths, :mod:`lcd.server.oip.rest`); request validation
+errors (bad JSON, unknown fields, bad NDArray) become 400 INVALID_ARGUMENT the same way. A
 client deadline travels in the ``X-Request-Timeout`` header (seconds).
 """
 
 from __future__ import annotations
 
 import logging
-import math
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from lcd.errors import InvalidInput, ServiceError, Unavailable
+from lcd.errors import Internal, InvalidInput, ServiceError
 from lcd.status import grpc_code_for_status
 
 from ..auth import RestAuth
 from ..service import Service
 from ..settings import Settings, keys_of
+from ..oip.rest import router as oip_router
 from .body import TIMEOUT_HEADER, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
 from .middleware import BodyLimitAndMetrics
+from ..http_errors import error_body, error_headers, is_oip
 from .routes import REQUEST_MODELS, ROUTERS
 
 log = logging.getLogger("lcd.server")
 
 
-def error_response(err: ServiceError) -> JSONResponse:
-    headers = {}
-    if isinstance(err, Unavailable):
-        headers["Retry-After"] = str(max(0, math.ceil(err.retry_after)))
-    return JSONResponse(err.to_dict(), status_code=err.http_status, headers=headers)
+def error_response(err: ServiceError, path: str = "") -> JSONResponse:
+    """The error as JSON: the LCD body, or the Open Inference Protocol's on /v2 paths (:mod:`lcd.server.http_errors`)."""
+    headers = {k.decode(): v.decode() for k, v in error_headers(err)}
+    return JSONResponse(error_body(err, path), status_code=err.http_status, headers=headers)
 
 
 def create_app(service: Service, settings: Settings) -> FastAPI:
@@ -54,26 +55,28 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
     app.state.settings = settings
     app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics, service=service)
     app.add_middleware(RestAuth, keys=keys_of(settings))  # outermost: no body is read for a caller without a key
-    for router in ROUTERS:
+    for router in (*ROUTERS, oip_router):
         app.include_router(router)
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):
-        return error_response(exc)
+        return error_response(exc, request.url.path)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError):
-        return error_response(InvalidInput(validation_message(list(exc.errors()))))
+        return error_response(InvalidInput(validation_message(list(exc.errors()))), request.url.path)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException):
         body = {"error": {"code": grpc_code_for_status(exc.status_code), "message": str(exc.detail)}}
+        if is_oip(request.url.path):
+            body = {"error": str(exc.detail)}
         return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception):
         log.exception("unhandled error on %s", request.url.path, exc_info=exc)
-        return JSONResponse({"error": {"code": "INTERNAL", "message": f"internal error: {type(exc).__name__}"}}, status_code=500)
+        return error_response(Internal(f"internal error: {type(exc).__name__}"), request.url.path)
 
     base_openapi = app.openapi
 

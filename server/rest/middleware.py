@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import time
 
 from lcd.errors import ServiceError, TooLarge
 
 from ..telemetry import Metrics
+from ..http_errors import error_bytes
 
 
 class BodyLimitAndMetrics:
@@ -44,7 +44,7 @@ class BodyLimitAndMetrics:
                 status["code"] = 499
                 return
             if isinstance(body, TooLarge):
-                await self._send_error(send_wrapper, body)
+                await self._send_error(send_wrapper, body, scope.get("path", ""))
                 return
             if self.service is None:
                 await self._run(scope, receive, send_wrapper, body, status)
@@ -116,8 +116,8 @@ class BodyLimitAndMetrics:
                 return b"".join(chunks)
 
     @staticmethod
-    async def _send_error(send, err: ServiceError) -> None:
-        body = json.dumps(err.to_dict()).encode()
+    async def _send_error(send, err: ServiceError, path: str) -> None:
+        body = error_bytes(err, path)
         headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"connection", b"close")]
         await send({"type": "http.response.start", "status": err.http_status, "headers": headers})
         await send({"type": "http.response.body", "body": body})

@@ -14,7 +14,7 @@ def metric(url: str, name: str, **labels) -> float:
     text = httpx.get(url + "/metrics", timeout=10.0).text
     total = 0.0
     for line in text.splitlines():
-        m = re.match(r"^([a-zA-Z_:][\w:]*)(\{[^}]*\})?\s+(\S+)$", line)
+        m = re.match(r'^([a-zA-Z_:][\w:]*)(\{(?:[^}"]|"[^"]*")*\})?\s+(\S+)$', line)  # label values may hold braces
         if not m or m.group(1) != name:
             continue
         got = dict(re.findall(r'(\w+)="([^"]*)"', m.group(2) or ""))

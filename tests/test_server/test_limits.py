@@ -239,6 +239,32 @@ class TestApiKeys:
             assert info.value.code() == grpc.StatusCode.UNAUTHENTICATED
             assert stub.GetModel(lcd_pb2.GetModelRequest(), metadata=(("authorization", f"Bearer {KEY}"),)).name
 
+    def test_open_inference_protocol(self, keyed):
+        """tritonclient needs the key too (as a header / metadata); the protocol's health stays open."""
+        httpclient = pytest.importorskip("tritonclient.http", reason="tritonclient (the dev extra) is needed for the protocol's clients")
+        grpcclient = pytest.importorskip("tritonclient.grpc", reason="tritonclient (the dev extra) is needed for the protocol's clients")
+        from tritonclient.utils import InferenceServerException
+
+        x = np.zeros((1, 256), np.float32)
+        auth = {"Authorization": f"Bearer {KEY}"}
+        c = httpclient.InferenceServerClient(keyed.url.removeprefix("http://"))
+        assert c.is_server_live() and c.is_server_ready()
+        with pytest.raises(InferenceServerException) as info:
+            c.get_model_metadata("point_decoder")
+        assert info.value.status() == "401" and "API key" in info.value.message()  # the protocol's {"error": "..."} body
+        inp = httpclient.InferInput("descriptors", [1, 256], "FP32")
+        inp.set_data_from_numpy(x)
+        assert c.infer("point_decoder", [inp], headers=auth).as_numpy("points").shape == (1, 1024, 6)
+        c.close()
+        with grpcclient.InferenceServerClient(f"127.0.0.1:{keyed.grpc_port}") as g:
+            assert g.is_server_live() and g.is_server_ready()
+            with pytest.raises(InferenceServerException) as info:
+                g.get_model_metadata("point_decoder")
+            assert info.value.status() == "StatusCode.UNAUTHENTICATED"
+            inp = grpcclient.InferInput("descriptors", [1, 256], "FP32")
+            inp.set_data_from_numpy(x)
+            assert g.infer("point_decoder", [inp], headers={"authorization": f"Bearer {KEY}"}).as_numpy("points").shape == (1, 1024, 6)
+
     @pytest.mark.parametrize("transport", ["http", "grpc"])
     def test_sdk(self, keyed, transport):
         from lcd.client import LCDClient, LCDError, LCDGrpcClient

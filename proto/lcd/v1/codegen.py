@@ -19,28 +19,26 @@ INCLUDE_ROOT = PROTO.parents[2]  # proto/ in the repository, site-packages/ when
 GENERATED = ("lcd_pb2.py", "lcd_pb2.pyi", "lcd_pb2_grpc.py")
 
 
-def generate(out_root: Path | None = None) -> list[Path]:
-    """Compile lcd.proto into ``out_root/lcd/v1/`` (default: next to lcd.proto); returns the files written."""
-    from grpc_tools import protoc  # lazy: only the dev extra installs grpcio-tools
-
-    out_root = Path(out_root) if out_root is not None else INCLUDE_ROOT
-    out_root.mkdir(parents=True, exist_ok=True)
-    relative = PROTO.relative_to(INCLUDE_ROOT).as_posix()
+def compile_proto(proto: Path, out_root: Path, grpc: bool = True) -> None:
+    """Run protoc on ``proto`` (a file under INCLUDE_ROOT) into ``out_root``: _pb2.py and .pyi, and _pb2_grpc.py when ``grpc``."""
     from importlib import resources
 
+    from grpc_tools import protoc  # lazy: only the dev extra installs grpcio-tools
+
+    out_root.mkdir(parents=True, exist_ok=True)
     well_known = resources.files("grpc_tools") / "_proto"  # google/protobuf/struct.proto, as `python -m grpc_tools.protoc` adds it
-    args = [
-        "grpc_tools.protoc",
-        f"-I{INCLUDE_ROOT}",
-        f"-I{well_known}",
-        f"--python_out={out_root}",
-        f"--pyi_out={out_root}",
-        f"--grpc_python_out={out_root}",
-        str(INCLUDE_ROOT / relative),
-    ]
-    code = protoc.main(args)
+    args = ["grpc_tools.protoc", f"-I{INCLUDE_ROOT}", f"-I{well_known}", f"--python_out={out_root}", f"--pyi_out={out_root}"]
+    if grpc:
+        args.append(f"--grpc_python_out={out_root}")
+    code = protoc.main([*args, str(proto)])
     if code != 0:
-        raise RuntimeError(f"protoc failed with exit code {code} on {PROTO}")
+        raise RuntimeError(f"protoc failed with exit code {code} on {proto}")
+
+
+def generate(out_root: Path | None = None) -> list[Path]:
+    """Compile lcd.proto into ``out_root/lcd/v1/`` (default: next to lcd.proto); returns the files written."""
+    out_root = Path(out_root) if out_root is not None else INCLUDE_ROOT
+    compile_proto(PROTO, out_root)
     return [out_root / "lcd" / "v1" / name for name in GENERATED]
 
 
