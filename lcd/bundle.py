@@ -115,6 +115,27 @@ class Bundle:
         return str(self.card.get("point_axes", "world"))
 
     @property
+    def vocabulary(self) -> "np.ndarray | None":
+        """The (C, D) float32 VLAD dictionary the bundle ships (``model.json`` ``vocabulary``: path, sha256), or None.
+
+        Raises BundleError when the file is missing, its sha256 differs, or its shape is not (C, D).
+        """
+        entry = self.card.get("vocabulary")
+        if not entry:
+            return None
+        import numpy as np
+
+        path = self.root / str(entry.get("path", ""))
+        if not path.is_file():
+            raise BundleError(f"{self.root / 'model.json'}: vocabulary file {path.name!r} is missing")
+        if entry.get("sha256") and sha256_file(path) != entry["sha256"]:
+            raise BundleError(f"{path}: sha256 differs from model.json (a damaged or replaced vocabulary)")
+        centers = np.load(path, allow_pickle=False)
+        if centers.ndim != 2 or centers.shape[1] != self.descriptor_dim:
+            raise BundleError(f"{path}: shape {centers.shape}, expected (C, {self.descriptor_dim})")
+        return centers.astype(np.float32)
+
+    @property
     def spec(self) -> ModelSpec:
         return ModelSpec(self.descriptor_dim, self.patch_size, self.num_points, self.radius, self.point_axes)
 

@@ -15,8 +15,9 @@ default from the settings (or the bundle: the cube radius is the model's own).
 
 Threads: the event loop parses and checks; preparation (decoding, patch extraction,
 matching, the pipelines) runs on ``settings.prep_threads`` prep threads, at most
-``settings.max_prep_queue`` jobs at once (503 beyond); ONNX inference and FAISS run
-on the engine's one compute thread. A pipeline's ``encode`` submits to the batchers
+``settings.max_prep_queue`` jobs at once (503 beyond); ONNX inference and FAISS searches
+run on the engine's compute threads; store writes (file fsyncs, database round trips) on
+one store thread of their own, one at a time. A pipeline's ``encode`` submits to the batchers
 from its prep thread (:class:`_Job`), so cutting chunk k + 1 overlaps encoding chunk
 k. Each job checks its deadline and its caller's cancellation before every chunk; a
 caller that goes away (REST disconnect, gRPC cancel) drops its queued rows.
@@ -53,7 +54,7 @@ from lcd.matching import match_descriptors
 from .batcher import Batcher
 from .engine import Engine
 from .settings import Settings
-from .submaps import MAX_METADATA_BYTES, SubmapStore, check_id
+from .submaps import MAX_METADATA_BYTES, SubmapStore, check_id, open_store
 from .telemetry import Metrics
 
 log = logging.getLogger("lcd.server")
@@ -148,6 +149,7 @@ class Service:
         self.store: SubmapStore | None = None
         self.batchers: dict[str, Batcher] = {}
         self._prep = ThreadPoolExecutor(max_workers=settings.prep_threads, thread_name_prefix="lcd-prep")
+        self._store_io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lcd-store")  # store writes: file fsyncs, database round trips
         self._prep_jobs = 0
         self._store_lock: asyncio.Lock | None = None
         self.in_flight = 0  # requests the transports are serving (see track)
@@ -168,7 +170,7 @@ class Service:
                         dispatch_when_idle=s.dispatch_when_idle, max_in_flight=s.max_batches_in_flight)  # fmt: skip
             b.start()
             self.batchers[name] = b
-        self.metrics.submaps.set(len(self.store))
+        self.metrics.submaps.set_function(lambda: len(self.store))  # replicas see each other's writes
         self.ready = True
         self.metrics.ready.set(1)
         log.info("service: %s ready in %.1f s (D=%d, %d submaps)", self.bundle.name, time.monotonic() - t0, self.bundle.descriptor_dim, len(self.store))
@@ -182,10 +184,7 @@ class Service:
             if s.chunk_tune_s > 0:
                 engine.tune_chunks(s.chunk_tune_s, max_size=s.max_batch_size)
         model_id = {"model": bundle.name, "point_encoder_sha256": bundle.graphs["point_encoder"].sha256}
-        store = SubmapStore(
-            s.data_dir, bundle.descriptor_dim, model_id, s.vlad_clusters, s.seed,
-            ivf_threshold=s.submap_ivf_threshold, pca_dim=s.submap_pca_dim, nprobe=s.submap_nprobe,
-        )  # fmt: skip
+        store = open_store(s, bundle.descriptor_dim, model_id, bundle.vocabulary)
         return bundle, engine, store
 
     def begin_drain(self) -> None:
@@ -203,6 +202,7 @@ class Service:
         self.draining = True
         self.metrics.ready.set(0)
         await asyncio.gather(*(b.drain(timeout) for b in self.batchers.values()))
+        self._store_io.shutdown(wait=True)
         if self.store is not None:
             await asyncio.to_thread(self.store.close, timeout)
         if self.engine is not None:
@@ -507,12 +507,10 @@ class Service:
         async with self._store_lock:
             if time.monotonic() >= d:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")
-            # FAISS and the file writes run on the compute thread (thread budget, one writer)
-            record = await asyncio.get_running_loop().run_in_executor(
-                self.engine.executor, partial(self.store.add, id, descriptors, keypoints, metadata, len(cloud), extra)
+            # one writer, on the store's own thread: its fsyncs or database round trips never hold up inference
+            return await asyncio.get_running_loop().run_in_executor(
+                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, len(cloud), extra)
             )
-        self.metrics.submaps.set(len(self.store))
-        return record
 
     def list_submaps(self) -> list[dict]:
         """Records of all stored submaps, sorted by id."""
@@ -534,8 +532,7 @@ class Service:
         self._check_ready()
         self.store.get(check_id(id))  # NotFound before taking the lock
         async with self._store_lock:
-            await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.remove, id)
-        self.metrics.submaps.set(len(self.store))
+            await asyncio.get_running_loop().run_in_executor(self._store_io, self.store.remove, id)
 
     async def search_submaps(
         self, image: Image, k: int | None = None, patch_size: int | None = None, grid_step: int | None = None, deadline: float | None = None
@@ -553,8 +550,8 @@ class Service:
         n = grid_size(image.shape[0], image.shape[1], grid_step, patch_size)
         self.limit(n, s.max_keypoints, f"{n} grid keypoints (grid_step {grid_step} px)", "max_keypoints")
         descriptors = await self._pipeline(d, describe_grid, image, grid_step, patch_size)
-        async with self._store_lock:
-            return await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, descriptors, k)
+        # the index is thread-safe: a search does not wait for a write in progress
+        return await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, descriptors, k)
 
     # -- localization and depth completion ---------------------------------------------
     async def localize(

@@ -67,6 +67,10 @@ class Settings(BaseSettings):
     # model and data
     model: Path | None = Field(None, description="bundle folder; default models/lcd-d256")
     data_dir: Path = Path("lcd-data")
+    # the submap store (lcd.server.submaps): unset = files in data_dir (one process); a
+    # postgresql://user:password@host:5432/db URL = a database that many replicas share
+    submap_store: SecretStr | None = Field(None, description="postgresql:// URL of a shared submap store; unset: the data_dir folder")
+    submap_resync_s: float = Field(30.0, gt=0.0, description="seconds between a replica's full comparisons with the shared store")
     providers: Literal["auto", "cpu", "cuda"] = "auto"
     warmup: bool = True
 

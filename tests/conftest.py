@@ -7,6 +7,9 @@
   exists, else a stand-in with the same I/O (:mod:`lcdtest.standin`); ``card``: its model.json;
   ``reference(graph, batch)``: its ONNX graphs run by onnxruntime directly
 - ``scene``: a small synthetic scene (160x120, 4 frames) for the server and SDK tests
+- ``postgres``: a real PostgreSQL server started from the machine's binaries (:mod:`lcdtest.postgres`);
+  ``pg_url``: a fresh empty database on it for one test. Where no server can start, the tests
+  that need one are skipped, saying why
 
 Tests never read /work/shared: a clean clone has no real data.
 """
@@ -79,3 +82,25 @@ def scene():
     from lcd.synthetic import make_scene
 
     return make_scene(seed=0, width=160, height=120, num_frames=4)
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A PostgreSQL server for the session (initdb + pg_ctl on a temp folder and a free port)."""
+    from lcdtest.postgres import PostgresServer, unavailable
+
+    why = unavailable()
+    if why is not None:
+        pytest.skip(f"PostgreSQL store tests need a PostgreSQL server: {why}")
+    server = PostgresServer().start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def pg_url(postgres, request) -> str:
+    """A new empty database for this test; its URL."""
+    import hashlib
+
+    name = "t_" + hashlib.sha256(request.node.nodeid.encode()).hexdigest()[:16]
+    return postgres.create_database(name)

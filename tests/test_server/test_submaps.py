@@ -1,4 +1,4 @@
-"""SubmapStore: dictionary rule, VLAD search, atomic persistence (real files, real FAISS)."""
+"""FolderStore: dictionary rule, VLAD search, atomic persistence (real files, real FAISS)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lcd.errors import InvalidInput, NotFound
-from lcd.server.submaps import StoreError, SubmapStore, atomic_write, build_index, check_id, fit_pca, train_dictionary
+from lcd.server.submaps import FolderStore, StoreError, atomic_write, build_index, check_id, fit_pca, train_dictionary
 from lcd.vlad import vlad
 
 D = 16
@@ -20,11 +20,11 @@ def unit(rng, n: int, d: int = D) -> np.ndarray:
     return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
-def store(root, **kw) -> SubmapStore:
-    return SubmapStore(root, D, MODEL, clusters=kw.pop("clusters", 8), seed=kw.pop("seed", 0))
+def store(root, **kw) -> FolderStore:
+    return FolderStore(root, D, MODEL, clusters=kw.pop("clusters", 8), seed=kw.pop("seed", 0))
 
 
-def add(s: SubmapStore, sid: str, desc: np.ndarray, meta: dict | None = None) -> dict:
+def add(s: FolderStore, sid: str, desc: np.ndarray, meta: dict | None = None) -> dict:
     return s.add(sid, desc, np.zeros((len(desc), 3), np.float32), meta or {}, num_points=10 * len(desc))
 
 
@@ -120,7 +120,7 @@ class TestPersistence:
     def test_another_model_is_refused(self, tmp_path):
         store(tmp_path)
         with pytest.raises(StoreError, match="another model"):
-            SubmapStore(tmp_path, D, {"model": "other", "point_encoder_sha256": "def"}, clusters=8)
+            FolderStore(tmp_path, D, {"model": "other", "point_encoder_sha256": "def"}, clusters=8)
 
 
 class TestRemove:
@@ -166,12 +166,12 @@ def place_views(seed: int, n: int, k: int = 40) -> list[tuple[int, np.ndarray]]:
     return out
 
 
-def ivf_store(root, threshold: int = 24, background: bool = False) -> SubmapStore:
+def ivf_store(root, threshold: int = 24, background: bool = False) -> FolderStore:
     """Rebuilds on the caller's thread by default, so each test sees the switch at the write that makes it."""
-    return SubmapStore(root, D, MODEL, clusters=8, seed=0, ivf_threshold=threshold, pca_dim=24, nprobe=4, background_rebuilds=background)
+    return FolderStore(root, D, MODEL, clusters=8, seed=0, ivf_threshold=threshold, pca_dim=24, nprobe=4, background_rebuilds=background)
 
 
-def fill(s: SubmapStore, views) -> dict[str, np.ndarray]:
+def fill(s: FolderStore, views) -> dict[str, np.ndarray]:
     sets = {}
     for i, (place, desc) in enumerate(views):
         sets[f"s{i:03d}"] = desc
@@ -323,7 +323,7 @@ class TestIndexChoice:
 
     def test_bad_settings(self, tmp_path):
         with pytest.raises(ValueError, match="ivf_threshold"):
-            SubmapStore(tmp_path, D, MODEL, clusters=8, ivf_threshold=4)
+            FolderStore(tmp_path, D, MODEL, clusters=8, ivf_threshold=4)
 
 
 class TestFitPca:

@@ -1,112 +1,36 @@
-"""Submap store: point descriptors per submap, one VLAD vector each, a FAISS index, on disk.
+"""The searchable side of a submap store: VLAD vectors in a FAISS index chosen by size.
 
-Layout of ``data_dir``::
-
-    store.json          format, model name, point-encoder sha256, descriptor size, dictionary size
-    dictionary.npy      (C, D) float32 VLAD dictionary (C = 64 words)
-    submaps/<id>.npz    descriptors (K, D) float32, keypoints (K, 3) float32, record (JSON)
-
-The FAISS index is derived state: it is rebuilt from the stored descriptors at
-start-up, so the files above are the only thing that must survive a crash. Every
-write is atomic: a temp file in the same folder, fsync, ``os.replace``, fsync of
-the folder; a call returns (and the API acknowledges) only after that, so a crash
-mid-write leaves either the old file or the new one, never a torn one.
-
-Index choice (:class:`VladIndex`, chosen by the store from its size whenever it
-(re)builds): below ``ivf_threshold`` submaps (default 100k) exact inner product
-(``IndexIDMap2(IndexFlatIP)`` over the C*D-dimensional VLADs, 16384-D for the
-release model); from there on the VLADs are PCA-reduced (default 256-D, fitted on
-at most ``pca_train`` of them) and searched by an ``IndexIVFFlat`` with
-nlist = 4 sqrt(N) lists and ``nprobe`` probes. The switch happens inside the
-``add`` that reaches the threshold; it drops back to exact search below half the
-threshold (hysteresis, so a store at the boundary does not rebuild on every
-call), and an IVF index is re-trained when the store has doubled since it was
-trained. A rebuild reads the vectors from the exact index (switching up) or
-recomputes them from the submap files (otherwise); the new index replaces the old
-one only once it is complete, and the files are never touched, so no submap is
-lost. ``index_info`` says which index is in use.
+Index choice (:class:`VladIndex`, chosen from the store's size whenever it (re)builds):
+below ``ivf_threshold`` submaps (default 100k) exact inner product
+(``IndexIDMap2(IndexFlatIP)`` over the C*D-dimensional VLADs, 16384-D for the release
+model); from there on the VLADs are PCA-reduced (default 256-D, fitted on at most
+``pca_train`` of them) and searched by an ``IndexIVFFlat`` with nlist = 4 sqrt(N) lists
+and ``nprobe`` probes. The switch happens inside the write that reaches the threshold;
+it drops back to exact search below half the threshold (hysteresis, so a store at the
+boundary does not rebuild on every call), and an IVF index is re-trained when the store
+has doubled since it was trained. A rebuild reads the vectors from the exact index
+(switching up) or from the store (otherwise); the new index replaces the old one only
+once it is complete, and the stored submaps are never touched, so none is lost.
 
 PCA: FAISS's ``PCAMatrix`` goes through the n x n Gram matrix when n < d (a d x d
 covariance otherwise), then builds the full d x n matrix of all n directions; it took
 minutes for 4096 16384-D vectors on two (busy) cores. :func:`fit_pca` does the Gram
-eigendecomposition in numpy on at most ``pca_train`` (2048) vectors and keeps only
-the r retained directions.
-
-Dictionary rule (deterministic and explicit): the dictionary is fitted ONCE, by
-FAISS k-means (seed ``settings.seed``), on the point descriptors of the first
-submap added to an empty store; that submap must therefore have at least C
-descriptors. It is persisted before that submap and never changes afterwards
-(deleting every submap keeps it), so stored VLADs and queries always share it.
-A store is tied to the model that wrote it: opening it with another model fails.
+eigendecomposition in numpy on at most ``pca_train`` (2048) vectors and keeps only the
+r retained directions.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import os
-import re
-import tempfile
 import threading
 import time
-from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import faiss
 import numpy as np
 
-from lcd.vlad import fit_dictionary as train_dictionary, vlad  # noqa: F401  (train_dictionary re-exported)
-
-from lcd.errors import InvalidInput, NotFound
-
 log = logging.getLogger("lcd.server")
 
-FORMAT = "lcd-submaps/1"
-ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
-MAX_METADATA_BYTES = 64 * 1024
-
-
-class StoreError(RuntimeError):
-    """A data folder this service cannot open (another model wrote it, bad files)."""
-
-
-def fsync_dir(path: Path) -> None:
-    """Make a rename or unlink in ``path`` durable."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write(path: Path, write) -> None:
-    """Write ``path`` atomically: ``write(fileobj)`` into a temp file, fsync, rename, fsync the folder."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    fsync_dir(path.parent)
-
-
-def check_id(submap_id: Any) -> str:
-    """A submap id is 1-128 characters of [A-Za-z0-9._-], starting with a letter or digit."""
-    if not isinstance(submap_id, str) or not ID_PATTERN.fullmatch(submap_id):
-        raise InvalidInput(f"submap id must be 1-128 characters of letters, digits, '.', '_' or '-', starting with a letter or digit; got {submap_id!r}")
-    return submap_id
-
-
-# --------------------------------------------------------------------------- the index
 index_confs = {
     # exact up to 100k submaps (at 16384-D that is 6.5 GB of float32 VLADs); beyond, PCA-256 + IVF.
     # pca_train: vectors the PCA is fitted on (8x its output size); train_per_list: IVF k-means
@@ -482,276 +406,3 @@ class VladIndex:
             builder.join(None if t_end is None else max(0.0, t_end - time.monotonic()))
             if t_end is not None and time.monotonic() >= t_end:
                 return
-
-
-def file_name(submap_id: str) -> str:
-    """The file of a submap: its id in lower case plus a hash of the exact id, so ids that differ only
-    in case ("Room", "room") never share a file on a case-insensitive volume."""
-    return f"{submap_id.lower()}.{hashlib.sha256(submap_id.encode()).hexdigest()[:12]}.npz"
-
-
-class SubmapStore:
-    """Submaps of one data folder, searchable by VLAD inner product.
-
-    Writers (``add``, ``remove``) are serialised by the service (one at a time, on its
-    compute thread); ``search``, ``list``, ``get`` may run at any time.
-
-    Args:
-        root: the data folder (created if missing).
-        descriptor_dim: D of the served model.
-        model_id: identifies the served model ({"model": name, "point_encoder_sha256": ...}).
-        clusters: dictionary size C (the vocabulary's rows when one is given).
-        seed: k-means, PCA and IVF seed.
-        vocabulary: (C, D) float32 VLAD dictionary that ships with the model (``model.json``
-            ``vocabulary``); None: fitted on the first submap of an empty store (older bundles).
-        ivf_threshold, pca_dim, nprobe, pca_train: the index settings (``index_confs["default"]``).
-        background_rebuilds: build a new index kind off the caller's thread (False in some tests).
-    """
-
-    def __init__(
-        self,
-        root: str | Path,
-        descriptor_dim: int,
-        model_id: dict[str, str],
-        clusters: int = 64,
-        seed: int = 0,
-        *,
-        vocabulary: np.ndarray | None = None,
-        ivf_threshold: int | None = None,
-        pca_dim: int | None = None,
-        nprobe: int | None = None,
-        pca_train: int | None = None,
-        background_rebuilds: bool = True,
-    ):
-        self.root = Path(root)
-        self.dim = descriptor_dim
-        self.seed = seed
-        self.model_id = model_id
-        self.vocabulary_given = vocabulary is not None
-        if vocabulary is not None:
-            vocabulary = np.ascontiguousarray(vocabulary, np.float32)
-            if vocabulary.ndim != 2 or vocabulary.shape[1] != descriptor_dim:
-                raise StoreError(f"the vocabulary must be (C, {descriptor_dim}), got {vocabulary.shape}")
-            clusters = len(vocabulary)
-        self.clusters = clusters
-        self.centers: np.ndarray | None = vocabulary
-        given = {"ivf_threshold": ivf_threshold, "pca_dim": pca_dim, "nprobe": nprobe, "pca_train": pca_train}
-        self.index_conf = {**index_confs["default"], **{k: int(v) for k, v in given.items() if v is not None}}
-        minima = {"ivf_threshold": MIN_IVF_THRESHOLD, "pca_dim": 1, "nprobe": 1, "pca_train": 2}
-        bad = {k: self.index_conf[k] for k, m in minima.items() if self.index_conf[k] < m}
-        if bad:
-            raise ValueError(f"submap index settings {bad} too small; minima: {minima}")
-        self._lock = threading.Lock()
-        self._records: dict[str, dict] = {}
-        self._files: dict[str, Path] = {}
-        self.vlads = VladIndex(self.vlad_dim, self.index_conf, seed, self._read_vlads, background_rebuilds)
-        (self.root / "submaps").mkdir(parents=True, exist_ok=True)
-        self._open()
-
-    @property
-    def vlad_dim(self) -> int:
-        """Size C * D of one VLAD vector."""
-        return self.clusters * self.dim
-
-    @property
-    def index(self) -> FlatIndex | IvfIndex:
-        return self.vlads.index
-
-    @property
-    def index_info(self) -> dict:
-        """Which index is in use: {"kind": "flat"|"ivf", "size", "dim", "threshold", "rebuilding"[, "reduced_dim", "nlist", "nprobe", "trained_on"]}."""
-        return self.vlads.info
-
-    # -- start-up ----------------------------------------------------------------------
-    def _expected_meta(self) -> dict:
-        meta = {"format": FORMAT, **self.model_id, "descriptor_dim": self.dim, "clusters": self.clusters}
-        if self.vocabulary_given:
-            meta["vocabulary_sha256"] = hashlib.sha256(self.centers.tobytes()).hexdigest()
-        return meta
-
-    def _open(self) -> None:
-        meta_path = self.root / "store.json"
-        expected = self._expected_meta()
-        if meta_path.exists():
-            meta = json.loads(meta_path.read_text())
-            diff = {k: (meta.get(k), v) for k, v in expected.items() if meta.get(k) != v}
-            if diff:
-                raise StoreError(
-                    f"{self.root} holds submaps of another model, vocabulary or layout ({diff}: stored vs served); "
-                    "use another --data-dir (its VLADs cannot be compared with this model's)"
-                )
-        else:
-            atomic_write(meta_path, lambda f: f.write(json.dumps(expected, indent=2).encode()))
-        dict_path = self.root / "dictionary.npy"
-        if not self.vocabulary_given and dict_path.exists():
-            centers = np.load(dict_path)
-            if centers.shape != (self.clusters, self.dim):
-                raise StoreError(f"{dict_path}: shape {centers.shape}, expected {(self.clusters, self.dim)}")
-            self.centers = centers.astype(np.float32)
-        for leftover in self.root.rglob(".*.tmp"):  # a crash mid-write; never acknowledged
-            leftover.unlink(missing_ok=True)
-        # start-up reads each file's record and stored VLAD, not its descriptors
-        entries: dict[str, tuple[dict, Path, np.ndarray, int]] = {}
-        for path in sorted((self.root / "submaps").glob("*.npz")):
-            try:
-                record, vector, version = self._read_head(path)
-            except Exception as exc:  # atomic writes make this a foreign or damaged file
-                log.error("submaps: skipping unreadable %s (%s)", path, exc)
-                continue
-            if self.centers is None:
-                raise StoreError(f"{path} exists but {dict_path} does not; the folder was not written by this service")
-            sid = record["id"]
-            if sid in entries:  # a crash between writing a renamed file and removing the old one: the newest wins
-                keep, drop = sorted([entries[sid], (record, path, vector, version)], key=lambda e: e[3], reverse=True)
-                drop[1].unlink(missing_ok=True)
-                entries[sid] = keep
-            else:
-                entries[sid] = (record, path, vector, version)
-        for sid, (record, path, _, _) in entries.items():
-            self._records[sid], self._files[sid] = record, path
-        order = np.random.default_rng(self.seed).permutation(len(entries))  # an IVF build fits its PCA on the first vectors
-        ids = list(entries)
-        self.vlads.load(((ids[i], entries[ids[i]][2]) for i in order), len(ids))
-        log.info("submaps: %d loaded from %s (%s index)", len(self._records), self.root, self.index.kind)
-
-    def _read_head(self, path: Path) -> tuple[dict, np.ndarray, int]:
-        """The record, the VLAD and the write version (ns) of a submap file (older files get their VLAD computed)."""
-        with np.load(path, allow_pickle=False) as z:
-            record = json.loads(bytes(z["record"]).decode())
-            version = int(z["version"]) if "version" in z.files else 0
-            if "vlad" in z.files and z["vlad"].shape == (self.vlad_dim,):
-                return record, z["vlad"].astype(np.float32), version
-            descriptors = z["descriptors"].astype(np.float32)
-        if self.centers is None:
-            raise StoreError(f"{path} has no VLAD and the store has no dictionary")
-        return record, vlad(descriptors, self.centers), version
-
-    def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
-        for sid in ids:
-            path = self._files.get(sid)
-            if path is None:
-                continue
-            try:
-                yield sid, self._read_head(path)[1]
-            except Exception as exc:
-                log.error("submaps: %r left out of the rebuilt index: its file is unreadable (%s)", sid, exc)
-
-    @staticmethod
-    def _read(path: Path) -> tuple[dict, np.ndarray, np.ndarray]:
-        with np.load(path, allow_pickle=False) as z:
-            record = json.loads(bytes(z["record"]).decode())
-            return record, z["descriptors"].astype(np.float32), z["keypoints"].astype(np.float32)
-
-    def _path(self, submap_id: str) -> Path:
-        return self.root / "submaps" / file_name(submap_id)
-
-    # -- API ---------------------------------------------------------------------------
-    def __len__(self) -> int:
-        return len(self._records)
-
-    def __contains__(self, submap_id: object) -> bool:
-        return submap_id in self._records
-
-    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None) -> dict:
-        """Store (or replace) a submap and index its VLAD vector; returns once the file is durable.
-
-        Args:
-            descriptors: (K, D) float32 point descriptors, K >= 1 (>= C for the first submap
-                of a store without a vocabulary).
-            keypoints: (K, 3) float32 where they were computed.
-            metadata: JSON object, stored as given.
-        Returns:
-            the stored record: id, metadata, num_points, num_descriptors, created, ...
-        """
-        check_id(submap_id)
-        if descriptors.ndim != 2 or descriptors.shape[1] != self.dim or len(descriptors) == 0:
-            raise InvalidInput(f"submap {submap_id!r}: expected (K >= 1, {self.dim}) descriptors, got {descriptors.shape}")
-        if self.centers is None:
-            if len(descriptors) < self.clusters:
-                raise InvalidInput(
-                    f"submap {submap_id!r} has {len(descriptors)} descriptors; the first submap of a store fits the "
-                    f"{self.clusters}-word VLAD dictionary and needs at least {self.clusters} (a larger cloud, or a smaller voxel size)"
-                )
-            centers = train_dictionary(descriptors, self.clusters, self.seed)
-            atomic_write(self.root / "dictionary.npy", lambda f: np.save(f, centers))
-            self.centers = centers
-            log.info("submaps: fitted the %d-word dictionary on %r (%d descriptors)", self.clusters, submap_id, len(descriptors))
-        record = {
-            "id": submap_id,
-            "metadata": metadata,
-            "num_points": int(num_points),
-            "num_descriptors": int(len(descriptors)),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            **(extra or {}),
-        }
-        payload = np.frombuffer(json.dumps(record).encode(), dtype=np.uint8)
-        vector = vlad(descriptors, self.centers)
-
-        def write(f):
-            np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload, vlad=vector,
-                     version=np.int64(time.time_ns()))  # fmt: skip
-
-        path = self._path(submap_id)
-        atomic_write(path, write)
-        old = self._files.get(submap_id)
-        if old is not None and old != path:  # a file of an older layout: the new one replaces it
-            old.unlink(missing_ok=True)
-            fsync_dir(old.parent)
-        with self._lock:
-            self._records[submap_id], self._files[submap_id] = record, path
-        self.vlads.put(submap_id, vector)
-        return record
-
-    def remove(self, submap_id: str) -> None:
-        """Delete a submap (file and index entry). Raises NotFound."""
-        record = self.get(submap_id)
-        path = self._files[record["id"]]
-        path.unlink(missing_ok=True)
-        fsync_dir(path.parent)
-        with self._lock:
-            del self._records[submap_id]
-            del self._files[submap_id]
-        self.vlads.delete(submap_id)
-
-    def get(self, submap_id: str) -> dict:
-        """The record of a submap. Raises NotFound."""
-        with self._lock:
-            record = self._records.get(submap_id) if isinstance(submap_id, str) else None
-        if record is None:
-            raise NotFound(f"no submap with id {submap_id!r}")
-        return record
-
-    def arrays(self, submap_id: str) -> tuple[np.ndarray, np.ndarray]:
-        """Stored descriptors (K, D) float32 and keypoints (K, 3) float32 of a submap (read
-        from its file: they are not kept in memory). Raises NotFound."""
-        self.get(submap_id)
-        try:
-            _, descriptors, keypoints = self._read(self._files[submap_id])
-        except (FileNotFoundError, KeyError):  # deleted since get()
-            raise NotFound(f"no submap with id {submap_id!r}") from None
-        return descriptors, keypoints
-
-    def list(self) -> list[dict]:
-        """All records, sorted by id."""
-        with self._lock:
-            return [self._records[k] for k in sorted(self._records)]
-
-    def search(self, descriptors: np.ndarray, k: int) -> list[dict]:
-        """Submaps nearest to the VLAD of ``descriptors`` (Q, D), best first.
-
-        Returns [{"id", "score", "metadata"}] with at most ``k`` entries (none when the
-        store is empty). score: inner product of the two VLADs, in [-1, 1] (exact with the
-        flat index; with the IVF index, that of their PCA projections, see :class:`IvfIndex`).
-        """
-        if self.centers is None or len(descriptors) == 0:
-            return []
-        hits = []
-        for sid, score in self.vlads.search(vlad(descriptors, self.centers), k):
-            record = self._records.get(sid)
-            if record is not None:
-                hits.append({"id": sid, "score": score, "metadata": record["metadata"]})
-        return hits
-
-    def close(self, timeout: float | None = 30.0) -> None:
-        """Let a running index rebuild finish (the files are durable either way)."""
-        self.vlads.wait(timeout)

@@ -1,0 +1,244 @@
+"""The submap store interface and what every store shares: records, the dictionary, the VLAD index.
+
+A store keeps, per submap id, a record (id, metadata, sizes, when), the point
+descriptors (K, D) and keypoints (K, 3) it was described with, and one VLAD vector
+(C * D) over a C-word dictionary. Searches run on an in-memory FAISS index of the
+VLADs (:class:`~lcd.server.submaps.index.VladIndex`); the persistent copy is the
+subclass's: :class:`~lcd.server.submaps.folder.FolderStore` (files in a data folder,
+one process) or :class:`~lcd.server.submaps.postgres.PostgresStore` (a PostgreSQL
+table that many replicas share).
+
+Dictionary rule (deterministic and explicit): a bundle that ships a ``vocabulary``
+gives the dictionary; otherwise it is fitted ONCE, by FAISS k-means (seed
+``settings.seed``), on the point descriptors of the first submap added to an empty
+store, which must therefore have at least C descriptors. It is stored before that
+submap and never changes afterwards (deleting every submap keeps it), so stored VLADs
+and queries always share it. A store is tied to the model that wrote it: opening it
+with another model fails (:class:`StoreError`).
+
+Thread safety: the service serialises its own writers (``add``, ``remove``); ``search``,
+``list``, ``get`` and ``arrays`` may run at any time, from any thread.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import threading
+import time
+from typing import Any, Iterator
+
+import numpy as np
+
+from lcd.errors import InvalidInput, NotFound
+from lcd.vlad import fit_dictionary as train_dictionary, vlad
+
+from .index import MIN_IVF_THRESHOLD, VladIndex, index_confs
+
+FORMAT = "lcd-submaps/1"
+ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+MAX_METADATA_BYTES = 64 * 1024
+
+
+class StoreError(RuntimeError):
+    """A store this service cannot open (another model wrote it, bad files, an unreachable database)."""
+
+
+def check_id(submap_id: Any) -> str:
+    """A submap id is 1-128 characters of [A-Za-z0-9._-], starting with a letter or digit."""
+    if not isinstance(submap_id, str) or not ID_PATTERN.fullmatch(submap_id):
+        raise InvalidInput(f"submap id must be 1-128 characters of letters, digits, '.', '_' or '-', starting with a letter or digit; got {submap_id!r}")
+    return submap_id
+
+
+class SubmapStore:
+    """Submaps searchable by VLAD inner product; subclasses keep the persistent copy.
+
+    Args:
+        descriptor_dim: D of the served model.
+        model_id: identifies the served model ({"model": name, "point_encoder_sha256": ...}).
+        clusters: dictionary size C (the vocabulary's rows when one is given).
+        seed: k-means, PCA and IVF seed.
+        vocabulary: (C, D) float32 VLAD dictionary that ships with the model (``model.json``
+            ``vocabulary``); None: fitted on the first submap of an empty store.
+        ivf_threshold, pca_dim, nprobe, pca_train: the index settings (``index_confs["default"]``).
+        background_rebuilds: build a new index kind off the caller's thread (False in some tests).
+
+    Subclasses implement ``add``, ``remove``, ``arrays`` and ``_read_vlads`` (the full VLADs of
+    some ids, for an IVF rebuild), and fill the shared state with :meth:`_put` / :meth:`_drop`.
+    """
+
+    kind = "abstract"
+
+    def __init__(
+        self,
+        descriptor_dim: int,
+        model_id: dict[str, str],
+        clusters: int = 64,
+        seed: int = 0,
+        *,
+        vocabulary: np.ndarray | None = None,
+        ivf_threshold: int | None = None,
+        pca_dim: int | None = None,
+        nprobe: int | None = None,
+        pca_train: int | None = None,
+        background_rebuilds: bool = True,
+    ):
+        self.dim = descriptor_dim
+        self.seed = seed
+        self.model_id = model_id
+        self.vocabulary_given = vocabulary is not None
+        if vocabulary is not None:
+            vocabulary = np.ascontiguousarray(vocabulary, np.float32)
+            if vocabulary.ndim != 2 or vocabulary.shape[1] != descriptor_dim:
+                raise StoreError(f"the vocabulary must be (C, {descriptor_dim}), got {vocabulary.shape}")
+            clusters = len(vocabulary)
+        self.clusters = clusters
+        self.centers: np.ndarray | None = vocabulary
+        given = {"ivf_threshold": ivf_threshold, "pca_dim": pca_dim, "nprobe": nprobe, "pca_train": pca_train}
+        self.index_conf = {**index_confs["default"], **{k: int(v) for k, v in given.items() if v is not None}}
+        minima = {"ivf_threshold": MIN_IVF_THRESHOLD, "pca_dim": 1, "nprobe": 1, "pca_train": 2}
+        bad = {k: self.index_conf[k] for k, m in minima.items() if self.index_conf[k] < m}
+        if bad:
+            raise ValueError(f"submap index settings {bad} too small; minima: {minima}")
+        self._lock = threading.RLock()
+        self._records: dict[str, dict] = {}
+        self._versions: dict[str, int] = {}  # the stored version each record was read at
+        self.vlads = VladIndex(self.vlad_dim, self.index_conf, seed, self._read_vlads, background_rebuilds)
+
+    # -- what every store answers ------------------------------------------------------
+    @property
+    def vlad_dim(self) -> int:
+        """Size C * D of one VLAD vector."""
+        return self.clusters * self.dim
+
+    @property
+    def index(self):
+        return self.vlads.index
+
+    @property
+    def index_info(self) -> dict:
+        """Which index is in use: {"kind": "flat"|"ivf", "size", "dim", "threshold", "rebuilding"[, "reduced_dim", "nlist", "nprobe", "trained_on"]}."""
+        return self.vlads.info
+
+    def expected_meta(self) -> dict:
+        """What identifies the store's contents: format, model, sizes and the vocabulary's hash."""
+        meta = {"format": FORMAT, **self.model_id, "descriptor_dim": self.dim, "clusters": self.clusters}
+        if self.vocabulary_given:
+            meta["vocabulary_sha256"] = hashlib.sha256(self.centers.tobytes()).hexdigest()
+        return meta
+
+    def check_meta(self, stored: dict, where: str) -> None:
+        """StoreError unless ``stored`` (the store's own meta) matches the served model's."""
+        diff = {k: (stored.get(k), v) for k, v in self.expected_meta().items() if stored.get(k) != v}
+        if diff:
+            raise StoreError(
+                f"{where} holds submaps of another model, vocabulary or layout ({diff}: stored vs served); "
+                "use another store (its VLADs cannot be compared with this model's)"
+            )
+
+    def __len__(self) -> int:
+        return len(self._records)
+
+    def __contains__(self, submap_id: object) -> bool:
+        return submap_id in self._records
+
+    def get(self, submap_id: str) -> dict:
+        """The record of a submap. Raises NotFound."""
+        with self._lock:
+            record = self._records.get(submap_id) if isinstance(submap_id, str) else None
+        if record is None:
+            raise NotFound(f"no submap with id {submap_id!r}")
+        return record
+
+    def list(self) -> list[dict]:
+        """All records, sorted by id."""
+        with self._lock:
+            return [self._records[k] for k in sorted(self._records)]
+
+    def search(self, descriptors: np.ndarray, k: int) -> list[dict]:
+        """Submaps nearest to the VLAD of ``descriptors`` (Q, D), best first.
+
+        Returns [{"id", "score", "metadata"}] with at most ``k`` entries (none when the
+        store is empty). score: inner product of the two VLADs, in [-1, 1] (exact with the
+        flat index; with the IVF index, that of their PCA projections).
+        """
+        if self.centers is None or len(descriptors) == 0:
+            return []
+        hits = []
+        for sid, score in self.vlads.search(vlad(descriptors, self.centers), k):
+            record = self._records.get(sid)
+            if record is not None:
+                hits.append({"id": sid, "score": score, "metadata": record["metadata"]})
+        return hits
+
+    def close(self, timeout: float | None = 30.0) -> None:
+        """Let a running index rebuild finish (the stored copy is durable either way)."""
+        self.vlads.wait(timeout)
+
+    # -- what the subclasses do --------------------------------------------------------
+    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None) -> dict:
+        """Store (or replace) a submap and index its VLAD; returns the record once the write is durable.
+
+        Args:
+            descriptors: (K, D) float32 point descriptors, K >= 1 (>= C for the first submap
+                of a store without a vocabulary).
+            keypoints: (K, 3) float32 where they were computed.
+            metadata: JSON object, stored as given.
+        Returns:
+            the stored record: id, metadata, num_points, num_descriptors, created, ...
+        """
+        raise NotImplementedError
+
+    def remove(self, submap_id: str) -> None:
+        """Delete a submap (stored copy and index entry). Raises NotFound."""
+        raise NotImplementedError
+
+    def arrays(self, submap_id: str) -> tuple[np.ndarray, np.ndarray]:
+        """Stored descriptors (K, D) float32 and keypoints (K, 3) float32 of a submap (read from the
+        stored copy: they are not kept in memory). Raises NotFound."""
+        raise NotImplementedError
+
+    def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
+        raise NotImplementedError
+
+    # -- shared steps ------------------------------------------------------------------
+    def _check_descriptors(self, submap_id: str, descriptors: np.ndarray) -> None:
+        check_id(submap_id)
+        if descriptors.ndim != 2 or descriptors.shape[1] != self.dim or len(descriptors) == 0:
+            raise InvalidInput(f"submap {submap_id!r}: expected (K >= 1, {self.dim}) descriptors, got {descriptors.shape}")
+
+    def _fit_dictionary(self, submap_id: str, descriptors: np.ndarray) -> np.ndarray:
+        """The dictionary fitted on the first submap's descriptors (at least C of them)."""
+        if len(descriptors) < self.clusters:
+            raise InvalidInput(
+                f"submap {submap_id!r} has {len(descriptors)} descriptors; the first submap of a store fits the "
+                f"{self.clusters}-word VLAD dictionary and needs at least {self.clusters} (a larger cloud, or a smaller voxel size)"
+            )
+        return train_dictionary(descriptors, self.clusters, self.seed)
+
+    def _record(self, submap_id: str, metadata: dict, num_points: int, num_descriptors: int, extra: dict | None) -> dict:
+        return {
+            "id": submap_id,
+            "metadata": metadata,
+            "num_points": int(num_points),
+            "num_descriptors": int(num_descriptors),
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            **(extra or {}),
+        }
+
+    def _put(self, record: dict, vector: np.ndarray, version: int = 0) -> bool:
+        """Record and index a stored submap; a version not newer than the one held is ignored (False)."""
+        sid = record["id"]
+        with self._lock:
+            if sid in self._versions and self._versions[sid] >= version:
+                return False
+            self._records[sid], self._versions[sid] = record, version
+            self.vlads.put(sid, vector)
+        return True
+
+    def _drop(self, submap_id: str) -> None:
+        with self._lock:
+            self._records.pop(submap_id, None)
+            self._versions.pop(submap_id, None)
+            self.vlads.delete(submap_id)
