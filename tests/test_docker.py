@@ -102,6 +102,23 @@ class TestDockerfile:
         copied = {line.split()[1] for line in DOCKERFILE.read_text().splitlines() if line.startswith("COPY ") and "--from" not in line}
         assert folders <= copied, folders - copied
 
+    def test_every_python_package_is_listed(self):
+        """A non-editable install (the image) gets only the listed packages: every folder with an
+        __init__.py under a mapped folder must be one of them."""
+        import tomllib
+
+        conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+        listed = set(conf["packages"])
+        for name, folder in conf["package-dir"].items():
+            for init in (ROOT / folder).rglob("__init__.py"):
+                sub = init.parent.relative_to(ROOT / folder).parts
+                if "__pycache__" in sub:
+                    continue
+                dotted = ".".join((name, *sub))
+                owner = max((n for n, f in conf["package-dir"].items() if (init.parent.as_posix() + "/").startswith((ROOT / f).as_posix() + "/")), key=len)
+                if owner == name:
+                    assert dotted in listed, f"{dotted} ({init.parent.relative_to(ROOT)}) is not in [tool.setuptools] packages"
+
     def test_multi_stage(self, stages):
         assert len(stages) >= 2
         assert re.search(r"\bAS\s+builder\b", stages[0][0][1], re.I)
