@@ -22,7 +22,10 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import numpy as np
 
 FORMAT = "lcd-onnx/1"
 GRAPHS = ("patch_encoder", "patch_decoder", "point_encoder", "point_decoder")

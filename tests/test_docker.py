@@ -148,7 +148,7 @@ class TestDockerfile:
         assert users, "the runtime stage has no USER"
         assert users[-1].split(":")[0] not in ("root", "0")
         runs = " ".join(args for ins, args in runtime if ins == "RUN")
-        assert f"useradd" in runs and users[-1].split(":")[0] in runs
+        assert "useradd" in runs and users[-1].split(":")[0] in runs
         # USER comes before CMD, so the service never runs as root
         order = [ins for ins, _ in runtime]
         assert order.index("USER") < order.index("CMD")

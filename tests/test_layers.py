@@ -24,6 +24,10 @@ FORBIDDEN = {
     "lcd.server": ("lcd.training", "lcd.evaluation", "lcd.client", "torch"),
     "lcd.client": ("lcd.server", "lcd.training", "lcd.evaluation", "torch", "onnxruntime", "fastapi", "cv2", "faiss", "scipy"),
 }
+# named exceptions: (file, module) -> why
+ALLOWED = {
+    ("training/cli.py", "lcd.server.settings"): "lcd export triton writes the service's own batching numbers (one settings object)",
+}
 
 
 def imports(path: Path, package: str) -> set[str]:
@@ -56,6 +60,8 @@ def test_layer_rules(layer):
         if package != layer:
             continue
         for name in imports(path, pkg):
+            if (path.relative_to(ROOT).as_posix(), name) in ALLOWED:
+                continue
             if any(name == f or name.startswith(f + ".") for f in FORBIDDEN[layer]):
                 broken.append(f"{path.relative_to(ROOT)} imports {name}")
     assert not broken, "\n".join(broken)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
 
 def _dataset(commands) -> None:
@@ -77,21 +78,72 @@ def _run_train(args: argparse.Namespace) -> None:
 
 
 def _export(commands) -> None:
-    p = commands.add("export", help="export a checkpoint to four ONNX graphs + model.json")
+    p = commands.add(
+        "export",
+        help="export a checkpoint to four ONNX graphs + model.json; `lcd export triton`: a Triton model repository of a bundle",
+        description="lcd export --checkpoint CKPT --out BUNDLE writes an LCD bundle; "
+        "lcd export triton --model BUNDLE --out DIR writes a Triton model repository of one.",
+    )
     p.add_argument("--checkpoint", type=Path, default=None, help='{"patchnet", "pointnet"} .pth (ours or official)')
-    p.add_argument("--out", required=True, type=Path)
+    # required for the bundle export, checked in _run_export: `lcd export triton` brings its own --out
+    p.add_argument("--out", type=Path, default=None, help="bundle folder to write (required)")
     p.add_argument("--name", default=None, help="model name in model.json (default: the --out folder name)")
     p.add_argument("--opset", type=int, default=17)
     p.add_argument("--untrained", action="store_true", help="export a seeded random-weight placeholder instead")
     p.add_argument("--dim", type=int, default=256, help="descriptor size for --untrained")
     p.add_argument("--seed", type=int, default=0, help="torch.manual_seed for --untrained")
-    p.set_defaults(func=_run_export)
+    p.set_defaults(func=functools.partial(_run_export, parser=p))
+    sub = p.add_subparsers(dest="export_command", title="other exports", metavar="{triton}")
+    t = sub.add_parser("triton", help="a Triton model repository (config.pbtxt + 1/model.onnx per graph) of a bundle",
+                       description="Batching numbers come from lcd serve's settings (LCD_* environment); flags override them.")
+    t.add_argument("--model", type=Path, required=True, help="bundle folder (model.json + four graphs)")
+    t.add_argument("--out", type=Path, required=True, help="repository folder to write")
+    t.add_argument("--max-batch-size", type=int, default=None, help="rows per batch of every graph (default: LCD_MAX_BATCH_SIZE(S))")
+    t.add_argument("--instances", type=int, default=None, help="model instances per graph (default: LCD_INFERENCE_WORKERS)")
+    t.add_argument("--kind", choices=["cpu", "gpu"], default="cpu", help="instance_group kind")
+    t.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    t.set_defaults(func=_run_export_triton)
 
 
-def _run_export(args: argparse.Namespace) -> None:
+def _run_export(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> None:
+    if args.out is None:
+        message = "the following arguments are required: --out"
+        if parser is None:
+            raise SystemExit(f"lcd export: error: {message}")
+        parser.error(message)
     from lcd.training import export
 
     export.main(args)
+
+
+def _service_settings():
+    """``lcd.server.settings.Settings()``: the LCD_* environment over the defaults.
+
+    The one import of the server layer from lcd.training (allowed by name in tests/test_layers.py):
+    the Triton numbers are the service's, from its one settings object. The ``train`` extra
+    installs the ``server`` extra, so the module is there whenever this command can run.
+    """
+    try:
+        from lcd.server.settings import Settings
+    except ImportError as exc:
+        raise SystemExit(f"lcd export triton: needs the service's settings (pip install 'lcd-service[server]'): {exc}") from None
+    try:
+        return Settings()
+    except ValueError as exc:  # pydantic ValidationError: a bad LCD_* value
+        raise SystemExit(f"lcd export triton: invalid settings: {exc}") from None
+
+
+def _run_export_triton(args: argparse.Namespace) -> None:
+    from lcd.training.triton import TritonConf, TritonExportError, write_repository
+
+    if args.checkpoint is not None or args.untrained:
+        raise SystemExit("lcd export triton: --checkpoint/--untrained belong to `lcd export`; triton takes --model BUNDLE")
+    try:
+        conf = TritonConf.from_settings(_service_settings(), max_batch_size=args.max_batch_size, instances=args.instances, kind=args.kind)
+        out = write_repository(args.model, args.out, conf, overwrite=args.overwrite)
+    except TritonExportError as exc:
+        raise SystemExit(f"lcd export triton: {exc}") from None
+    print(f"wrote {out} (models: patch_encoder, patch_decoder, point_encoder, point_decoder); serve: tritonserver --model-repository={out}")
 
 
 def _quantize(commands) -> None:
@@ -134,6 +186,6 @@ def _run_bench_train_step(args: argparse.Namespace) -> None:
 
 
 def register(commands) -> None:
-    """The training subsystem's commands: dataset, train, export, quantize, bench train-step."""
+    """The training subsystem's commands: dataset, train, export (and export triton), quantize, bench train-step."""
     for add in (_dataset, _train, _export, _quantize, _bench):
         add(commands)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lcd.evaluation.common import DEFAULT_BASELINE, EvalError, load_encoders, format_table, subsample_curve, write_json
+from lcd.evaluation.common import DEFAULT_BASELINE, load_encoders, format_table, subsample_curve, write_json
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ import pytest
 
 from lcd.cli import main as cli_main
 from lcd.depth import plan_depth_patches, sample_sparse
-from lcd.bundle import load_bundle
 from lcd.evaluation.depth import LcdDepth, evaluate_depth, oracle_clouds, plot_depth, table
 from lcd.evaluation.common import DEFAULT_BASELINE, EvalError
 

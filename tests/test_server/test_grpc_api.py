@@ -9,7 +9,6 @@ a throw-away server for SIGTERM draining (cancellation: test_limits.py); in-proc
 from __future__ import annotations
 
 import asyncio
-import json
 import signal
 import socket
 

@@ -13,7 +13,6 @@ import json
 
 import cv2
 import grpc
-import httpx
 import numpy as np
 import pytest
 
