@@ -57,10 +57,14 @@ def _eval_registration(esub: argparse._SubParsersAction) -> None:
 def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
     """``lcd eval place-recognition`` (lcd.evaluation.place)."""
     p = esub.add_parser("place-recognition", help="2D-3D place recognition: query images vs fused 3D submaps (VLAD + FAISS), recall@N")
-    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--scan", required=True, type=Path, nargs="+", help="scan folders (3DMatch, Redwood or TUM layout): all their submaps in one database")
     p.add_argument("--model", required=True, type=Path, help="model bundle folder")
     p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for place_recognition.json and place_recognition.png")
-    p.add_argument("--frames", default=None, help="frame range, e.g. 0:300 (python slice)")
+    p.add_argument("--frames", default=None, nargs="+", help="frame range for every scan (e.g. 0:300), or one per scan ('all': every frame)")
+    p.add_argument("--dictionary", choices=["auto", "bundle", "first-submap"], default=None, help="VLAD dictionary (default auto: the bundle's vocabulary, else fitted on the first submap)")
+    p.add_argument("--no-power-norm", dest="power_norm", action="store_const", const=False, default=None, help="VLAD without the signed square root")
+    p.add_argument("--no-intra-norm", dest="intra_norm", action="store_const", const=False, default=None, help="VLAD without per-word normalisation")
+    p.add_argument("--no-oracle", dest="oracle", action="store_const", const=False, default=None, help="skip the oracle ranking (the queries' own 3D patches)")
     p.add_argument("--submap-frames", dest="submap_frames", type=int, default=None, help="consecutive frames per submap (default 100)")
     p.add_argument("--submap-stride", dest="submap_stride", type=int, default=None, help="frames between submap starts (default 50: each frame in two submaps)")
     p.add_argument("--query-every", dest="query_every", type=int, default=None, help="every N-th frame is a held-out query (default 10)")

@@ -32,12 +32,14 @@ def assign(descriptors: np.ndarray, centers: np.ndarray) -> np.ndarray:
     return np.argmin(d, axis=1).astype(np.int64)
 
 
-def vlad(descriptors: np.ndarray, centers: np.ndarray) -> np.ndarray:
+def vlad(descriptors: np.ndarray, centers: np.ndarray, power: bool = True, intra: bool = True) -> np.ndarray:
     """VLAD vector of one descriptor set.
 
     Args:
         descriptors: (K, D) float32, K >= 1.
         centers: (C, D) float32 dictionary.
+        power: signed square root of the residual sums (the service's choice).
+        intra: L2 normalisation of each word's block (the service's choice).
 
     Returns:
         (C * D,) float32, unit L2 norm (word blocks in centre order); words no
@@ -49,9 +51,11 @@ def vlad(descriptors: np.ndarray, centers: np.ndarray) -> np.ndarray:
     words = assign(x, c)
     v = np.zeros_like(c, dtype=np.float64)
     np.add.at(v, words, x.astype(np.float64) - c[words].astype(np.float64))
-    v = np.sign(v) * np.sqrt(np.abs(v))
-    norms = np.linalg.norm(v, axis=1, keepdims=True)
-    v = np.divide(v, norms, out=np.zeros_like(v), where=norms > 0)
+    if power:
+        v = np.sign(v) * np.sqrt(np.abs(v))
+    if intra:
+        norms = np.linalg.norm(v, axis=1, keepdims=True)
+        v = np.divide(v, norms, out=np.zeros_like(v), where=norms > 0)
     v = v.reshape(-1)
     total = np.linalg.norm(v)
     if total > 0:

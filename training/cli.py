@@ -93,7 +93,7 @@ def _export(commands) -> None:
     p.add_argument("--dim", type=int, default=256, help="descriptor size for --untrained")
     p.add_argument("--seed", type=int, default=0, help="torch.manual_seed for --untrained")
     p.set_defaults(func=functools.partial(_run_export, parser=p))
-    sub = p.add_subparsers(dest="export_command", title="other exports", metavar="{triton}")
+    sub = p.add_subparsers(dest="export_command", title="other exports", metavar="{triton,vocabulary}")
     t = sub.add_parser("triton", help="a Triton model repository (config.pbtxt + 1/model.onnx per graph) of a bundle",
                        description="Batching numbers come from lcd serve's settings (LCD_* environment); flags override them.")
     t.add_argument("--model", type=Path, required=True, help="bundle folder (model.json + four graphs)")
@@ -103,6 +103,16 @@ def _export(commands) -> None:
     t.add_argument("--kind", choices=["cpu", "gpu"], default="cpu", help="instance_group kind")
     t.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     t.set_defaults(func=_run_export_triton)
+    v = sub.add_parser("vocabulary", help="fit the VLAD vocabulary of a bundle on training pairs (both domains) and ship it in the bundle",
+                       description="Writes BUNDLE/vocabulary.npy and lists it (sha256, words, domains, seed, data) in BUNDLE/model.json.")
+    v.add_argument("--model", type=Path, required=True, help="bundle folder to add the vocabulary to")
+    v.add_argument("--data", type=Path, nargs="+", required=True, help="training h5 pair files (official LCD format)")
+    v.add_argument("--words", type=int, default=64, help="dictionary size C")
+    v.add_argument("--domains", choices=["both", "points", "images"], default="both", help="descriptors fitted on: 2D + 3D, or one domain")
+    v.add_argument("--rows", type=int, default=4096, help="pairs drawn (seeded) from the files")
+    v.add_argument("--seed", type=int, default=0, help="the draw and the k-means seed")
+    v.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    v.set_defaults(func=_run_export_vocabulary)
 
 
 def _run_export(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> None:
@@ -144,6 +154,19 @@ def _run_export_triton(args: argparse.Namespace) -> None:
     except TritonExportError as exc:
         raise SystemExit(f"lcd export triton: {exc}") from None
     print(f"wrote {out} (models: patch_encoder, patch_decoder, point_encoder, point_decoder); serve: tritonserver --model-repository={out}")
+
+
+def _run_export_vocabulary(args: argparse.Namespace) -> None:
+    from lcd.training.vocabulary import VocabularyError, fit_vocabulary, write_vocabulary
+
+    if args.checkpoint is not None or args.untrained:
+        raise SystemExit("lcd export vocabulary: --checkpoint/--untrained belong to `lcd export`; vocabulary takes --model BUNDLE")
+    try:
+        centers, info = fit_vocabulary(args.model, args.data, args.words, args.domains, args.rows, args.seed, args.threads)
+        path = write_vocabulary(args.model, centers, info)
+    except VocabularyError as exc:
+        raise SystemExit(f"lcd export vocabulary: {exc}") from None
+    print(f"wrote {path}: {info['words']} words fitted on {info['descriptors']} descriptors ({info['domains']}) of {info['rows']} pairs; listed in {args.model / 'model.json'}")
 
 
 def _quantize(commands) -> None:

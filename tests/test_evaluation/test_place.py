@@ -14,6 +14,8 @@ from lcd.evaluation.matching import colour_histograms
 from lcd.evaluation.place import (
     add_noise,
     chance_recall,
+    describe_scans,
+    score,
     evaluate_place_recognition,
     frame_cloud,
     plot_recall,
@@ -173,7 +175,7 @@ class TestEvaluatePlaceRecognition:
     def test_table_and_plot(self, result, tmp_path):
         text = table(result)
         assert "recall@1" in text and "chance (random ranking)" in text and "noisy queries (sigma 0.1)" in text
-        assert text.splitlines()[2].split()[-1] == "-"  # recall@25 above the 4 submaps
+        assert text.splitlines()[2].split()[-2] == "-"  # recall@25 above the 4 submaps; then the right-scan share
         assert plot_recall(result, tmp_path / "pr.png").read_bytes()[:8] == PNG
 
     def test_exception(self, synthetic_scan):
@@ -192,7 +194,7 @@ class TestCli:
                   "--submap-frames", "6", "--submap-stride", "6", "--query-every", "4", "--query-offset", "2", "--voxel-size", "0.3",
                   "--max-keypoints", "16", "--clusters", "8", "--grid-step", "64", "--patch-size", "32", "--quiet"])  # fmt: skip
         r = json.loads((out / "place_recognition.json").read_text())
-        assert r["frames"] == "0:12" and r["num_submaps"] == 2 and r["queries"]["frames"] == [2, 6, 10]
+        assert r["frames"] == ["0:12"] and r["num_submaps"] == 2 and r["queries"]["frames"] == [2, 6, 10]
         assert r["model_name"] == "lcd-d256-untrained" and r["conf"]["max_keypoints"] == 16 and r["index"]["dim"] == 8 * 256
         assert all(0.0 <= v <= 1.0 for v in r["recall"]["clean"] + r["recall"]["noisy"]) and len(r["ns"]) == 2
         assert (out / "place_recognition.png").read_bytes()[:8] == PNG
@@ -200,3 +202,60 @@ class TestCli:
     def test_bad_scan(self, tmp_path):
         with pytest.raises(SystemExit, match="lcd eval place-recognition: "):
             cli_main(["eval", "place-recognition", "--scan", str(tmp_path / "missing"), "--model", str(DEFAULT_BASELINE), "--out", str(tmp_path)])
+
+
+@pytest.fixture(scope="module")
+def second_scan(tmp_path_factory):
+    """Another synthetic room (seed 7): other boxes, other textures."""
+    from lcd.synthetic import make_scene, write_scene
+
+    return write_scene(make_scene(seed=7), tmp_path_factory.mktemp("scans") / "other-room", layout="redwood")
+
+
+@pytest.fixture(scope="module")
+def two_rooms(synthetic_scan, second_scan):
+    return evaluate_place_recognition([synthetic_scan, second_scan], encoders=HistogramEncoders(), **TINY)
+
+
+class TestSeveralScans:
+    """Two rooms in one database: hits only in the query's own room, the right-room share, per-room rows, the oracle."""
+
+    def test_protocol(self, two_rooms, synthetic_scan, second_scan):
+        r = two_rooms
+        assert r["scans"] == [str(synthetic_scan), str(second_scan)] and r["scan"] is None and r["num_submaps"] == 8
+        assert [s["id"] for s in r["submaps"]][:2] == ["synthetic-room/submap-000000", "synthetic-room/submap-000004"]
+        assert {s["scan"] for s in r["submaps"]} == {"synthetic-room", "other-room"}
+        q = r["queries"]
+        assert q["frames"] == [2, 6, 10, 14, 18] * 2 and q["scans"] == [0] * 5 + [1] * 5
+        assert set(r["recall"]) == {"clean", "noisy", "oracle", "chance"} and r["dictionary"]["source"] == "fitted on the first submap"
+        assert [row["submaps"] for row in r["per_scan"]] == [4, 4] and r["right_scan"]["chance"] == 0.5
+
+    def test_colour_histograms_tell_the_rooms_apart(self, two_rooms):
+        """Two differently textured rooms: colour histograms (both domains) find the right room far above chance (0.5)."""
+        assert two_rooms["right_scan"]["clean"] >= 0.8 and two_rooms["right_scan"]["oracle"] >= 0.8
+        assert two_rooms["recall"]["clean"][0] > two_rooms["recall"]["chance"][0]
+
+    def test_perfect_descriptors_find_the_right_submap(self, synthetic_scan, second_scan):
+        """Descriptors that identify a submap exactly (here: the oracle's own 3D patches of a frame that IS in
+        one submap) rank that submap first."""
+        d = describe_scans([synthetic_scan, second_scan], HistogramEncoders(), conf=TINY)
+        centers = np.random.default_rng(0).standard_normal((8, d.submap_desc[0].shape[1])).astype(np.float32)
+        d.query_desc = {"clean": [d.submap_desc[s] for s in range(len(d.submap_desc))]}  # every submap's own descriptors as a query
+        d.query_scan, d.positives = d.submap_scan.copy(), np.eye(len(d.submap_desc), dtype=bool)
+        out = score(d, centers, max_n=8)
+        assert out["recall"]["clean"][0] == 1.0 and out["right_scan"]["clean"] == 1.0
+
+    def test_table_rows_and_plot(self, two_rooms, tmp_path):
+        text = table(two_rooms)
+        assert "oracle (the query's own 3D patches)" in text and "right scan" in text and "other-room" in text
+        assert plot_recall(two_rooms, tmp_path / "pr.png").read_bytes()[:8] == PNG
+
+    def test_frames_per_scan_and_dictionaries(self, synthetic_scan, second_scan, bundle_dir):
+        with pytest.raises(EvalError, match="one per scan"):
+            evaluate_place_recognition([synthetic_scan, second_scan], encoders=HistogramEncoders(), frames=["0:10", "0:10", "0:10"], **TINY)
+        with pytest.raises(EvalError, match="no vocabulary"):
+            evaluate_place_recognition([synthetic_scan], model=bundle_dir, dictionary="bundle", **TINY)
+        r = evaluate_place_recognition([synthetic_scan, second_scan], encoders=HistogramEncoders(), frames=["0:12", None],
+                                       centers=np.eye(8, 64, dtype=np.float32), power_norm=False, intra_norm=False, oracle=False, **TINY)  # fmt: skip
+        assert r["dictionary"] == {"source": "given", "words": 8, "power_norm": False, "intra_norm": False} and "oracle" not in r["recall"]
+        assert r["frames"] == ["0:12", None] and max(f for f, s in zip(r["queries"]["frames"], r["queries"]["scans"]) if s == 0) < 12
