@@ -72,6 +72,7 @@ _official = {
     "mining_switch_step": 0,  # ... from this step on (a curriculum: batch-all first, then hardest)
     "bf16": False,  # bf16 autocast of the forward pass (CPU or CUDA)
     "channels_last": False,  # NHWC memory format for the 2D network
+    "init": None,  # a checkpoint (.pth) to start from: its weights, a fresh optimizer (lcd train --init)
 }
 
 confs: dict[str, dict[str, Any]] = {
@@ -440,8 +441,15 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
         best, history, wall, curve = state["best"], state["history"], state["wall_time_s"], state["curve"]
         _set_rng_state(state["rng"])
         log(f"resumed from {out / STATE}: step {step}, epoch {epoch}, batch {skip}")
-    elif resume:
+    elif resume and not conf.get("init"):
         log(f"--resume: no {out / STATE} yet, starting fresh")
+    if conf.get("init") and not (resume and (out / STATE).is_file()):
+        # warm start: another run's weights, a fresh optimizer and step count (the run's conf records where from)
+        p, q, d = load_official(conf["init"])
+        if d != conf["descriptor_dim"]:
+            raise ValueError(f"--init {conf['init']}: D={d}, this run asks for descriptor_dim={conf['descriptor_dim']}")
+        patchnet.load_state_dict(p.state_dict()), pointnet.load_state_dict(q.state_dict())
+        log(f"initialised from {conf['init']}")
     patchnet.to(device), pointnet.to(device)
     if device.type == "cuda":  # Adam/SGD moments loaded on the CPU follow the parameters
         optimizer.load_state_dict(optimizer.state_dict())
@@ -595,7 +603,7 @@ def main(args: argparse.Namespace) -> None:
         workers=args.workers,
         val_data=args.val_data or None,
         epochs=args.epochs,
-        overrides=parse_overrides(args.set),
+        overrides={**parse_overrides(args.set), **({"init": str(args.init)} if getattr(args, "init", None) else {})},
         device=getattr(args, "device", "cpu"),
     )
     if int(os.environ.get("RANK", "0")) == 0:

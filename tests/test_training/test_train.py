@@ -130,6 +130,19 @@ class TestResolveConf:
         state = torch.load(tmp_path / "d" / "last.state.pth", weights_only=False)
         assert state["optimizer"]["param_groups"][0]["lr"] == 1e-4 and state["step"] == 2
 
+    def test_init_starts_from_another_runs_weights(self, tiny_run, pairs, tmp_path):
+        """--init: the first step's weights are the other run's (not a fresh seed's); the step count starts at 0."""
+        out = train("tiny", [pairs], tmp_path / "warm", max_steps=1, overrides={"init": str(tiny_run / "last.pth"), "lr": 0.0, "weight_decay": 0.0, "momentum": 0.0})
+        before, after = torch.load(tiny_run / "last.pth", weights_only=True), torch.load(out / "last.pth", weights_only=True)
+        for net in ("patchnet", "pointnet"):
+            for k, v in before[net].items():
+                if v.dtype.is_floating_point and "running" not in k and "num_batches" not in k:
+                    torch.testing.assert_close(after[net][k], v, msg=f"{net}.{k}")
+        run = json.loads((out / "run.json").read_text())
+        assert run["steps"] == 1 and run["conf"]["init"] == str(tiny_run / "last.pth")
+        with pytest.raises(ValueError, match="D=16"):
+            train("tiny", [pairs], tmp_path / "bad", max_steps=1, overrides={"init": str(tiny_run / "last.pth"), "descriptor_dim": 32})
+
     def test_resume_refuses_another_optimizer(self, pairs, tmp_path):
         train("tiny", [pairs], tmp_path / "r", max_steps=1)
         with pytest.raises(ValueError, match="optimizer=sgd, this run asks for adam"):
