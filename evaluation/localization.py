@@ -9,7 +9,9 @@ Per query frame q (``queries`` frames evenly spaced over the range, finite poses
    ``map_voxel`` (mean xyz and colour per voxel): a coloured cloud in world coordinates.
    3D keypoints: the centroids of ``keypoint_voxel`` voxels of that cloud
    (:func:`lcd.patches.voxel_keypoints`), each with its 0.15 m patch of the map cloud
-   (:class:`lcd.patches.CloudPatcher`, world axes, as in training).
+   (:class:`lcd.patches.CloudPatcher`) cut in the axes the model was trained in
+   (:func:`map_axes`: the map's world axes for a world model; for a camera model, the
+   axes of the map's middle frame's camera, as a client passes that pose as ``axes``).
 2. **Query**: the colour image only. OpenCV SIFT locations (:func:`lcd.localize.detect_keypoints`);
    the query has no depth, so every 2D patch has one footprint: the training footprint
    of the cube at the map's nominal depth (the median depth of the map frames, a
@@ -149,6 +151,20 @@ def build_map(scan: Scan, frame_ids: list[int], conf: dict) -> Map:
     )  # fmt: skip
 
 
+def map_axes(mp: Map, point_axes: str) -> np.ndarray | None:
+    """The patch axes of a map's 3D descriptors: the map's own, or, for a model that cuts its patches in a
+    camera's (or a gravity-aligned camera's) axes, those of the map's middle frame: a map fused from other
+    frames, given to the service with that camera's pose as ``axes``."""
+    if mp.axes is not None or point_axes == "world":
+        return mp.axes
+    from lcd.geometry import estimate_down
+    from lcd.pairs import patch_axes_for
+
+    ref = mp.frames_data[len(mp.frames_data) // 2].pose
+    down = estimate_down(np.stack([f.pose for f in mp.frames_data])) if point_axes == "gravity" else None
+    return patch_axes_for(point_axes, ref, down)
+
+
 def fixed_patch_px(intrinsics, depth: float, radius: float = 0.15) -> int:
     """Side in pixels of the training footprint (the cube of half side radius) of the image centre at depth."""
     c = np.array([[intrinsics.cx, intrinsics.cy]])
@@ -172,7 +188,7 @@ def lcd_method(model: str | Path, conf: dict | None = None, batch: int = 64, thr
         px = fixed_patch_px(query.intrinsics, mp.nominal_depth, spec.radius)
         uv = query_keypoints(query, px, conf["max_keypoints"])
         desc2d, ok = describe_image(enc, spec, query.color, uv, patch_size=px)
-        desc3d, xyz, valid = describe_cloud(enc, spec, mp.cloud, mp.keypoints, axes=mp.axes, patcher=mp.patcher)
+        desc3d, xyz, valid = describe_cloud(enc, spec, mp.cloud, mp.keypoints, axes=map_axes(mp, spec.point_axes), patcher=mp.patcher)
         return Described(uv[ok], desc2d[ok], xyz[valid], desc3d[valid])
 
     method.bundle = enc.bundle

@@ -16,6 +16,7 @@ from lcd.evaluation.localization import (
     evaluate_localization,
     fixed_patch_px,
     localize_query,
+    map_axes,
     map_frames_for,
     oracle_method,
     query_frames,
@@ -175,3 +176,14 @@ class TestCli:
     def test_bad_scan(self, tmp_path):
         with pytest.raises(SystemExit, match="lcd eval localization: "):
             cli_main(["eval", "localization", "--scan", str(tmp_path / "missing"), "--model", str(DEFAULT_BASELINE), "--out", str(tmp_path)])
+
+
+class TestMapAxes:
+    def test_the_models_convention(self, synthetic_scan):
+        """World models keep the map's own axes; camera models cut the map's patches in its middle frame's camera axes."""
+        scan = open_scan(synthetic_scan)
+        mp = build_map(scan, [0, 2, 4, 6, 8], confs["default"])
+        assert map_axes(mp, "world") is None
+        np.testing.assert_allclose(map_axes(mp, "camera"), scan.poses[4][:3, :3])
+        g = map_axes(mp, "gravity")
+        np.testing.assert_allclose(g @ g.T, np.eye(3), atol=1e-9)
