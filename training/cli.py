@@ -171,13 +171,15 @@ def _run_export_vocabulary(args: argparse.Namespace) -> None:
 
 
 def _quantize(commands) -> None:
-    p = commands.add("quantize", help="int8 encoders (static QDQ) of a bundle, calibrated on training pairs")
+    p = commands.add("quantize", help="int8 encoders (static QDQ or QOperator, int8 or uint8 activations) of a bundle, calibrated on training pairs")
     p.add_argument("--model", required=True, type=Path, help="fp32 bundle folder")
     p.add_argument("--calibration", required=True, nargs="+", type=Path, help="official-format h5 pairs (training split)")
     p.add_argument("--out", required=True, type=Path, help="new bundle folder (decoders are referenced, not copied)")
     p.add_argument("--count", type=int, default=512, help="calibration rows per encoder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", default=None, help="model name (default: the --out folder name)")
+    p.add_argument("--activations", nargs="+", choices=["int8", "uint8"], default=["int8"], help="activation type: one, or one per encoder (patch, point)")
+    p.add_argument("--form", nargs="+", choices=["qdq", "qoperator"], default=["qdq"], help="QDQ or QOperator graphs: one, or one per encoder (patch, point)")
     p.set_defaults(func=_run_quantize)
 
 

@@ -1,11 +1,13 @@
-"""int8 encoders: onnxruntime static QDQ quantization of a bundle's two encoders.
+"""int8 encoders: onnxruntime static quantization of a bundle's two encoders.
 
-``lcd quantize --model models/lcd-d256 --calibration train.h5 --out models/lcd-d256-int8``
+``lcd quantize --model models/lcd-d256 --calibration train.h5 --out models/lcd-d256-int8
+[--activations int8|uint8 [per encoder]] [--form qdq|qoperator [per encoder]]``
 
 The two encoders (the graphs the service runs per request) are quantized with
-``onnxruntime.quantization.quantize_static`` in QDQ format: weights int8 per output
-channel, activations int8 with min/max ranges calibrated on training patches
-(never validation ones). Only the heavy ops (Conv, Gemm, MatMul) are quantized; the
+``onnxruntime.quantization.quantize_static``: weights int8 per output channel,
+activations int8 or uint8 with min/max ranges calibrated on training patches (never
+validation ones), in QDQ form (QuantizeLinear/DequantizeLinear around float ops,
+which onnxruntime fuses) or QOperator form (QLinearConv, QLinearMatMul, ...). Only the heavy ops (Conv, Gemm, MatMul) are quantized; the
 final L2 normalisation stays float. The decoders are referenced from the source
 bundle, not copied (``files.*.path`` may be relative, e.g. ``../lcd-d256/x.onnx``),
 so the int8 bundle adds only its encoders to the repository.
@@ -28,6 +30,8 @@ from lcd.bundle import GRAPHS, load_bundle, sha256_file
 
 ENCODERS = {"patch_encoder": "images", "point_encoder": "points"}  # graph -> h5 dataset
 QUANTIZED_OPS = ["Conv", "Gemm", "MatMul"]
+ACTIVATIONS = ("int8", "uint8")
+FORMS = ("qdq", "qoperator")
 
 
 class QuantizeError(ValueError):
@@ -78,11 +82,16 @@ def quantize_bundle(
     count: int = 512,
     seed: int = 0,
     name: str | None = None,
+    activations: str | dict[str, str] = "int8",
+    form: str | dict[str, str] = "qdq",
 ) -> Path:
     """Write an int8-encoder bundle to ``out``; returns ``out``.
 
     model: fp32 bundle folder; calibration: official-format h5 pair files (training
-    split); count: calibration rows per encoder.
+    split); count: calibration rows per encoder; activations: "int8" or "uint8" (the
+    weights are int8 either way); form: "qdq" (QuantizeLinear/DequantizeLinear pairs
+    around float ops) or "qoperator" (QLinearConv, QLinearMatMul, ...). Either may be a
+    dict graph -> choice, so each encoder gets its fastest form.
     """
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
@@ -96,6 +105,13 @@ def quantize_bundle(
     card["name"] = name or out.name
     card["description"] = card.get("description", "") + " Encoders quantized to int8 (static QDQ, onnxruntime)."
     files = card["files"]
+    choices = {}
+    for key, value, allowed in (("activations", activations, ACTIVATIONS), ("form", form, FORMS)):
+        per = value if isinstance(value, dict) else {g: value for g in ENCODERS}
+        bad = {g: v for g, v in per.items() if g not in ENCODERS or v not in allowed}
+        if bad or set(per) != set(ENCODERS):
+            raise QuantizeError(f"{key} must be one of {', '.join(allowed)} for each of {', '.join(ENCODERS)}; got {value!r}")
+        choices[key] = per
     with tempfile.TemporaryDirectory() as tmp:
         for graph, dataset in ENCODERS.items():
             g = src.graphs[graph]
@@ -106,9 +122,9 @@ def quantize_bundle(
                 str(pre),
                 str(target),
                 _Reader(g.input, calibration_batches(calibration, dataset, count, seed=seed)),
-                quant_format=QuantFormat.QDQ,
+                quant_format=QuantFormat.QDQ if choices["form"][graph] == "qdq" else QuantFormat.QOperator,
                 per_channel=True,
-                activation_type=QuantType.QInt8,
+                activation_type=QuantType.QInt8 if choices["activations"][graph] == "int8" else QuantType.QUInt8,
                 weight_type=QuantType.QInt8,
                 calibrate_method=CalibrationMethod.MinMax,
                 op_types_to_quantize=QUANTIZED_OPS,
@@ -121,7 +137,8 @@ def quantize_bundle(
         rel = os.path.relpath(src.graphs[graph].path, out.resolve())
         files[graph] = {**files[graph], "path": rel}
     card["quantization"] = {
-        "method": "onnxruntime quantize_static, QDQ, per-channel int8 weights, int8 activations (MinMax)",
+        "method": "onnxruntime quantize_static, per-channel int8 weights, MinMax-calibrated activations",
+        "encoders": {g: {"form": choices["form"][g], "activations": choices["activations"][g], "weights": "int8"} for g in ENCODERS},
         "ops": QUANTIZED_OPS,
         "calibration": {"files": [Path(p).name for p in calibration], "rows_per_encoder": count, "seed": seed},
         "source": src.name,
@@ -134,5 +151,9 @@ def quantize_bundle(
 
 def main(args) -> None:
     """CLI entry: ``lcd quantize``."""
-    out = quantize_bundle(args.model, args.calibration, args.out, count=args.count, seed=args.seed, name=args.name)
+    def per_graph(values: list[str]) -> str | dict[str, str]:
+        return values[0] if len(values) == 1 else dict(zip(ENCODERS, values))
+
+    out = quantize_bundle(args.model, args.calibration, args.out, count=args.count, seed=args.seed, name=args.name,
+                          activations=per_graph(args.activations), form=per_graph(args.form))  # fmt: skip
     print(f"wrote {out}")

@@ -40,6 +40,24 @@ class TestQuantizeBundle:
             np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-4)
             assert np.mean(np.sum(a * b, axis=1)) > 0.9
 
+    def test_uint8_activations_qoperator_per_encoder(self, synthetic_h5, tmp_path):
+        """uint8 activations in QOperator form for the point encoder, the default for the patch encoder: the graph ops say so."""
+        import onnx
+
+        out = quantize_bundle(DEFAULT_BASELINE, [synthetic_h5], tmp_path / "mixed", count=16, activations={"patch_encoder": "int8", "point_encoder": "uint8"},
+                              form={"patch_encoder": "qdq", "point_encoder": "qoperator"})  # fmt: skip
+        card = json.loads((out / "model.json").read_text())["quantization"]["encoders"]
+        assert card == {"patch_encoder": {"form": "qdq", "activations": "int8", "weights": "int8"}, "point_encoder": {"form": "qoperator", "activations": "uint8", "weights": "int8"}}
+        point_ops = {n.op_type for n in onnx.load(str(out / "point_encoder.int8.onnx")).graph.node}
+        patch_ops = {n.op_type for n in onnx.load(str(out / "patch_encoder.int8.onnx")).graph.node}
+        assert {"QLinearConv", "QLinearMatMul"} & point_ops and "DequantizeLinear" in patch_ops and "QLinearConv" not in patch_ops
+        with h5py.File(synthetic_h5) as h5:
+            points = h5["points"][:16]
+        a, b = load_encoders(DEFAULT_BASELINE).points(points), load_encoders(out).points(points)
+        assert np.mean(np.sum(a * b, axis=1)) > 0.9
+        with pytest.raises(QuantizeError, match="activations must be one of"):
+            quantize_bundle(DEFAULT_BASELINE, [synthetic_h5], tmp_path / "x", activations="int4")
+
     def test_cli(self, synthetic_h5, tmp_path, capsys):
         cli_main(["quantize", "--model", str(DEFAULT_BASELINE), "--calibration", str(synthetic_h5), "--out", str(tmp_path / "m"), "--count", "8"])
         assert "wrote" in capsys.readouterr().out
