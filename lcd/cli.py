@@ -1,7 +1,7 @@
 """The ``lcd`` command line, assembled: each installed subsystem registers its own subcommands.
 
 Subsystems declare themselves as ``lcd.commands`` entry points (``pyproject.toml``):
-``lcd.training.cli`` (dataset, train, export, quantize, bench train-step),
+``lcd.training.cli`` (dataset, train, export [triton, vocabulary], quantize, bench train-step),
 ``lcd.evaluation.cli`` (eval, bench encoders), ``lcd.server.cli`` (serve) and
 ``lcd.client.cli`` (describe, match, submaps, localize, complete-depth). Each
 ``register(commands)`` adds parsers with argparse only and imports its implementation
