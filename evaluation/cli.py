@@ -30,7 +30,7 @@ def _eval(commands) -> None:
     im.add_argument("--threshold", type=float, default=3.0, help="reprojection error (px) of a correct match")
     im.add_argument("--extra-thresholds", type=float, nargs="*", default=[5.0, 10.0], help="also report precision at these errors (px)")
     im.set_defaults(func=_run_eval)
-    for add in (_eval_registration, _eval_place_recognition, _eval_localization, _eval_depth):
+    for add in (_eval_registration, _eval_place_recognition, _eval_place_study, _eval_localization, _eval_depth):
         add(esub)
 
 
@@ -87,6 +87,29 @@ def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_eval)
 
 
+def _eval_place_study(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval place-study`` (lcd.evaluation.place_study)."""
+    p = esub.add_parser("place-study", help="place recognition: dictionaries (2D+3D vs 3D, sizes), VLAD normalisations, grid steps and voxel sizes compared")
+    p.add_argument("--scan", required=True, type=Path, nargs="+", help="scan folders: all their submaps in one database")
+    p.add_argument("--model", required=True, type=Path, help="model bundle folder")
+    p.add_argument("--vocabulary-data", required=True, type=Path, nargs="+", help="training h5 pair files the dictionaries are fitted on")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for place_study.json")
+    p.add_argument("--frames", default=None, nargs="+", help="frame range for every scan, or one per scan ('all': every frame)")
+    p.add_argument("--words", type=int, nargs="+", default=[64, 128], help="dictionary sizes")
+    p.add_argument("--grid-steps", type=int, nargs="+", default=[32], help="query patch grid steps (px)")
+    p.add_argument("--voxel-sizes", type=float, nargs="+", default=[0.15], help="submap keypoint grids (m)")
+    p.add_argument("--rows", type=int, default=4096, help="training pairs the dictionaries are fitted on")
+    p.add_argument("--submap-frames", dest="submap_frames", type=int, default=None)
+    p.add_argument("--submap-stride", dest="submap_stride", type=int, default=None)
+    p.add_argument("--query-every", dest="query_every", type=int, default=None)
+    p.add_argument("--query-offset", dest="query_offset", type=int, default=None)
+    p.add_argument("--no-oracle", action="store_true", help="skip the oracle ranking")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run_eval)
+
+
 def _eval_localization(esub: argparse._SubParsersAction) -> None:
     """``lcd eval localization`` (lcd.evaluation.localization)."""
     p = esub.add_parser("localization", help="camera localization of query images against 3D maps of other frames (PnP + RANSAC)")
@@ -130,6 +153,7 @@ _EVAL_MODULES = {
     "image-matching": "image_matching",
     "registration": "registration",
     "place-recognition": "place",
+    "place-study": "place_study",
     "localization": "localization",
     "depth": "depth",
 }

@@ -158,7 +158,7 @@ def _run_export_triton(args: argparse.Namespace) -> None:
 
 
 def _run_export_vocabulary(args: argparse.Namespace) -> None:
-    from lcd.training.vocabulary import VocabularyError, fit_vocabulary, write_vocabulary
+    from lcd.vocabulary import VocabularyError, fit_vocabulary, write_vocabulary
 
     if args.checkpoint is not None or args.untrained:
         raise SystemExit("lcd export vocabulary: --checkpoint/--untrained belong to `lcd export`; vocabulary takes --model BUNDLE")

@@ -259,3 +259,18 @@ class TestSeveralScans:
                                        centers=np.eye(8, 64, dtype=np.float32), power_norm=False, intra_norm=False, oracle=False, **TINY)  # fmt: skip
         assert r["dictionary"] == {"source": "given", "words": 8, "power_norm": False, "intra_norm": False} and "oracle" not in r["recall"]
         assert r["frames"] == ["0:12", None] and max(f for f, s in zip(r["queries"]["frames"], r["queries"]["scans"]) if s == 0) < 12
+
+
+class TestPlaceStudy:
+    def test_every_dictionary_and_norm_scored_once_described(self, synthetic_scan, second_scan, synthetic_h5, capsys):
+        from lcd.evaluation.place_study import NORMS, run_study, study_table
+
+        conf = {k: v for k, v in TINY.items() if k not in ("grid_step", "voxel_size")}
+        study = run_study([synthetic_scan, second_scan], DEFAULT_BASELINE, None, [synthetic_h5], words=(8,), grid_steps=(48,), voxel_sizes=(0.3,),
+                          rows=40, oracle=False, **conf)  # fmt: skip
+        names = {(r["dictionary"], r["norm"]) for r in study["results"]}
+        assert names == {(d, n) for d in ("train 2D+3D 8", "train 3D 8") for n in NORMS}  # the first submap has < 64 descriptors: no "first submap" row
+        for r in study["results"]:
+            assert 0.0 <= r["right_scan"]["clean"] <= 1.0 and len(r["recall"]["clean"]) == 8 and r["grid_step"] == 48
+        text = study_table(study)
+        assert "train 2D+3D 8" in text and "chance: r@1" in text

@@ -15,7 +15,7 @@ import pytest
 from lcd.bundle import BundleError, load_bundle
 from lcd.cli import main as cli
 from lcd.server.submaps import FolderStore, StoreError
-from lcd.training.vocabulary import VocabularyError, fit_vocabulary, sample_pairs, write_vocabulary
+from lcd.vocabulary import VocabularyError, fit_vocabulary, sample_pairs, write_vocabulary
 from lcd.vlad import fit_dictionary
 
 

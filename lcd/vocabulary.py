@@ -86,7 +86,7 @@ def fit_vocabulary(model, files: Sequence[str | Path], words: int = 64, domains:
     if isinstance(model, (str, Path)):
         from lcd.runtime import Model
 
-        encoders = Model(model, graphs=("patch_encoder", "point_encoder"), threads=threads)
+        encoders = Model(model, graphs=("patch_encoder", "point_encoder"), threads=threads)  # lcd.runtime: the one onnxruntime wrapper
     images, points = sample_pairs(files, rows, seed)
     parts = []
     if domains in ("both", "images"):
