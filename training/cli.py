@@ -6,6 +6,9 @@ import argparse
 import functools
 from pathlib import Path
 
+AXES = ("world", "camera", "gravity")  # lcd.pairs.AXES, not imported here: building the parser stays light (a test checks they agree)
+
+
 def _dataset(commands) -> None:
     p = commands.add("dataset", help="build 2D-3D correspondence datasets from RGB-D scans")
     dsub = p.add_subparsers(dest="dataset_command", required=True)
@@ -17,7 +20,7 @@ def _dataset(commands) -> None:
     b.add_argument("--min-distance", type=float, default=None, help="minimum camera distance between frames i and j (m; default: the preset's, 0.5)")
     b.add_argument("--conf", default="default", choices=["default", "official"], help="sampling preset (lcd.training.build.confs)")
     b.add_argument("--pairing", default=None, choices=["cross-view", "same-frame"], help="2D patch from another frame (cross-view) or the 3D patch's own frame")
-    b.add_argument("--axes", default=None, choices=["world", "camera", "gravity"], help="axes the 3D patches are cut and expressed in")
+    b.add_argument("--axes", default=None, choices=AXES, help="axes the 3D patches are cut and expressed in")
     b.add_argument("--frames", default=None, help="frame range to sample from, e.g. 0:450 (python slice, applies to every scan)")
     b.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     b.set_defaults(func=_run_dataset_build)
@@ -90,6 +93,12 @@ def _export(commands) -> None:
     p.add_argument("--out", type=Path, default=None, help="bundle folder to write (required)")
     p.add_argument("--name", default=None, help="model name in model.json (default: the --out folder name)")
     p.add_argument("--opset", type=int, default=17)
+    p.add_argument(
+        "--point-axes",
+        choices=AXES,
+        default=None,
+        help="axes the checkpoint's 3D patches were cut in (default: its run.json's; 'world' for a bare checkpoint)",
+    )
     p.add_argument("--untrained", action="store_true", help="export a seeded random-weight placeholder instead")
     p.add_argument("--dim", type=int, default=256, help="descriptor size for --untrained")
     p.add_argument("--seed", type=int, default=0, help="torch.manual_seed for --untrained")

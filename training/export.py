@@ -39,6 +39,7 @@ from torch import nn
 import lcd
 from lcd import NUM_POINTS, PATCH_SIZE, RADIUS
 from lcd.bundle import FORMAT, sha256_file
+from lcd.pairs import AXES as POINT_AXES
 from lcd.training.models import POINT_CHANNELS, build, load_official
 
 METADATA_KEY = "lcd_model_json"
@@ -276,15 +277,26 @@ def export(
     out_dir: str | Path,
     name: str | None = None,
     opset: int = 17,
+    point_axes: str | None = None,
 ) -> Path:
     """Export ``checkpoint`` (``{"patchnet", "pointnet"}``, ours or official) to ``out_dir``.
 
     ``run.json`` next to the checkpoint (written by ``lcd train``) supplies the
-    training record and metrics. Returns the ``model.json`` path.
+    training record and metrics. ``point_axes`` ("world", "camera" or "gravity") is
+    the axes the 3D patches were cut in: the run record's by default, "world" for a
+    bare checkpoint. Giving one that contradicts the run record is an error.
+    Returns the ``model.json`` path.
     """
     checkpoint = Path(checkpoint)
     patchnet, pointnet, dim = load_official(checkpoint)
     training, metrics = _run_record(checkpoint)
+    if point_axes is not None:
+        if point_axes not in POINT_AXES:
+            raise ValueError(f"point_axes must be one of {POINT_AXES}, got {point_axes!r}")
+        recorded = training.get("point_axes")
+        if recorded and recorded != point_axes:
+            raise ValueError(f"{checkpoint} was trained on {recorded}-axes patches (its run.json), not {point_axes}")
+        training["point_axes"] = point_axes
     return export_models(
         patchnet,
         pointnet,
@@ -322,7 +334,7 @@ def main(args: argparse.Namespace) -> None:
     elif args.checkpoint is None:
         raise SystemExit("lcd export: give --checkpoint FILE.pth, or --untrained for a placeholder model")
     else:
-        path = export(args.checkpoint, args.out, name=args.name, opset=args.opset)
+        path = export(args.checkpoint, args.out, name=args.name, opset=args.opset, point_axes=getattr(args, "point_axes", None))
     meta = json.loads(path.read_text())
     print(f"wrote {path.parent}: D={meta['descriptor_dim']} trained={meta['trained']} parity_max_abs_diff={meta['parity_max_abs_diff']}")
 

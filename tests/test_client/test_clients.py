@@ -83,6 +83,31 @@ class TestDescribePoints:
         np.testing.assert_array_equal(va, vb)
         np.testing.assert_array_equal(a, b)
 
+    def test_axes_fragment_and_map(self, sdk, scene):
+        """A fragment in its first camera's axes and a map in world axes give the same patches once ``axes`` says where the patch axes are.
+
+        The convention of a camera-axes model: a 3D patch is cut in the capturing camera's
+        axes. The fragment is already in them (no ``axes``); the map is in world axes, so the
+        client passes the camera-to-world pose and the server cuts its cubes in those axes.
+        """
+        from lcd.geometry import rigid_inverse, transform
+        from lcd.patches import cloud_from_frame
+
+        frame = scene.frame(1)
+        world = cloud_from_frame(frame)  # the map: world axes
+        local = world.copy()
+        local[:, :3] = transform(rigid_inverse(frame.pose), world[:, :3])  # the fragment: camera-1 axes
+        kp_world = world[::500, :3]
+        kp_local = local[::500, :3]
+        a, _, va = sdk.describe_points(cloud=local, keypoints=kp_local)
+        b, _, vb = sdk.describe_points(cloud=world, keypoints=kp_world, axes=frame.pose)
+        c, _, _ = sdk.describe_points(cloud=world, keypoints=kp_world)  # world-axes cubes: other patches
+        assert va.tolist() == vb.tolist() and va.sum() >= 5
+        cos_ab = np.sum(a[va] * b[va], axis=1)
+        cos_ac = np.sum(a[va] * c[va], axis=1)
+        assert np.max(1 - cos_ab) < 1e-5, cos_ab  # the same patches, up to float rounding
+        assert np.median(1 - cos_ac) > 1e-4, cos_ac  # the test model's descriptors are close together; world cubes still differ
+
     def test_exception(self, sdk):
         bad = point_patches(2)
         bad[0, 0, 0] = np.nan

@@ -169,6 +169,30 @@ class TestRunRecord:
         assert metrics == {} and training["config"] is None and training["checkpoint"] == "model.pth"
 
 
+class TestPointAxes:
+    def test_bare_checkpoint_needs_the_flag(self, tmp_path):
+        """A bare checkpoint says nothing of its axes: "world" unless --point-axes says otherwise."""
+        torch.save(official_checkpoint(16, seed=1), tmp_path / "model.pth")
+        cli(["export", "--checkpoint", str(tmp_path / "model.pth"), "--out", str(tmp_path / "w")])
+        cli(["export", "--checkpoint", str(tmp_path / "model.pth"), "--out", str(tmp_path / "c"), "--point-axes", "camera"])
+        assert json.loads((tmp_path / "w" / "model.json").read_text())["point_axes"] == "world"
+        assert json.loads((tmp_path / "c" / "model.json").read_text())["point_axes"] == "camera"
+
+    def test_exception(self, tmp_path):
+        torch.save(official_checkpoint(16, seed=1), tmp_path / "best.pth")
+        (tmp_path / "run.json").write_text(json.dumps({**RUN, "point_axes": "camera"}))
+        with pytest.raises(ValueError, match="trained on camera-axes patches"):
+            export_mod.export(tmp_path / "best.pth", tmp_path / "g", point_axes="gravity")
+        with pytest.raises(ValueError, match="point_axes must be one of"):
+            export_mod.export(tmp_path / "best.pth", tmp_path / "g", point_axes="up")
+
+    def test_cli_choices_are_the_builders(self):
+        from lcd.pairs import AXES
+        from lcd.training.cli import AXES as CLI_AXES
+
+        assert CLI_AXES == AXES
+
+
 class TestShippedUntrainedModel:
     def test_hashes_and_record(self):
         meta = json.loads((SHIPPED / "model.json").read_text())
