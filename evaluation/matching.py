@@ -53,14 +53,15 @@ def load_correspondences(h5_path: str | Path) -> dict[str, np.ndarray]:
 
 def build_correspondences(
     scan: str | Path, pairs: int, seed: int = 0, frames: slice | str | None = None, conf: BuildConf | str = "default", workers: int | None = None,
-    axes: str | None = None, min_distance: float | None = None,
+    axes: str | None = None, min_distance: float | None = None, pairing: str | None = None,
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """Sample ``pairs`` correspondences from one scan exactly as ``lcd dataset build`` does (see :func:`load_correspondences`).
 
-    axes / min_distance: replace the conf's 3D patch axes and camera baseline.
+    axes / min_distance / pairing: replace the conf's 3D patch axes, camera baseline and
+    pairing ("cross-view": the 2D patch from another frame; "same-frame": from the 3D patch's own).
     """
     conf = pair_confs[conf] if isinstance(conf, str) else conf
-    changes = {k: v for k, v in (("axes", axes), ("min_distance", min_distance)) if v is not None}
+    changes = {k: v for k, v in (("axes", axes), ("min_distance", min_distance), ("pairing", pairing)) if v is not None}
     data = sample_pairs([scan], pairs, seed=seed, conf=dataclasses.replace(conf, **changes), frames=frames, workers=workers)
     return {k: data[k] for k in ("images", "points", "frame_i", "frame_j", "world_point")}
 
@@ -139,6 +140,7 @@ def evaluate_matching(
     histogram_bins: int = confs["default"]["histogram_bins"],
     workers: int | None = None,
     min_distance: float | None = None,
+    pairing: str | None = None,
 ) -> dict:
     """Cross-domain matching scores of several descriptors on the same correspondences.
 
@@ -154,14 +156,15 @@ def evaluate_matching(
     t0 = time.perf_counter()
     if pools < 1 or not pool_sizes or min(pool_sizes) < 2:
         raise EvalError(f"need pools >= 1 and pool sizes >= 2, got pools={pools} and pool_sizes={list(pool_sizes)}")
-    if data is None:
+    sampled = data is None
+    if sampled:
         if scan is None:
             raise EvalError("evaluate_matching needs a scan folder or data")
         frames = parse_frames(frames) if isinstance(frames, str) else frames
         from lcd.bundle import load_bundle
 
         axes = load_bundle(model, verify=False).point_axes if model is not None else None
-        data = build_correspondences(scan, pairs, seed=seed, frames=frames, workers=workers, axes=axes, min_distance=min_distance)
+        data = build_correspondences(scan, pairs, seed=seed, frames=frames, workers=workers, axes=axes, min_distance=min_distance, pairing=pairing)
     images, points = data["images"], data["points"]
     if len(images) != len(points) or len(images) < 2:
         raise EvalError(f"need at least 2 correspondences with as many images as points, got {len(images)} and {len(points)}")
@@ -191,6 +194,8 @@ def evaluate_matching(
         "scan": None if scan is None else str(scan),
         "frames": frames_str(parse_frames(frames) if isinstance(frames, str) else frames),
         "pairs": len(images),
+        "pairing": (pairing or pair_confs["default"].pairing) if sampled else None,
+        "min_distance": (pair_confs["default"].min_distance if min_distance is None else min_distance) if sampled else None,
         "seed": seed,
         "pools": pools,
         "pool_sizes": list(pool_sizes),
@@ -233,7 +238,7 @@ def main(args: argparse.Namespace) -> dict:
     baseline = None if args.baseline_model in (None, "", "none") else args.baseline_model
     result = evaluate_matching(
         args.scan, args.model, baseline_model=baseline, pairs=args.pairs, frames=args.frames, seed=args.seed,
-        pool_sizes=tuple(args.pool_sizes), pools=args.pools, workers=args.workers,
+        pool_sizes=tuple(args.pool_sizes), pools=args.pools, workers=args.workers, min_distance=args.min_distance, pairing=args.pairing,
     )  # fmt: skip
     out = Path(args.out)
     result["files"] = {"json": str(out / "matching.json"), "pr_plot": str(out / "matching_pr.png")}

@@ -127,6 +127,14 @@ class TestCli:
         assert r["pairs"] == 64 and r["frames"] == "0:20" and r["order"] == ["lcd-d256-untrained", "colour-histogram-64"]
         assert 0.0 <= r["methods"]["lcd-d256-untrained"]["top1_2d3d"]["32"] <= 1.0
         assert (out / "matching_pr.png").read_bytes()[:8] == PNG
+        assert (r["pairing"], r["min_distance"]) == ("cross-view", 0.5)
+
+    def test_same_frame_pairs(self, synthetic_scan, tmp_path):
+        out = tmp_path / "eval"
+        cli_main(["eval", "matching", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE), "--out", str(out), "--pairing", "same-frame",
+                  "--pairs", "32", "--pool-sizes", "16", "--pools", "2", "--workers", "1", "--frames", "0:20"])  # fmt: skip
+        r = json.loads((out / "matching.json").read_text())
+        assert r["pairing"] == "same-frame" and r["pairs"] == 32
 
     def test_bad_scan(self, tmp_path):
         with pytest.raises(SystemExit, match="lcd eval matching: "):
