@@ -31,6 +31,7 @@ import numpy as np
 from lcd.vlad import fit_dictionary
 
 DOMAINS = ("both", "points", "images")
+CHUNK_ROWS = 256  # rows per encoder run while fitting
 FILE = "vocabulary.npy"
 
 
@@ -86,7 +87,10 @@ def fit_vocabulary(model, files: Sequence[str | Path], words: int = 64, domains:
     if isinstance(model, (str, Path)):
         from lcd.runtime import Model
 
-        encoders = Model(model, graphs=("patch_encoder", "point_encoder"), threads=threads)  # lcd.runtime: the one onnxruntime wrapper
+        # lcd.runtime: the one onnxruntime wrapper. Chunks of 256 rows: the point encoder holds an
+        # (N, 1024, 1024) activation, so 4096 rows in one run would take ~17 GB.
+        chunks = {"patch_encoder": CHUNK_ROWS, "point_encoder": CHUNK_ROWS}
+        encoders = Model(model, graphs=("patch_encoder", "point_encoder"), threads=threads, chunk_sizes=chunks)
     images, points = sample_pairs(files, rows, seed)
     parts = []
     if domains in ("both", "images"):
