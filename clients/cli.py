@@ -271,7 +271,7 @@ def register(commands) -> None:
     lo.add_argument("--depth-scale", type=float, default=None, help="depth units per metre (server default 1000)")
     lo.add_argument("--max-keypoints", type=int, default=None, help="SIFT keypoints (server default 1024)")
     lo.add_argument("--patch-size", type=int, default=None, help="2D patch footprint in pixels (server default 64)")
-    lo.add_argument("--ratio", type=float, default=None, help="Lowe's ratio of the matches (server default 0.9)")
+    lo.add_argument("--ratio", type=float, default=None, help="Lowe's ratio of the matches (server default 1.0: off)")
     lo.add_argument("--reprojection-px", type=float, default=None, help="RANSAC inlier threshold (server default 8)")
     lo.add_argument("--out", type=Path, default=None, help=".npz: pose (when found), uv, xyz, inliers")
     common(lo)

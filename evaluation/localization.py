@@ -16,7 +16,7 @@ Per query frame q (``queries`` frames evenly spaced over the range, finite poses
    the query has no depth, so every 2D patch has one footprint: the training footprint
    of the cube at the map's nominal depth (the median depth of the map frames, a
    property of the map, not of the query), ``patch_px`` pixels.
-3. **Pose**: mutual nearest-neighbour matches with Lowe's ratio 0.9 -> P3P RANSAC +
+3. **Pose**: mutual nearest-neighbour matches (no ratio test by default) -> P3P RANSAC +
    SQPnP/LM refinement (:func:`lcd.localize.estimate_pose`), 8 px inliers.
 
 Scores per method against the ground-truth pose (:func:`lcd.localize.pose_error`): the
@@ -67,7 +67,7 @@ confs = {
         "map_voxel": 0.005,  # metres; about the pixel spacing of single-view training patches at 1.5-2 m
         "keypoint_voxel": 0.05,  # metres between 3D keypoints (a 2D keypoint is at most ~3.5 cm from one)
         "max_keypoints": 1024,  # query SIFT keypoints
-        "ratio": 0.9,
+        "ratio": None,  # mutual NN only: with maps of ~5,000 keypoints a ratio of 0.9 leaves ~7 matches (0 of 10 localized), none leaves ~150 (10 of 10)
         "mutual": True,
         "reprojection_px": 8.0,
         "iterations": 10000,  # P3P RANSAC: cheap, and learned-descriptor matches have many outliers

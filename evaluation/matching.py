@@ -190,12 +190,13 @@ def evaluate_matching(
         results[name] = {"kind": kind, **score_descriptors(z_2d, z_3d, pool_sizes, pools, seed), "seconds": time.perf_counter() - t}
         if hasattr(describe, "bundle"):
             results[name]["model"] = str(describe.bundle.root)
+    used_pairing = (pairing or pair_confs["default"].pairing) if sampled else None
     return {
         "scan": None if scan is None else str(scan),
         "frames": frames_str(parse_frames(frames) if isinstance(frames, str) else frames),
         "pairs": len(images),
-        "pairing": (pairing or pair_confs["default"].pairing) if sampled else None,
-        "min_distance": (pair_confs["default"].min_distance if min_distance is None else min_distance) if sampled else None,
+        "pairing": used_pairing,
+        "min_distance": (pair_confs["default"].min_distance if min_distance is None else min_distance) if used_pairing == "cross-view" else None,
         "seed": seed,
         "pools": pools,
         "pool_sizes": list(pool_sizes),

@@ -29,8 +29,9 @@ from lcd.matching import match_descriptors
 SOLVERS = {"p3p": cv2.SOLVEPNP_P3P, "ap3p": cv2.SOLVEPNP_AP3P, "epnp": cv2.SOLVEPNP_EPNP, "sqpnp": cv2.SOLVEPNP_SQPNP}
 
 confs = {
-    # The service and evaluation defaults: Lowe's ratio 0.9 with mutual NN, 8 px inliers.
-    "default": {"ratio": 0.9, "mutual": True, "reprojection_px": 8.0, "iterations": 2000, "confidence": 0.999, "min_inliers": 12, "solver": "p3p"},
+    # The service and evaluation defaults: mutual NN without a ratio test (against a dense map a ratio
+    # of 0.9 leaves too few matches for the release model: 0 of 10 localized, 10 of 10 without), 8 px inliers.
+    "default": {"ratio": None, "mutual": True, "reprojection_px": 8.0, "iterations": 2000, "confidence": 0.999, "min_inliers": 12, "solver": "p3p"},
     # Tighter, for sharp images with accurate intrinsics.
     "strict": {"ratio": 0.8, "mutual": True, "reprojection_px": 4.0, "iterations": 5000, "confidence": 0.9999, "min_inliers": 20, "solver": "p3p"},
 }
@@ -114,7 +115,7 @@ def detect_keypoints(image: np.ndarray, max_keypoints: int = 1024, margin_px: in
     return uv[inside][:max_keypoints].astype(np.float32)
 
 
-def match_2d3d(desc2d: np.ndarray, desc3d: np.ndarray, ratio: float | None = 0.9, mutual: bool = True) -> np.ndarray:
+def match_2d3d(desc2d: np.ndarray, desc3d: np.ndarray, ratio: float | None = None, mutual: bool = True) -> np.ndarray:
     """Nearest-neighbour matches of 2D descriptors (K, D) to 3D descriptors (P, D).
 
     ratio: Lowe's ratio test (None: off); mutual: keep only mutual nearest neighbours.
@@ -225,7 +226,7 @@ def localize(
     desc3d: np.ndarray,
     xyz: np.ndarray,
     intrinsics: Intrinsics,
-    ratio: float | None = 0.9,
+    ratio: float | None = None,
     mutual: bool = True,
     **pnp,
 ) -> MatchedPose:
@@ -258,7 +259,7 @@ def localize_image(
     max_keypoints: int = 1024,
     patch_size: int | None = 64,
     depth: np.ndarray | None = None,
-    ratio: float | None = 0.9,
+    ratio: float | None = None,
     reprojection_px: float = 8.0,
     iterations: int = 2000,
     min_inliers: int = 12,

@@ -53,6 +53,8 @@ class TestBundle:
         card = json.loads((bundle / "model.json").read_text())
         assert card["vocabulary"]["path"] == "vocabulary.npy" and len(card["vocabulary"]["sha256"]) == 64 and card["vocabulary"]["words"] == 8
         np.testing.assert_array_equal(load_bundle(bundle).vocabulary, centers)
+        for name in ("model.json", "vocabulary.npy"):  # readable by others, as a plain open() makes it (not mkstemp's 0600)
+            assert (bundle / name).stat().st_mode & 0o044 == 0o044, oct((bundle / name).stat().st_mode)
         np.save(bundle / "vocabulary.npy", centers + 1)  # replaced behind model.json's back
         with pytest.raises(BundleError, match="sha256"):
             load_bundle(bundle).vocabulary

@@ -187,7 +187,8 @@ def _quantize(commands) -> None:
     p.add_argument("--count", type=int, default=512, help="calibration rows per encoder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", default=None, help="model name (default: the --out folder name)")
-    p.add_argument("--activations", nargs="+", choices=["int8", "uint8"], default=["int8"], help="activation type: one, or one per encoder (patch, point)")
+    p.add_argument("--activations", nargs="+", choices=["int8", "uint8", "fp32"], default=["int8"],
+                   help="activation type: one, or one per encoder (patch, point); fp32 leaves that encoder in float")
     p.add_argument("--form", nargs="+", choices=["qdq", "qoperator"], default=["qdq"], help="QDQ or QOperator graphs: one, or one per encoder (patch, point)")
     p.set_defaults(func=_run_quantize)
 

@@ -30,7 +30,7 @@ from lcd.bundle import GRAPHS, load_bundle, sha256_file
 
 ENCODERS = {"patch_encoder": "images", "point_encoder": "points"}  # graph -> h5 dataset
 QUANTIZED_OPS = ["Conv", "Gemm", "MatMul"]
-ACTIVATIONS = ("int8", "uint8")
+ACTIVATIONS = ("int8", "uint8", "fp32")  # fp32: the encoder stays the source's float graph (referenced, not copied)
 FORMS = ("qdq", "qoperator")
 
 
@@ -89,7 +89,7 @@ def quantize_bundle(
 
     model: fp32 bundle folder; calibration: official-format h5 pair files (training
     split); count: calibration rows per encoder; activations: "int8" or "uint8" (the
-    weights are int8 either way); form: "qdq" (QuantizeLinear/DequantizeLinear pairs
+    weights are int8 either way), or "fp32" to leave that encoder in float; form: "qdq" (QuantizeLinear/DequantizeLinear pairs
     around float ops) or "qoperator" (QLinearConv, QLinearMatMul, ...). Either may be a
     dict graph -> choice, so each encoder gets its fastest form.
     """
@@ -103,7 +103,7 @@ def quantize_bundle(
     out.mkdir(parents=True, exist_ok=True)
     card: dict[str, Any] = json.loads((src.root / "model.json").read_text())
     card["name"] = name or out.name
-    card["description"] = card.get("description", "") + " Encoders quantized to int8 (static QDQ, onnxruntime)."
+    card["description"] = card.get("description", "") + " Encoders quantized to int8 (static quantization, onnxruntime)."
     files = card["files"]
     choices = {}
     for key, value, allowed in (("activations", activations, ACTIVATIONS), ("form", form, FORMS)):
@@ -112,8 +112,13 @@ def quantize_bundle(
         if bad or set(per) != set(ENCODERS):
             raise QuantizeError(f"{key} must be one of {', '.join(allowed)} for each of {', '.join(ENCODERS)}; got {value!r}")
         choices[key] = per
+    kept = {g for g in ENCODERS if choices["activations"][g] == "fp32"}
+    if kept == set(ENCODERS):
+        raise QuantizeError("activations fp32 for both encoders quantizes nothing")
     with tempfile.TemporaryDirectory() as tmp:
         for graph, dataset in ENCODERS.items():
+            if graph in kept:
+                continue
             g = src.graphs[graph]
             pre = Path(tmp) / f"{graph}.pre.onnx"
             quant_pre_process(str(g.path), str(pre), skip_symbolic_shape=True)
@@ -131,21 +136,29 @@ def quantize_bundle(
             )
             files[graph] = {**files[graph], "path": target.name, "sha256": sha256_file(target)}
     for graph in GRAPHS:
-        if graph in ENCODERS:
+        if graph in ENCODERS and graph not in kept:
             continue
-        # the fp32 decoder of the source bundle, by a path relative to the new folder
+        # the fp32 decoder (or kept encoder) of the source bundle, by a path relative to the new folder
         rel = os.path.relpath(src.graphs[graph].path, out.resolve())
         files[graph] = {**files[graph], "path": rel}
+    if card.get("vocabulary"):  # the source's VLAD vocabulary, referenced like the decoders
+        card["vocabulary"] = {**card["vocabulary"], "path": os.path.relpath(src.root.resolve() / card["vocabulary"]["path"], out.resolve())}
     card["quantization"] = {
         "method": "onnxruntime quantize_static, per-channel int8 weights, MinMax-calibrated activations",
-        "encoders": {g: {"form": choices["form"][g], "activations": choices["activations"][g], "weights": "int8"} for g in ENCODERS},
+        "encoders": {
+            g: {"form": None, "activations": "fp32", "weights": "fp32"} if g in kept
+            else {"form": choices["form"][g], "activations": choices["activations"][g], "weights": "int8"}
+            for g in ENCODERS
+        },
         "ops": QUANTIZED_OPS,
         "calibration": {"files": [Path(p).name for p in calibration], "rows_per_encoder": count, "seed": seed},
         "source": src.name,
         "source_sha256": {k: v.sha256 for k, v in src.graphs.items()},
     }
     (out / "model.json").write_text(json.dumps(card, indent=2) + "\n")
-    load_bundle(out)  # every path and sha256 resolves
+    bundle = load_bundle(out)  # every path and sha256 resolves
+    if card.get("vocabulary"):
+        bundle.vocabulary  # noqa: B018  (loaded and sha256-checked now, not at the first search)
     return out
 
 

@@ -134,7 +134,7 @@ class TestCli:
         cli_main(["eval", "matching", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE), "--out", str(out), "--pairing", "same-frame",
                   "--pairs", "32", "--pool-sizes", "16", "--pools", "2", "--workers", "1", "--frames", "0:20"])  # fmt: skip
         r = json.loads((out / "matching.json").read_text())
-        assert r["pairing"] == "same-frame" and r["pairs"] == 32
+        assert r["pairing"] == "same-frame" and r["min_distance"] is None and r["pairs"] == 32
 
     def test_bad_scan(self, tmp_path):
         with pytest.raises(SystemExit, match="lcd eval matching: "):

@@ -58,6 +58,31 @@ class TestQuantizeBundle:
         with pytest.raises(QuantizeError, match="activations must be one of"):
             quantize_bundle(DEFAULT_BASELINE, [synthetic_h5], tmp_path / "x", activations="int4")
 
+    def test_one_encoder_left_in_float(self, synthetic_h5, tmp_path):
+        """activations fp32 for the point encoder: the source's float graph, referenced like the decoders."""
+        cli_main(["quantize", "--model", str(DEFAULT_BASELINE), "--calibration", str(synthetic_h5), "--out", str(tmp_path / "p"), "--count", "8",
+                  "--activations", "int8", "fp32"])  # fmt: skip
+        bundle, src = load_bundle(tmp_path / "p"), load_bundle(DEFAULT_BASELINE)
+        assert bundle.graphs["point_encoder"].path == src.graphs["point_encoder"].path and not (tmp_path / "p" / "point_encoder.int8.onnx").exists()
+        assert bundle.graphs["patch_encoder"].path.name == "patch_encoder.int8.onnx"
+        assert bundle.card["quantization"]["encoders"]["point_encoder"] == {"form": None, "activations": "fp32", "weights": "fp32"}
+        with pytest.raises(QuantizeError, match="quantizes nothing"):
+            quantize_bundle(DEFAULT_BASELINE, [synthetic_h5], tmp_path / "none", activations="fp32")
+
+    def test_the_source_vocabulary_comes_along(self, synthetic_h5, tmp_path):
+        """A source bundle's VLAD vocabulary is referenced by a relative path, so the int8 bundle searches submaps with the same words."""
+        import shutil
+
+        from lcd.vocabulary import write_vocabulary
+
+        src = tmp_path / "models" / "src"
+        shutil.copytree(DEFAULT_BASELINE, src)
+        centers = np.random.default_rng(0).standard_normal((8, load_bundle(src).descriptor_dim)).astype(np.float32)
+        write_vocabulary(src, centers, {"words": 8, "domains": "points"})
+        out = quantize_bundle(src, [synthetic_h5], tmp_path / "models" / "q", count=8, activations={"patch_encoder": "int8", "point_encoder": "fp32"})
+        assert json.loads((out / "model.json").read_text())["vocabulary"]["path"] == "../src/vocabulary.npy"
+        np.testing.assert_array_equal(load_bundle(out).vocabulary, centers)
+
     def test_cli(self, synthetic_h5, tmp_path, capsys):
         cli_main(["quantize", "--model", str(DEFAULT_BASELINE), "--calibration", str(synthetic_h5), "--out", str(tmp_path / "m"), "--count", "8"])
         assert "wrote" in capsys.readouterr().out
