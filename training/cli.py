@@ -71,7 +71,7 @@ def _train(commands) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None, help="DataLoader workers")
     p.add_argument("--val-data", nargs="*", type=Path, default=None, help="validation h5 files (default: a split of --data)")
-    p.add_argument("--init", type=Path, default=None, help="start from this checkpoint's weights (a fresh optimizer and step count)")
+    p.add_argument("--init", type=Path, default=None, help="start from these weights: a .pth checkpoint or an exported bundle folder, e.g. models/lcd-d256 (a fresh optimizer and step count)")
     p.set_defaults(func=_run_train)
 
 

@@ -6,8 +6,10 @@ writes them::
     points: (N, 1024, 6) float32, xyz = (p - center) / radius, rgb in [0, 1]
     images: (N, 64, 64, 3) float32 RGB in [0, 1] (uint8 0-255 is accepted too)
 
-Small data sets are read into memory once (shared copy-on-write with DataLoader
-workers); larger ones are read row by row, each process opening its own h5 handle.
+Data sets up to a quarter of the machine's memory are read into memory once (shared
+copy-on-write with DataLoader workers); larger ones are read row by row, each process
+opening its own h5 handle. Row reads are slow: our files are gzip-chunked by 64 rows,
+so every row read inflates its whole chunk (three such files ran training at half speed).
 """
 
 from __future__ import annotations
@@ -25,7 +27,15 @@ from lcd import NUM_POINTS, PATCH_SIZE
 
 POINTS_SHAPE = (NUM_POINTS, 6)
 IMAGES_SHAPE = (PATCH_SIZE, PATCH_SIZE, 3)
-IN_MEMORY_LIMIT = 2 << 30  # bytes; above this, read rows from disk on demand
+
+
+def in_memory_limit() -> int:
+    """Bytes of pairs read into memory: a quarter of physical memory, at least 2 GiB."""
+    try:
+        physical = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):  # not every platform names these
+        physical = 0
+    return max(2 << 30, physical // 4)
 
 
 class DataError(ValueError):
@@ -76,7 +86,7 @@ class PairDataset(Dataset):
         self.offsets = np.cumsum([0] + self.sizes)
         row_bytes = 4 * (np.prod(POINTS_SHAPE) + np.prod(IMAGES_SHAPE))
         if in_memory is None:
-            in_memory = self.offsets[-1] * row_bytes <= IN_MEMORY_LIMIT
+            in_memory = bool(self.offsets[-1] * row_bytes <= in_memory_limit())
         self.in_memory = in_memory
         self._arrays: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._handles: dict[int, h5py.File] = {}

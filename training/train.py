@@ -44,6 +44,7 @@ from tqdm import tqdm
 from lcd.training.data import PairDataset, split_indices
 from lcd.training.losses import MINING, lcd_loss
 from lcd.metrics import fpr95 as np_fpr95, pooled_top1
+from lcd.training.from_onnx import calibrate_batchnorm, is_bundle, load_bundle
 from lcd.training.models import build, load_official, state_dicts
 
 _official = {
@@ -386,6 +387,27 @@ def train(
         ddp.close()
 
 
+CALIBRATION_BATCHES = 8  # batches of training pairs that re-measure a bundle's folded BatchNorms (--init BUNDLE)
+
+
+def _load_init(init: str, point_axes: str | None):
+    """``(patchnet, pointnet, D)`` from a ``.pth`` checkpoint or an ``lcd export`` bundle folder."""
+    if not is_bundle(init):
+        return load_official(init)
+    axes = json.loads((Path(init) / "model.json").read_text()).get("point_axes", "world")
+    if point_axes is not None and axes != point_axes:
+        raise ValueError(f"--init {init}: its 3D patches are cut in {axes} axes, this run's data in {point_axes} axes")
+    return load_bundle(init)
+
+
+def _calibration_batches(dataset, batch: int, seed: int):
+    """A few seeded random batches of ``(points, patches)``, drawn apart from the training sampler."""
+    rows = np.random.default_rng(seed + 104729).permutation(len(dataset))[: CALIBRATION_BATCHES * batch]
+    for chunk in np.array_split(rows, max(1, len(rows) // batch)):
+        items = [dataset[int(i)] for i in chunk]
+        yield torch.stack([it[0] for it in items]), torch.stack([it[1] for it in items])
+
+
 def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, ddp: _Distributed, device: torch.device) -> Path:
     configure_cpu(max(1, len(os.sched_getaffinity(0)) // ddp.world))
     if device.type == "cuda" and ddp.enabled:
@@ -445,11 +467,15 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
         log(f"--resume: no {out / STATE} yet, starting fresh")
     if conf.get("init") and not (resume and (out / STATE).is_file()):
         # warm start: another run's weights, a fresh optimizer and step count (the run's conf records where from)
-        p, q, d = load_official(conf["init"])
+        p, q, d = _load_init(conf["init"], point_axes)
         if d != conf["descriptor_dim"]:
             raise ValueError(f"--init {conf['init']}: D={d}, this run asks for descriptor_dim={conf['descriptor_dim']}")
         patchnet.load_state_dict(p.state_dict()), pointnet.load_state_dict(q.state_dict())
-        log(f"initialised from {conf['init']}")
+        if is_bundle(conf["init"]):  # its encoders' BatchNorms were folded: measure their statistics
+            n = calibrate_batchnorm(patchnet, pointnet, _calibration_batches(train_set, batch, seed))
+            log(f"initialised from bundle {conf['init']} (folded BatchNorm statistics measured on {n} training pairs)")
+        else:
+            log(f"initialised from {conf['init']}")
     patchnet.to(device), pointnet.to(device)
     if device.type == "cuda":  # Adam/SGD moments loaded on the CPU follow the parameters
         optimizer.load_state_dict(optimizer.state_dict())

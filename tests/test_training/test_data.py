@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import h5py
 import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from lcd.training.data import DataError, PairDataset, split_indices
+from lcd.training.data import DataError, PairDataset, in_memory_limit, split_indices
 
 
 def _write(path, n, seed, images_dtype=np.float32):
@@ -36,6 +38,14 @@ class TestPairDataset:
         np.testing.assert_array_equal(points.numpy(), p1[0])
         np.testing.assert_array_equal(ds[-1][1].numpy(), i1[1])
         np.testing.assert_array_equal(ds[2][0].numpy(), p0[2])
+
+    def test_reads_into_memory_up_to_a_quarter_of_memory(self, tmp_path, monkeypatch):
+        _write(tmp_path / "a.h5", 3, 0)
+        physical = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        assert in_memory_limit() == max(2 << 30, physical // 4)
+        assert PairDataset([tmp_path / "a.h5"]).in_memory is True
+        monkeypatch.setattr("lcd.training.data.in_memory_limit", lambda: 100)  # bytes: fewer than one row
+        assert PairDataset([tmp_path / "a.h5"]).in_memory is False
 
     def test_uint8_images_scaled(self, tmp_path):
         _, images = _write(tmp_path / "u.h5", 2, 0, images_dtype=np.uint8)
