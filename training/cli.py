@@ -190,6 +190,9 @@ def _quantize(commands) -> None:
     p.add_argument("--activations", nargs="+", choices=["int8", "uint8", "fp32"], default=["int8"],
                    help="activation type: one, or one per encoder (patch, point); fp32 leaves that encoder in float")
     p.add_argument("--form", nargs="+", choices=["qdq", "qoperator"], default=["qdq"], help="QDQ or QOperator graphs: one, or one per encoder (patch, point)")
+    p.add_argument("--calibrate", choices=["minmax", "percentile"], default="minmax",
+                   help="activation ranges: the observed extremes (minmax) or the 99.999th percentile (percentile)")
+    p.add_argument("--int8-first-layer", action="store_true", help="quantize each encoder's first convolution too (kept float by default: it costs accuracy, not speed)")
     p.set_defaults(func=_run_quantize)
 
 

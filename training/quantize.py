@@ -32,6 +32,8 @@ ENCODERS = {"patch_encoder": "images", "point_encoder": "points"}  # graph -> h5
 QUANTIZED_OPS = ["Conv", "Gemm", "MatMul"]
 ACTIVATIONS = ("int8", "uint8", "fp32")  # fp32: the encoder stays the source's float graph (referenced, not copied)
 FORMS = ("qdq", "qoperator")
+CALIBRATIONS = ("minmax", "percentile")
+PERCENTILE = 99.999  # calibrate="percentile": the |activation| percentile taken as the range
 
 
 class QuantizeError(ValueError):
@@ -84,6 +86,8 @@ def quantize_bundle(
     name: str | None = None,
     activations: str | dict[str, str] = "int8",
     form: str | dict[str, str] = "qdq",
+    calibrate: str = "minmax",
+    first_layer_float: bool = True,
 ) -> Path:
     """Write an int8-encoder bundle to ``out``; returns ``out``.
 
@@ -91,11 +95,19 @@ def quantize_bundle(
     split); count: calibration rows per encoder; activations: "int8" or "uint8" (the
     weights are int8 either way), or "fp32" to leave that encoder in float; form: "qdq" (QuantizeLinear/DequantizeLinear pairs
     around float ops) or "qoperator" (QLinearConv, QLinearMatMul, ...). Either may be a
-    dict graph -> choice, so each encoder gets its fastest form.
+    dict graph -> choice, so each encoder gets its fastest form. calibrate: how activation
+    ranges come from the calibration rows: "minmax" (the observed extremes) or
+    "percentile" (the 99.999th percentile of |x|, ignoring outliers). first_layer_float:
+    leave each encoder's first convolution in float (on lcd-d256 an int8 first layer took
+    the TUM descriptors to a mean cosine of 0.82 with fp32's, a float one to 0.9998, at
+    the same speed).
     """
+    import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    if calibrate not in CALIBRATIONS:
+        raise QuantizeError(f"calibrate must be one of {', '.join(CALIBRATIONS)}; got {calibrate!r}")
     src = load_bundle(model)
     if not calibration:
         raise QuantizeError("give at least one calibration h5 file")
@@ -123,6 +135,7 @@ def quantize_bundle(
             pre = Path(tmp) / f"{graph}.pre.onnx"
             quant_pre_process(str(g.path), str(pre), skip_symbolic_shape=True)
             target = out / f"{graph}.int8.onnx"
+            first = next(n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Conv")
             quantize_static(
                 str(pre),
                 str(target),
@@ -131,8 +144,10 @@ def quantize_bundle(
                 per_channel=True,
                 activation_type=QuantType.QInt8 if choices["activations"][graph] == "int8" else QuantType.QUInt8,
                 weight_type=QuantType.QInt8,
-                calibrate_method=CalibrationMethod.MinMax,
+                calibrate_method=CalibrationMethod.MinMax if calibrate == "minmax" else CalibrationMethod.Percentile,
                 op_types_to_quantize=QUANTIZED_OPS,
+                extra_options={"CalibPercentile": PERCENTILE} if calibrate == "percentile" else None,
+                nodes_to_exclude=[first] if first_layer_float else None,
             )
             files[graph] = {**files[graph], "path": target.name, "sha256": sha256_file(target)}
     for graph in GRAPHS:
@@ -144,14 +159,16 @@ def quantize_bundle(
     if card.get("vocabulary"):  # the source's VLAD vocabulary, referenced like the decoders
         card["vocabulary"] = {**card["vocabulary"], "path": os.path.relpath(src.root.resolve() / card["vocabulary"]["path"], out.resolve())}
     card["quantization"] = {
-        "method": "onnxruntime quantize_static, per-channel int8 weights, MinMax-calibrated activations",
+        "method": "onnxruntime quantize_static, per-channel int8 weights, "
+        + ("MinMax-calibrated activations" if calibrate == "minmax" else f"activations calibrated at the {PERCENTILE}th percentile"),
         "encoders": {
             g: {"form": None, "activations": "fp32", "weights": "fp32"} if g in kept
             else {"form": choices["form"][g], "activations": choices["activations"][g], "weights": "int8"}
             for g in ENCODERS
         },
         "ops": QUANTIZED_OPS,
-        "calibration": {"files": [Path(p).name for p in calibration], "rows_per_encoder": count, "seed": seed},
+        "first_layer": "fp32" if first_layer_float else "int8",
+        "calibration": {"files": [Path(p).name for p in calibration], "rows_per_encoder": count, "seed": seed, "method": calibrate},
         "source": src.name,
         "source_sha256": {k: v.sha256 for k, v in src.graphs.items()},
     }
@@ -168,5 +185,6 @@ def main(args) -> None:
         return values[0] if len(values) == 1 else dict(zip(ENCODERS, values))
 
     out = quantize_bundle(args.model, args.calibration, args.out, count=args.count, seed=args.seed, name=args.name,
-                          activations=per_graph(args.activations), form=per_graph(args.form))  # fmt: skip
+                          activations=per_graph(args.activations), form=per_graph(args.form), calibrate=args.calibrate,
+                          first_layer_float=not args.int8_first_layer)  # fmt: skip
     print(f"wrote {out}")

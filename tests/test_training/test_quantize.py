@@ -40,6 +40,28 @@ class TestQuantizeBundle:
             np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-4)
             assert np.mean(np.sum(a * b, axis=1)) > 0.9
 
+    def test_first_convolution_stays_float_unless_asked(self, int8, synthetic_h5, tmp_path):
+        """The default keeps each encoder's first Conv on float weights (an int8 one cost the release 23 points on TUM)."""
+        import onnx
+
+        def first_conv_weight_is_dequantized(path):
+            graph = onnx.load(str(path)).graph
+            producers = {o: n.op_type for n in graph.node for o in n.output}
+            conv = next(n for n in graph.node if n.op_type == "Conv")
+            return producers.get(conv.input[1]) == "DequantizeLinear"
+
+        assert json.loads((int8 / "model.json").read_text())["quantization"]["first_layer"] == "fp32"
+        for graph in ("patch_encoder", "point_encoder"):
+            assert not first_conv_weight_is_dequantized(int8 / f"{graph}.int8.onnx")
+        out = quantize_bundle(DEFAULT_BASELINE, [synthetic_h5], tmp_path / "all", count=16, first_layer_float=False, calibrate="percentile")
+        card = json.loads((out / "model.json").read_text())["quantization"]
+        assert card["first_layer"] == "int8" and card["calibration"]["method"] == "percentile" and "percentile" in card["method"]
+        for graph in ("patch_encoder", "point_encoder"):
+            assert first_conv_weight_is_dequantized(out / f"{graph}.int8.onnx")
+        load_bundle(out)  # sha256s resolve
+        with pytest.raises(QuantizeError, match="calibrate must be one of"):
+            quantize_bundle(DEFAULT_BASELINE, [synthetic_h5], tmp_path / "x", calibrate="entropy")
+
     def test_uint8_activations_qoperator_per_encoder(self, synthetic_h5, tmp_path):
         """uint8 activations in QOperator form for the point encoder, the default for the patch encoder: the graph ops say so."""
         import onnx
