@@ -20,7 +20,6 @@ step. (``gamma`` and ``beta`` themselves are not recoverable from the folded gra
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Iterable
 
@@ -28,9 +27,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from lcd.bundle import GRAPHS, Bundle, load_bundle as read_bundle
 from lcd.training.models import CheckpointError, PatchNetAutoEncoder, PointNetAutoEncoder, build
-
-GRAPHS = ("patch_encoder", "patch_decoder", "point_encoder", "point_decoder")
 
 
 def is_bundle(path: str | Path) -> bool:
@@ -51,8 +49,6 @@ def _initializers(path: Path) -> tuple[dict[str, np.ndarray], list[tuple[str, st
     import onnx
     from onnx import numpy_helper
 
-    if not path.is_file():
-        raise FileNotFoundError(f"bundle graph not found: {path}")
     graph = onnx.load(str(path)).graph
     arrays = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
     convs = [(n.input[1], n.input[2] if len(n.input) > 2 else None) for n in graph.node if n.op_type == "Conv"]
@@ -104,28 +100,26 @@ def set_identity(bn: nn.Module, mean: torch.Tensor, var: torch.Tensor) -> None:
         bn.bias.copy_(mean)
 
 
-def load_bundle(path: str | Path) -> tuple[PatchNetAutoEncoder, PointNetAutoEncoder, int]:
-    """``(patchnet, pointnet, D)`` in eval mode from an ``lcd export`` bundle folder.
+def load_bundle(path: str | Path | Bundle) -> tuple[PatchNetAutoEncoder, PointNetAutoEncoder, int]:
+    """``(patchnet, pointnet, D)`` in eval mode from an ``lcd export`` bundle folder (or a read :class:`Bundle`).
 
-    Raises :class:`CheckpointError` if a graph is not the LCD architecture (e.g. an int8
+    The folder is read and sha256-checked by :func:`lcd.bundle.load_bundle`. Raises
+    :class:`CheckpointError` if a graph is not the LCD architecture (e.g. an int8
     bundle: its weights are quantized and cannot be trained from).
     """
-    path = Path(path)
-    if not is_bundle(path):
-        raise FileNotFoundError(f"not a model bundle (no model.json): {path}")
-    meta = json.loads((path / "model.json").read_text())
-    dim = int(meta.get("descriptor_dim", 0))
-    files = meta.get("files", {})
-    if dim < 1 or set(GRAPHS) - set(files):
-        raise CheckpointError(f"{path}/model.json: needs descriptor_dim and the four graphs {GRAPHS}")
-    if meta.get("quantization"):
-        raise CheckpointError(f"{path}: a quantized bundle cannot be trained from; use the float bundle it came from")
-    patchnet, pointnet = build(dim)
+    if not isinstance(path, Bundle):
+        if not is_bundle(path):
+            raise FileNotFoundError(f"not a model bundle (no model.json): {path}")
+        path = read_bundle(path)
+    bundle = path
+    if bundle.card.get("quantization"):
+        raise CheckpointError(f"{bundle.root}: a quantized bundle cannot be trained from; use the float bundle it came from")
+    patchnet, pointnet = build(bundle.descriptor_dim)
     with torch.no_grad():
         for graph in GRAPHS:
             net = patchnet if graph.startswith("patch") else pointnet
-            _load_graph(net, graph.split("_")[1], path / files[graph]["path"])
-    return patchnet.eval(), pointnet.eval(), dim
+            _load_graph(net, graph.split("_")[1], bundle.graphs[graph].path)
+    return patchnet.eval(), pointnet.eval(), bundle.descriptor_dim
 
 
 @torch.no_grad()

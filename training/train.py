@@ -44,6 +44,7 @@ from tqdm import tqdm
 from lcd.training.data import PairDataset, split_indices
 from lcd.training.losses import MINING, lcd_loss
 from lcd.metrics import fpr95 as np_fpr95, pooled_top1
+from lcd.bundle import load_bundle as read_bundle
 from lcd.training.from_onnx import calibrate_batchnorm, is_bundle, load_bundle
 from lcd.training.models import build, load_official, state_dicts
 
@@ -394,10 +395,10 @@ def _load_init(init: str, point_axes: str | None):
     """``(patchnet, pointnet, D)`` from a ``.pth`` checkpoint or an ``lcd export`` bundle folder."""
     if not is_bundle(init):
         return load_official(init)
-    axes = json.loads((Path(init) / "model.json").read_text()).get("point_axes", "world")
-    if point_axes is not None and axes != point_axes:
-        raise ValueError(f"--init {init}: its 3D patches are cut in {axes} axes, this run's data in {point_axes} axes")
-    return load_bundle(init)
+    bundle = read_bundle(init)
+    if point_axes is not None and bundle.point_axes != point_axes:
+        raise ValueError(f"--init {init}: its 3D patches are cut in {bundle.point_axes} axes, this run's data in {point_axes} axes")
+    return load_bundle(bundle)
 
 
 def _calibration_batches(dataset, batch: int, seed: int):
