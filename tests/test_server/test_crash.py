@@ -30,6 +30,7 @@ from lcdtest.helpers import crop, metric, point_patches, wait_for
 from lcdtest.servers import ServerProcess
 
 KILLS = 20
+MIN_PRESENT = 3  # the write load deletes only while more submaps than this are acknowledged as present
 FAST = {"LCD_CHUNK_TUNE_S": "0", "LCD_LOG_LEVEL": "warning"}
 
 
@@ -95,7 +96,9 @@ class TestKills:
         with httpx.Client(base_url=srv.url, timeout=30) as c:
             while not stop.is_set():
                 present = [k for k, v in acked.items() if v == "present"]
-                if present and rng.random() < 0.25:
+                # Deletes are fast and adds slow (a cloud to describe), so deleting whenever anything is present
+                # could leave no submap acknowledged as present at the end: keep a few.
+                if len(present) > MIN_PRESENT and rng.random() < 0.25:
                     sid, op = str(rng.choice(present)), "delete"
                 else:
                     counter[0] += 1
