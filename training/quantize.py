@@ -135,7 +135,7 @@ def quantize_bundle(
             pre = Path(tmp) / f"{graph}.pre.onnx"
             quant_pre_process(str(g.path), str(pre), skip_symbolic_shape=True)
             target = out / f"{graph}.int8.onnx"
-            first = next(n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Conv")
+            first = next(n.name for n in onnx.load(str(pre)).graph.node if n.op_type == "Conv") if first_layer_float else None
             quantize_static(
                 str(pre),
                 str(target),
@@ -147,7 +147,7 @@ def quantize_bundle(
                 calibrate_method=CalibrationMethod.MinMax if calibrate == "minmax" else CalibrationMethod.Percentile,
                 op_types_to_quantize=QUANTIZED_OPS,
                 extra_options={"CalibPercentile": PERCENTILE} if calibrate == "percentile" else None,
-                nodes_to_exclude=[first] if first_layer_float else None,
+                nodes_to_exclude=[first] if first else None,
             )
             files[graph] = {**files[graph], "path": target.name, "sha256": sha256_file(target)}
     for graph in GRAPHS:
