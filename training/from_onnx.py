@@ -107,9 +107,12 @@ def load_bundle(path: str | Path | Bundle) -> tuple[PatchNetAutoEncoder, PointNe
     :class:`CheckpointError` if a graph is not the LCD architecture (e.g. an int8
     bundle: its weights are quantized and cannot be trained from).
     """
-    if not isinstance(path, Bundle) and not is_bundle(path):
+    if isinstance(path, Bundle):
+        bundle = path
+    elif is_bundle(path):
+        bundle = read_bundle(path)
+    else:
         raise FileNotFoundError(f"not a model bundle (no model.json): {path}")
-    bundle = path if isinstance(path, Bundle) else read_bundle(path)
     if bundle.card.get("quantization"):
         raise CheckpointError(f"{bundle.root}: a quantized bundle cannot be trained from; use the float bundle it came from")
     patchnet, pointnet = build(bundle.descriptor_dim)

@@ -147,7 +147,7 @@ def quantize_bundle(
                 calibrate_method=CalibrationMethod.MinMax if calibrate == "minmax" else CalibrationMethod.Percentile,
                 op_types_to_quantize=QUANTIZED_OPS,
                 extra_options={"CalibPercentile": PERCENTILE} if calibrate == "percentile" else None,
-                nodes_to_exclude=[first] if first else None,
+                nodes_to_exclude=None if first is None else [first],
             )
             files[graph] = {**files[graph], "path": target.name, "sha256": sha256_file(target)}
     for graph in GRAPHS:
