@@ -88,16 +88,45 @@ def match(a, b, mutual, ratio, max_distance) -> Call:
                           "ratio": _opt(ratio, float), "max_distance": _opt(max_distance, float)})  # fmt: skip
 
 
-def localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px) -> Call:
-    if (submap_id is None) == (cloud is None):
-        raise ValueError("localize needs exactly one of submap_id= (a stored submap) or cloud= ((M, 6) array, PLY bytes or path)")
+def localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px, method=None,
+             candidates=None) -> Call:  # fmt: skip
+    if submap_id is not None and cloud is not None:
+        raise ValueError("localize takes at most one of submap_id= (a stored submap) or cloud= ((M, 6) array, PLY bytes or path); neither: retrieval")
     if intrinsics is None:
         raise ValueError("localize needs the image's intrinsics= (fx, fy, cx, cy)")
     return Call("localize", {
         "image": _image(image), "intrinsics": intrinsics_dict(intrinsics), "submap_id": _opt(submap_id, str), "cloud": _array_or_bytes(cloud, "cloud"),
         "axes": None if axes is None else np.asarray(axes, np.float64), "depth": _array_or_bytes(depth, "depth"), "depth_scale": _opt(depth_scale, float),
         "max_keypoints": _opt(max_keypoints, int), "patch_size": _opt(patch_size, int), "ratio": _opt(ratio, float),
-        "reprojection_px": _opt(reprojection_px, float),
+        "reprojection_px": _opt(reprojection_px, float), "method": _opt(method, str), "candidates": _opt(candidates, int),
+    })  # fmt: skip
+
+
+def keyframe(kf: dict, index: int = 0) -> dict:
+    """A keyframe as the transports send it: colour and depth as encoded bytes (arrays become PNG), pose (4, 4), intrinsics dict."""
+    if not isinstance(kf, dict):
+        raise ValueError(f"keyframes[{index}] must be a dict with color, depth, pose and intrinsics")
+    unknown = set(kf) - {"color", "depth", "pose", "intrinsics", "depth_scale"}
+    missing = [k for k in ("color", "depth", "pose", "intrinsics") if kf.get(k) is None]
+    if unknown or missing:
+        raise ValueError(f"keyframes[{index}]: missing {missing}, unknown {sorted(unknown)}; give color, depth, pose, intrinsics[, depth_scale]")
+    depth, scale = inputs.depth_png(kf["depth"], _opt(kf.get("depth_scale"), float))
+    pose = np.asarray(kf["pose"], np.float64)
+    if pose.shape != (4, 4):
+        raise ValueError(f"keyframes[{index}].pose must be (4, 4) camera-to-world, got {pose.shape}")
+    return {"color": inputs.image_png(kf["color"], f"keyframes[{index}].color"), "depth": depth, "pose": pose,
+            "intrinsics": intrinsics_dict(kf["intrinsics"]), "depth_scale": scale}  # fmt: skip
+
+
+def add_submap(id, cloud, metadata, axes, keyframes=None) -> Call:
+    if (cloud is None) == (keyframes is None):
+        raise ValueError("add_submap needs exactly one of cloud= ((M, 6) array, PLY bytes or path) or keyframes= (RGB-D keyframes)")
+    if keyframes is not None and not len(keyframes):
+        raise ValueError("add_submap(keyframes=...) needs at least one keyframe")
+    return Call("add_submap", {
+        "id": str(id), "cloud": _array_or_bytes(cloud, "cloud"), "metadata": dict(metadata or {}),
+        "axes": None if axes is None else np.asarray(axes, np.float64),
+        "keyframes": None if keyframes is None else [keyframe(kf, i) for i, kf in enumerate(keyframes)],
     })  # fmt: skip
 
 
@@ -157,11 +186,17 @@ class API:
         """Decode (N, D) descriptors to "image" patches (N, 64, 64, 3) or "points" patches (N, 1024, 6) float32."""
         return self._call(Call("reconstruct", {"descriptors": inputs.as_array(descriptors, "descriptors"), "domain": str(domain)}), timeout)
 
-    def add_submap(self, id: str, cloud, metadata: dict | None = None, axes=None, timeout=None):
-        """Store a submap of a (M, 6) cloud (patches cut in ``axes``); returns its record (id, metadata, num_points, num_descriptors, ...)."""
-        args = {"id": str(id), "cloud": inputs.as_array(cloud, "cloud"), "metadata": dict(metadata or {}),
-                "axes": None if axes is None else np.asarray(axes, np.float64)}  # fmt: skip
-        return self._call(Call("add_submap", args), timeout)
+    def add_submap(self, id: str, cloud=None, metadata: dict | None = None, axes=None, timeout=None, *, keyframes=None):
+        """Store a submap; returns its record (id, metadata, num_points, num_descriptors, ...).
+
+        Args:
+            cloud: (M, 6) float32 xyz metres + rgb in [0, 1], PLY bytes or a path (patches cut in ``axes``); or
+            keyframes: RGB-D keyframes, dicts {color: (H, W, 3) uint8 / PNG-JPEG bytes / path, depth: (H, W)
+                uint16 raw / float metres / 16-bit PNG bytes / path, pose: (4, 4) camera-to-world, intrinsics,
+                depth_scale}: the server fuses their depth into the cloud and stores their SIFT features
+                lifted to 3D, for feature localization.
+        """
+        return self._call(add_submap(id, cloud, metadata, axes, keyframes), timeout)
 
     def list_submaps(self, timeout=None):
         """Records of every stored submap, sorted by id."""
@@ -183,21 +218,26 @@ class API:
 
     def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, axes=None, depth=None, depth_scale: float | None = None,
                  max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
-                 reprojection_px: float | None = None, timeout=None):  # fmt: skip
-        """The camera pose of an image in a stored submap or a given cloud (2D-3D matches + PnP RANSAC).
+                 reprojection_px: float | None = None, method: str | None = None, candidates: int | None = None, timeout=None):  # fmt: skip
+        """The camera pose of an image: in a stored submap, a given cloud, or (neither) the best submaps of the store.
 
         Args:
             image: (H, W, 3) uint8 RGB, encoded PNG/JPEG bytes, or a file path.
             intrinsics: dict or object with fx, fy, cx, cy (width, height).
             submap_id: a stored submap; or
-            cloud: (M, 6) float32 xyz metres + rgb in [0, 1], PLY bytes or a path, with its patch ``axes``.
+            cloud: (M, 6) float32 xyz metres + rgb in [0, 1], PLY bytes or a path, with its patch ``axes``;
+                neither: the ``candidates`` best submaps by retrieval are tried, the most inliers wins.
+            method: "auto" (server default: keyframe features where a submap has them, LCD elsewhere),
+                "features" or "lcd".
             depth: optional (H, W) depth of the image (float metres / uint16 raw, or 16-bit PNG):
                 the 2D patch footprint from depth instead of a fixed patch_size.
-            max_keypoints, patch_size, ratio, reprojection_px: server defaults when None.
+            max_keypoints, patch_size, ratio, reprojection_px, candidates: server defaults when None.
         Returns:
-            :class:`~lcd.client.results.Localization` (``success=False`` with a ``reason`` when no pose is found).
+            :class:`~lcd.client.results.Localization` (``success=False`` with a ``reason`` when no pose is found;
+            ``submap_id``, ``method`` and every ``candidates`` outcome).
         """
-        return self._call(localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px), timeout)
+        call = localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px, method, candidates)
+        return self._call(call, timeout)
 
     def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None):
         """Dense depth of an image from sparse samples, through the model's 3D decoder.
@@ -222,6 +262,35 @@ class SyncAPI(API):
 
     retry: retry.Retry
 
+    def build_map(self, scan, name: str | None = None, *, frames=None, exclude: str | None = None, submap_frames: int = 30, overlap: int = 10,
+                  keyframe_stride: int = 3, metadata: dict | None = None, progress: bool = True, on_submap=None, timeout=None) -> list[dict]:  # fmt: skip
+        """Build a map of an RGB-D scan: its submaps of consecutive frames, uploaded with their keyframes.
+
+        Args:
+            scan: a scan folder (3DMatch, Redwood or TUM layout) with depth and poses.
+            name: the submaps' id prefix and ``metadata.map`` (default: the folder's name); a map
+                built again under its name replaces its submaps (stale ones are deleted at the end).
+            frames: a frame range 'a:b'; exclude: frames left out ('90:111,200'), e.g. held-out queries.
+            submap_frames, overlap: frames per submap and frames neighbours share; keyframe_stride:
+                every n-th frame of a submap is uploaded.
+            progress: a progress bar on stderr; on_submap(record): called after each stored submap.
+        Returns:
+            the stored records, in order. A scan without depth or poses fails before any upload.
+        """
+        from .maps import plan, progress as bar, stale
+
+        p = plan(scan, name, frames=frames, exclude=exclude, submap_frames=submap_frames, overlap=overlap, keyframe_stride=keyframe_stride, metadata=metadata)
+        records = []
+        with bar(len(p.submaps), progress) as b:
+            for sub in p.submaps:
+                records.append(self._call(sub.call(), timeout))
+                b.update(1)
+                if on_submap is not None:
+                    on_submap(records[-1])
+        for sid in stale(p, self.list_submaps(timeout=timeout)):
+            self.delete_submap(sid, timeout=timeout)
+        return records
+
     def _send(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - the transport's
         raise NotImplementedError
 
@@ -242,6 +311,23 @@ class AsyncAPI(API):
     """Runs each call as an awaitable: ``await self._send(call, timeout)`` with the retry policy."""
 
     retry: retry.Retry
+
+    async def build_map(self, scan, name: str | None = None, *, frames=None, exclude: str | None = None, submap_frames: int = 30, overlap: int = 10,
+                        keyframe_stride: int = 3, metadata: dict | None = None, progress: bool = True, on_submap=None, timeout=None) -> list[dict]:  # fmt: skip
+        """See :meth:`SyncAPI.build_map`; awaitable."""
+        from .maps import plan, progress as bar, stale
+
+        p = plan(scan, name, frames=frames, exclude=exclude, submap_frames=submap_frames, overlap=overlap, keyframe_stride=keyframe_stride, metadata=metadata)
+        records = []
+        with bar(len(p.submaps), progress) as b:
+            for sub in p.submaps:
+                records.append(await self._call(sub.call(), timeout))
+                b.update(1)
+                if on_submap is not None:
+                    on_submap(records[-1])
+        for sid in stale(p, await self.list_submaps(timeout=timeout)):
+            await self.delete_submap(sid, timeout=timeout)
+        return records
 
     async def _send(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - the transport's
         raise NotImplementedError

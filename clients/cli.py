@@ -7,7 +7,9 @@
     lcd match a.npy b.npy --ratio 0.9 --out matches.npz
     lcd submaps add room-1 room1.ply --metadata '{"floor": 1}'   |   list   |   get ID   |   delete ID
     lcd submaps search query.png --k 5
-    lcd localize query.png --submap room-1 --intrinsics '{"fx": 525, "fy": 525, "cx": 319.5, "cy": 239.5}' --out pose.npz
+    lcd map build --scan scans/my-room --submap-frames 30 --overlap 10     # submaps of an RGB-D scan, with keyframes
+    lcd localize query.png --intrinsics '{"fx": 525, "fy": 525, "cx": 319.5, "cy": 239.5}' --out pose.npz   # retrieval, then pose
+    lcd localize query.png --submap room-1 --intrinsics K.json       # in one stored submap
     lcd complete-depth query.png --samples samples.npz --intrinsics K.json --grid 50 --out depth.png
 
 ``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC; ``$LCD_API_KEY``
@@ -144,19 +146,33 @@ def _image_arg(path: Path) -> Any:
     return np.load(path) if path.suffix == ".npy" else path
 
 
+def map_build(args: argparse.Namespace) -> None:
+    """``lcd map build --scan DIR``: cut an RGB-D scan into submaps and upload them with their keyframes."""
+    with _client(args) as client:
+        records = client.build_map(
+            args.scan, args.name, frames=args.frames, exclude=args.exclude, submap_frames=args.submap_frames, overlap=args.overlap,
+            keyframe_stride=args.keyframe_stride, metadata=_json_arg(args.metadata, "--metadata"), progress=not args.quiet,
+        )  # fmt: skip
+    print(json.dumps({"scan": str(args.scan), "submaps": len(records), "ids": [r["id"] for r in records],
+                      "keyframes": sum(int(r.get("keyframes") or 0) for r in records),
+                      "features": sum(int((r.get("features") or {}).get("count", 0)) for r in records)}))  # fmt: skip
+
+
 def localize(args: argparse.Namespace) -> None:
-    """``lcd localize IMAGE --submap ID | --cloud C --intrinsics K``: the camera pose of an image in a map."""
-    if (args.submap is None) == (args.cloud is None):
-        raise SystemExit("lcd localize: give --submap ID (a stored submap) or --cloud (.ply or (M, 6) .npy), not both")
+    """``lcd localize IMAGE --intrinsics K [--submap ID | --cloud C]``: the camera pose of an image in a map."""
+    if args.submap is not None and args.cloud is not None:
+        raise SystemExit("lcd localize: give --submap ID (a stored submap) or --cloud (.ply or (M, 6) .npy), not both (neither: retrieval)")
     intrinsics = _json_arg(args.intrinsics, "--intrinsics")
     if args.out is not None and Path(args.out).suffix != ".npz":
         raise SystemExit("lcd localize: --out must be a .npz (pose when found, uv, xyz, inliers)")
     cloud = None if args.cloud is None else (np.load(args.cloud) if Path(args.cloud).suffix == ".npy" else Path(args.cloud))
     with _client(args) as client:
         loc = client.localize(_image_arg(args.image), intrinsics, submap_id=args.submap, cloud=cloud, depth=args.depth, depth_scale=args.depth_scale,
-                              max_keypoints=args.max_keypoints, patch_size=args.patch_size, ratio=args.ratio, reprojection_px=args.reprojection_px)
-    summary = {"success": loc.success, "reason": loc.reason, "pose": None if loc.pose is None else loc.pose.tolist(), "num_inliers": loc.num_inliers,
-               "num_matches": loc.num_matches, "num_keypoints": loc.num_keypoints, "num_points": loc.num_points}
+                              max_keypoints=args.max_keypoints, patch_size=args.patch_size, ratio=args.ratio, reprojection_px=args.reprojection_px,
+                              method=args.method, candidates=args.candidates)  # fmt: skip
+    summary = {"success": loc.success, "reason": loc.reason, "pose": None if loc.pose is None else loc.pose.tolist(), "submap_id": loc.submap_id,
+               "method": loc.method, "num_inliers": loc.num_inliers, "num_matches": loc.num_matches, "num_keypoints": loc.num_keypoints,
+               "num_points": loc.num_points, "candidates": list(loc.candidates)}  # fmt: skip
     result = {"uv": loc.uv, "xyz": loc.xyz, "inliers": loc.inliers}
     if loc.pose is not None:
         result = {"pose": loc.pose, **result}
@@ -198,7 +214,7 @@ def complete_depth(args: argparse.Namespace) -> None:
     _write(args.out, {"depth": depth}, summary)
 
 
-COMMANDS = {"describe": describe, "match": match, "submaps": submaps, "localize": localize, "complete-depth": complete_depth}
+COMMANDS = {"describe": describe, "match": match, "submaps": submaps, "map": map_build, "localize": localize, "complete-depth": complete_depth}
 
 
 def main(args: argparse.Namespace) -> None:
@@ -262,9 +278,26 @@ def register(commands) -> None:
         common(p)
     s.set_defaults(func=_run_client, client_command="submaps")
 
-    lo = sub.add_parser("localize", help="camera pose of an image in a stored submap or a cloud, from a running server")
+    mp = sub.add_parser("map", help="maps of RGB-D scans on a running server")
+    msub = mp.add_subparsers(dest="map_command", required=True)
+    mb = msub.add_parser("build", help="cut an RGB-D scan (3DMatch, Redwood or TUM layout) into submaps and upload them with their keyframes")
+    mb.add_argument("--scan", required=True, type=Path, help="scan folder with colour, depth and poses")
+    mb.add_argument("--name", default=None, help="map name: the submap id prefix (default: the scan folder's name); a rebuild under it replaces its submaps")
+    mb.add_argument("--frames", default=None, help="frame range to map, e.g. 0:200")
+    mb.add_argument("--exclude", default=None, help="frames left out, e.g. held-out queries: 90:111,200")
+    mb.add_argument("--submap-frames", type=int, default=30, help="consecutive frames per submap (default 30)")
+    mb.add_argument("--overlap", type=int, default=10, help="frames two neighbouring submaps share (default 10)")
+    mb.add_argument("--keyframe-stride", type=int, default=3, help="every n-th frame of a submap is uploaded as a keyframe (default 3)")
+    mb.add_argument("--metadata", default=None, help="JSON object (or a .json file) stored with every submap")
+    mb.add_argument("--quiet", action="store_true", help="no progress bar")
+    common(mb)
+    mp.set_defaults(func=_run_client, client_command="map")
+
+    lo = sub.add_parser("localize", help="camera pose of an image: retrieval over the stored submaps, one submap, or a cloud, from a running server")
     lo.add_argument("image", type=Path, help="image (.png/.jpg) or (H, W, 3) uint8 .npy")
-    lo.add_argument("--submap", default=None, help="id of a stored submap")
+    lo.add_argument("--submap", default=None, help="id of a stored submap (default: the best submaps by retrieval)")
+    lo.add_argument("--method", choices=["auto", "features", "lcd"], default=None, help="auto (server default): keyframe features where a submap has them, LCD elsewhere")
+    lo.add_argument("--candidates", type=int, default=None, help="retrieval: submaps tried (server default 3)")
     lo.add_argument("--cloud", type=Path, default=None, help="the map as a .ply or (M, 6) .npy, instead of --submap")
     lo.add_argument("--intrinsics", required=True, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
     lo.add_argument("--depth", type=Path, default=None, help="16-bit depth PNG of the image: 2D patch footprints from depth")

@@ -68,6 +68,10 @@ def message(call: Call, cls: type) -> Any:
             request.intrinsics.CopyFrom(lcd_pb2.Intrinsics(**value))
         elif name == "metadata":
             request.metadata.CopyFrom(to_struct(value))
+        elif name == "keyframes":
+            for kf in value:
+                request.keyframes.add(color=kf["color"], depth_png=kf["depth"], pose=to_tensor(kf["pose"]), intrinsics=lcd_pb2.Intrinsics(**kf["intrinsics"]),
+                                      depth_scale=kf["depth_scale"])  # fmt: skip
         else:
             setattr(request, name, value)
     return request
@@ -108,7 +112,10 @@ def decode(call: Call, reply: Any) -> Any:
         return [{"id": h.id, "score": float(h.score), "metadata": from_struct(h.metadata)} for h in reply.hits]
     if op == "localize":
         fields = {f: getattr(reply, f) for f in ("success", "reason", "num_inliers", "num_matches", "num_keypoints", "num_points", "uv", "xyz", "inliers", "model")}
-        return localization({**fields, "pose": reply.pose if reply.HasField("pose") else None}, from_tensor)
+        candidates = [{"submap_id": c.submap_id, "score": c.score if c.HasField("score") else None, "method": c.method, "success": c.success,
+                       "reason": c.reason, "num_matches": int(c.num_matches), "num_inliers": int(c.num_inliers)} for c in reply.candidates]  # fmt: skip
+        return localization({**fields, "pose": reply.pose if reply.HasField("pose") else None, "submap_id": reply.submap_id or None,
+                             "method": reply.method or None, "candidates": candidates}, from_tensor)  # fmt: skip
     if op == "complete_depth":
         return from_tensor(reply.depth, "depth")
     if op == "model_card":

@@ -72,7 +72,14 @@ def encode(call: Call, timeout: float | None) -> dict[str, Any]:
     if timeout is not None:
         headers[TIMEOUT_HEADER] = repr(float(timeout))
     if method == "POST":
-        if any(isinstance(v, bytes) for v in args.values()):
+        keyframes = args.pop("keyframes", None)
+        if keyframes is not None:  # multipart: the k-th color and depth parts belong to the k-th keyframe
+            out["files"] = [(key, (f"{key}-{k}", kf[key], "application/octet-stream")) for k, kf in enumerate(keyframes) for key in ("color", "depth")]
+            out["files"] += [(k, (k, v, "application/octet-stream")) for k, v in args.items() if isinstance(v, bytes)]
+            meta = [{"pose": kf["pose"].tolist(), "intrinsics": kf["intrinsics"], **({} if kf["depth_scale"] is None else {"depth_scale": kf["depth_scale"]})}
+                    for kf in keyframes]  # fmt: skip
+            out["data"] = {"keyframes": json.dumps(meta), **{k: _text_value(v) for k, v in args.items() if not isinstance(v, bytes)}}
+        elif any(isinstance(v, bytes) for v in args.values()):
             out["files"] = {k: (k, v, "application/octet-stream") for k, v in args.items() if isinstance(v, bytes)}
             out["data"] = {k: _text_value(v) for k, v in args.items() if not isinstance(v, bytes)}
         else:

@@ -16,6 +16,9 @@ class Localization:
     uv: (M, 2) float32 pixel (x, y) and xyz: (M, 3) float32 map point of each 2D-3D match;
     inliers: (M,) bool, the matches RANSAC kept (``num_inliers`` of them).
     num_keypoints / num_points: the 2D and 3D descriptors that were matched.
+    submap_id: the submap the pose is in (the one named, or the best candidate of a retrieval);
+    method: "features" or "lcd"; candidates: every submap tried, best first, as dicts
+    {submap_id, score, method, success, reason, num_matches, num_inliers}.
     """
 
     success: bool
@@ -29,6 +32,9 @@ class Localization:
     xyz: np.ndarray
     inliers: np.ndarray
     model: str = ""
+    submap_id: str | None = None
+    method: str | None = None
+    candidates: tuple[dict, ...] = ()
 
 
 def localization(reply: Any, array: Callable[[Any], np.ndarray]) -> Localization:
@@ -40,4 +46,5 @@ def localization(reply: Any, array: Callable[[Any], np.ndarray]) -> Localization
         num_inliers=int(get("num_inliers")), num_matches=int(get("num_matches")), num_keypoints=int(get("num_keypoints")),
         num_points=int(get("num_points")), uv=array(get("uv")), xyz=array(get("xyz")),
         inliers=np.asarray(array(get("inliers")), dtype=bool).reshape(-1), model=str(get("model", "")),
+        submap_id=get("submap_id"), method=get("method"), candidates=tuple(dict(c) for c in (get("candidates") or ())),
     )  # fmt: skip

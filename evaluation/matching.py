@@ -53,15 +53,16 @@ def load_correspondences(h5_path: str | Path) -> dict[str, np.ndarray]:
 
 def build_correspondences(
     scan: str | Path, pairs: int, seed: int = 0, frames: slice | str | None = None, conf: BuildConf | str = "default", workers: int | None = None,
-    axes: str | None = None, min_distance: float | None = None, pairing: str | None = None,
+    axes: str | None = None, min_distance: float | None = None, pairing: str | None = None, fuse_frames: int | None = None,
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """Sample ``pairs`` correspondences from one scan exactly as ``lcd dataset build`` does (see :func:`load_correspondences`).
 
     axes / min_distance / pairing: replace the conf's 3D patch axes, camera baseline and
-    pairing ("cross-view": the 2D patch from another frame; "same-frame": from the 3D patch's own).
+    pairing ("cross-view": the 2D patch from another frame; "same-frame": from the 3D patch's own);
+    fuse_frames: 3D patches fused over this many neighbouring frames on each side (as maps hold them).
     """
     conf = pair_confs[conf] if isinstance(conf, str) else conf
-    changes = {k: v for k, v in (("axes", axes), ("min_distance", min_distance), ("pairing", pairing)) if v is not None}
+    changes = {k: v for k, v in (("axes", axes), ("min_distance", min_distance), ("pairing", pairing), ("fuse_frames", fuse_frames)) if v is not None}
     data = sample_pairs([scan], pairs, seed=seed, conf=dataclasses.replace(conf, **changes), frames=frames, workers=workers)
     return {k: data[k] for k in ("images", "points", "frame_i", "frame_j", "world_point")}
 
@@ -141,6 +142,7 @@ def evaluate_matching(
     workers: int | None = None,
     min_distance: float | None = None,
     pairing: str | None = None,
+    fuse_frames: int | None = None,
 ) -> dict:
     """Cross-domain matching scores of several descriptors on the same correspondences.
 
@@ -164,7 +166,8 @@ def evaluate_matching(
         from lcd.bundle import load_bundle
 
         axes = load_bundle(model, verify=False).point_axes if model is not None else None
-        data = build_correspondences(scan, pairs, seed=seed, frames=frames, workers=workers, axes=axes, min_distance=min_distance, pairing=pairing)
+        data = build_correspondences(scan, pairs, seed=seed, frames=frames, workers=workers, axes=axes, min_distance=min_distance, pairing=pairing,
+                                     fuse_frames=fuse_frames)  # fmt: skip
     images, points = data["images"], data["points"]
     if len(images) != len(points) or len(images) < 2:
         raise EvalError(f"need at least 2 correspondences with as many images as points, got {len(images)} and {len(points)}")
@@ -197,6 +200,7 @@ def evaluate_matching(
         "pairs": len(images),
         "pairing": used_pairing,
         "min_distance": (pair_confs["default"].min_distance if min_distance is None else min_distance) if used_pairing == "cross-view" else None,
+        "fuse_frames": (fuse_frames or 0) if sampled else None,
         "seed": seed,
         "pools": pools,
         "pool_sizes": list(pool_sizes),
@@ -240,6 +244,7 @@ def main(args: argparse.Namespace) -> dict:
     result = evaluate_matching(
         args.scan, args.model, baseline_model=baseline, pairs=args.pairs, frames=args.frames, seed=args.seed,
         pool_sizes=tuple(args.pool_sizes), pools=args.pools, workers=args.workers, min_distance=args.min_distance, pairing=args.pairing,
+        fuse_frames=args.fuse_frames,
     )  # fmt: skip
     out = Path(args.out)
     result["files"] = {"json": str(out / "matching.json"), "pr_plot": str(out / "matching_pr.png")}

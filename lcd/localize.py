@@ -62,7 +62,7 @@ class MatchedPose(PoseEstimate):
 
 @dataclass
 class ImageLocalization:
-    """Result of :func:`localize_image`, the pipeline the service serves.
+    """The answer of a photo's localization (:func:`lcd.relocalize.localize_in_map`, the pipeline the service serves).
 
     success / reason: a pose was found, or why not ("ok" on success); pose: (4, 4) float64
     camera-to-world in the map's frame, None without success; num_keypoints: 2D
@@ -113,6 +113,26 @@ def detect_keypoints(image: np.ndarray, max_keypoints: int = 1024, margin_px: in
     h, w = image.shape[:2]
     inside = (r[:, 0] >= margin_px) & (r[:, 0] < w - margin_px) & (r[:, 1] >= margin_px) & (r[:, 1] < h - margin_px)
     return uv[inside][:max_keypoints].astype(np.float32)
+
+
+def sift_features(image: np.ndarray, max_features: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV SIFT keypoints and descriptors of an image, strongest first.
+
+    image: (H, W, 3) uint8 RGB; max_features: at most this many (SIFT's own ``nfeatures``).
+    Returns uv (K, 2) float64 pixel (x, y) and descriptors (K, 128) float32. The query side of
+    feature localization and the map side (:func:`lcd.maps.lift_features`) both use it.
+    """
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
+    if max_features < 1:
+        raise ValueError(f"max_features must be >= 1, got {max_features}")
+    kps, desc = cv2.SIFT_create(nfeatures=int(max_features)).detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+    if desc is None or not kps:
+        return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    order = np.argsort(-np.array([k.response for k in kps]), kind="stable")[:max_features]
+    uv = np.array([k.pt for k in kps], np.float64)[order]
+    return uv, desc[order].astype(np.float32)
 
 
 def match_2d3d(desc2d: np.ndarray, desc3d: np.ndarray, ratio: float | None = None, mutual: bool = True) -> np.ndarray:
@@ -247,58 +267,6 @@ def localize(
     matches = match_2d3d(desc2d, desc3d, ratio=ratio, mutual=mutual)
     est = estimate_pose(uv[matches[:, 0]], xyz[matches[:, 1]], intrinsics, **pnp)
     return MatchedPose(**{f.name: getattr(est, f.name) for f in fields(PoseEstimate)}, matches=matches)
-
-
-def localize_image(
-    encode,
-    spec,
-    image: np.ndarray,
-    intrinsics: Intrinsics,
-    map_descriptors: np.ndarray,
-    map_xyz: np.ndarray,
-    max_keypoints: int = 1024,
-    patch_size: int | None = 64,
-    depth: np.ndarray | None = None,
-    ratio: float | None = None,
-    reprojection_px: float = 8.0,
-    iterations: int = 2000,
-    min_inliers: int = 12,
-    seed: int = 0,
-) -> ImageLocalization:
-    """The camera pose of an image in a described map: the pipeline of ``POST /localize``.
-
-    image (H, W, 3) uint8 -> :func:`detect_keypoints` (at most ``max_keypoints``, half a
-    patch from the border for a fixed footprint) -> 2D descriptors through ``encode``
-    (:func:`lcd.describe.describe_image`: a ``patch_size`` px footprint, or the cube at
-    each keypoint's ``depth``) -> mutual matches with Lowe's ``ratio`` against
-    ``map_descriptors`` (P, D) at ``map_xyz`` (P, 3) -> :func:`estimate_pose`.
-    A frame that cannot be localized is ``success=False`` with a reason, not an error.
-    """
-    from lcd.describe import describe_image
-
-    margin = int(patch_size) // 2 if depth is None else 0
-    uv = np.asarray(detect_keypoints(image, max_keypoints=max_keypoints, margin_px=margin), np.float32).reshape(-1, 2)
-    desc2d = np.zeros((0, spec.descriptor_dim), np.float32)
-    if len(uv):
-        desc2d, valid = describe_image(encode, spec, image, uv, depth=depth, intrinsics=intrinsics, patch_size=None if depth is not None else patch_size)
-        desc2d, uv = desc2d[valid], uv[valid]
-    empty = ImageLocalization(False, "", None, int(len(uv)), int(len(map_descriptors)), 0, 0,
-                              np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, bool))  # fmt: skip
-    if len(uv) == 0:
-        empty.reason = "no keypoint of the image could be described (a featureless image, or every patch leaves it)"
-        return empty
-    if len(map_descriptors) == 0:
-        empty.reason = "no point of the map could be described (no voxel holds enough points for a patch)"
-        return empty
-    loc = localize(desc2d, uv, map_descriptors, map_xyz, intrinsics, ratio=ratio, mutual=True, reprojection_px=reprojection_px,
-                   iterations=iterations, min_inliers=min_inliers, seed=seed)  # fmt: skip
-    matches = np.asarray(loc.matches, np.int64).reshape(-1, 2)
-    return ImageLocalization(
-        success=bool(loc.success), reason=str(loc.reason),
-        pose=None if loc.T_wc is None or not loc.success else np.asarray(loc.T_wc, np.float64),
-        num_keypoints=int(len(uv)), num_points=int(len(map_descriptors)), num_matches=int(len(matches)), num_inliers=int(loc.num_inliers),
-        uv=uv[matches[:, 0]].astype(np.float32), xyz=np.asarray(map_xyz, np.float32)[matches[:, 1]], inliers=np.asarray(loc.inliers, bool).reshape(-1),
-    )  # fmt: skip
 
 
 def pose_error(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:

@@ -13,7 +13,8 @@ into h5 files) and ``lcd eval matching`` (which scores them in memory). Per pair
    hkust-vgd/lcd ``scripts/sample_train.py`` does;
 3. the 3D patch of q from frame i (:func:`lcd.patches.point_patch_from_depth`), cut and
    expressed in the ``axes`` of the conf ("world", "camera": frame i's camera, "gravity":
-   that camera without roll and pitch), and the 2D patch of q from frame j
+   that camera without roll and pitch); with ``fuse_frames`` the depth of neighbouring
+   frames joins frame i's (:func:`lcd.patches.fused_point_patch`); and the 2D patch of q from frame j
    (:func:`lcd.patches.image_patches`) form row k.
 
 A failed attempt starts over from step 1. Pair k draws everything from
@@ -36,7 +37,7 @@ import numpy as np
 
 from lcd import NUM_POINTS, PATCH_SIZE, RADIUS
 from lcd.geometry import backproject_pixels, estimate_down, gravity_axes, rigid_inverse, transform
-from lcd.patches import cube_corners, depth_footprint, image_boxes, image_patches, point_patch_from_depth
+from lcd.patches import cube_corners, depth_footprint, fused_point_patch, image_boxes, image_patches, point_patch_from_depth
 from lcd.scans import Frame, Scan, open_scan, parse_frames  # noqa: F401  (parse_frames re-exported)
 
 @dataclass(frozen=True)
@@ -61,6 +62,13 @@ class BuildConf:
     # the view the 3D patch was measured from), "gravity" (frame i's camera without roll
     # and pitch, gravity from lcd.geometry.estimate_down).
     axes: str = "world"
+    # 3D patches fused over neighbouring frames (as a map fused from a run of frames holds them):
+    # the depth of up to fuse_frames frames on each side of frame i, every fuse_stride-th, joins
+    # frame i's in the cube, thinned to one point per fuse_voxel metres (lcd.patches.fused_point_patch).
+    # 0: frame i's depth only (the official data).
+    fuse_frames: int = 0
+    fuse_stride: int = 3
+    fuse_voxel: float = 0.005
 
 
 PAIRINGS = ("cross-view", "same-frame")
@@ -79,6 +87,8 @@ def check_conf(conf: BuildConf) -> BuildConf:
         raise ValueError(f"pairing must be one of {PAIRINGS}, got {conf.pairing!r}")
     if conf.axes not in AXES:
         raise ValueError(f"axes must be one of {AXES}, got {conf.axes!r}")
+    if conf.fuse_frames < 0 or conf.fuse_stride < 1 or conf.fuse_voxel < 0:
+        raise ValueError(f"need fuse_frames >= 0, fuse_stride >= 1 and fuse_voxel >= 0, got {conf.fuse_frames}, {conf.fuse_stride}, {conf.fuse_voxel}")
     return conf
 
 
@@ -102,6 +112,7 @@ class Sampler:
         self.scans = [open_scan(p) for p in scan_paths]
         self.allowed = [allowed_frames(s, frames) for s in self.scans]
         self.down = [estimate_down(s.poses[a]) for s, a in zip(self.scans, self.allowed)]
+        self.allowed_set = [set(int(i) for i in a) for a in self.allowed]
         self.cache: OrderedDict = OrderedDict()
         self.cache_bytes = 0
 
@@ -120,6 +131,16 @@ class Sampler:
         while self.cache_bytes > self.conf.cache_mb * 2**20 and len(self.cache) > 1:
             self.cache_bytes -= self.cache.popitem(last=False)[1].nbytes
         return img
+
+    def _frame(self, s: int, i: int) -> Frame:
+        scan = self.scans[s]
+        return Frame(i, scan.frame_names[i], self._cached("color", s, i), self._cached("depth", s, i), scan.poses[i], scan.intrinsics)
+
+    def _neighbours(self, s: int, i: int) -> list[int]:
+        """The allowed frames fused into frame i's 3D patches: i +- k * fuse_stride, k = 1 .. fuse_frames."""
+        ok = self.allowed_set[s]
+        step = self.conf.fuse_stride
+        return [n for k in range(1, self.conf.fuse_frames + 1) for n in (i - k * step, i + k * step) if n in ok]
 
     def sample(self, seed: int, k: int) -> dict:
         """Pair k: a dict of the h5 row fields plus 'tries'."""
@@ -170,10 +191,16 @@ class Sampler:
             j, c = found
 
             frame_i = Frame(i, scan.frame_names[i], self._cached("color", s, i), depth_i, scan.poses[i], intr)
-            points, ok = point_patch_from_depth(
-                frame_i, q, rng, radius=conf.radius, num_points=conf.num_points, min_points=conf.min_points,
-                require_inside=conf.require_inside, axes=axes,
-            )  # fmt: skip
+            if conf.fuse_frames:
+                points, ok = fused_point_patch(
+                    [frame_i, *(self._frame(s, n) for n in self._neighbours(s, i))], q, rng, radius=conf.radius,
+                    num_points=conf.num_points, min_points=conf.min_points, axes=axes, voxel=conf.fuse_voxel,
+                )  # fmt: skip
+            else:
+                points, ok = point_patch_from_depth(
+                    frame_i, q, rng, radius=conf.radius, num_points=conf.num_points, min_points=conf.min_points,
+                    require_inside=conf.require_inside, axes=axes,
+                )  # fmt: skip
             if not ok:
                 continue
             boxes, _ = image_boxes(uv[c][None], (intr.height, intr.width), z[c][None], intr, radius=conf.radius)

@@ -199,6 +199,30 @@ def depth_footprint(T_wc: np.ndarray, intr: Intrinsics, corners_world: np.ndarra
     return np.clip(box, 0, [full[2], full[3], full[2], full[3]]), fits
 
 
+def cube_points_from_depth(frame, center: np.ndarray, radius: float = RADIUS, axes: np.ndarray | None = None, require_inside: bool = True) -> np.ndarray | None:
+    """The measured points of one depth frame inside the cube around a world point.
+
+    frame: an :class:`lcd.scans.Frame` (finite pose); center: (3,) world metres; axes: the
+    cube's (3, 3) axes in world (None: world axes). Only the pixels of the cube's image
+    footprint are back-projected. Returns (n, 6) float64 world xyz + rgb in [0, 1] (n may be
+    0), or None when require_inside is set and the footprint leaves the image.
+    """
+    T_wc = rigid_inverse(frame.pose)
+    intr = frame.intrinsics
+    (x0, y0, x1, y1), fits = depth_footprint(T_wc, intr, cube_corners(center[None], radius, None if axes is None else axes[None])[0])
+    if require_inside and not fits:
+        return None
+    z = frame.depth[y0 : y1 + 1, x0 : x1 + 1].astype(np.float64)
+    vv, uu = np.nonzero(z > 0)
+    if not len(vv):
+        return np.zeros((0, 6))
+    world = transform(frame.pose, backproject_pixels(np.stack([uu + x0, vv + y0], axis=1), z[vv, uu], intr))
+    local = world - center if axes is None else (world - center) @ axes
+    inside = (np.abs(local) <= radius).all(axis=1)
+    rgb = frame.color[vv[inside] + y0, uu[inside] + x0].astype(np.float64) / 255.0
+    return np.concatenate([world[inside], rgb], axis=1)
+
+
 def point_patches_from_depth(
     frame,
     centers_world: np.ndarray,
@@ -221,32 +245,54 @@ def point_patches_from_depth(
     centers = checks.array(np.asarray(centers_world), "centers_world", ("K", 3), dtype=None, finite=False, nonempty=False).astype(np.float64)
     if not np.isfinite(frame.pose).all():
         raise ValueError(f"frame {frame.name} has a non-finite pose")
-    intr = frame.intrinsics
-    T_wc = rigid_inverse(frame.pose)
     R = patch_axes(axes, len(centers))
     out = np.zeros((len(centers), num_points, 6), np.float32)
     valid = np.zeros(len(centers), bool)
-    corners = cube_corners(centers, radius, R)
     for k in range(len(centers)):
-        (x0, y0, x1, y1), fits = depth_footprint(T_wc, intr, corners[k])
-        if require_inside and not fits:
+        Rk = None if R is None else R[k]
+        pts = cube_points_from_depth(frame, centers[k], radius, Rk, require_inside)
+        if pts is None or len(pts) < max(min_points, 1):
             continue
-        z = frame.depth[y0 : y1 + 1, x0 : x1 + 1].astype(np.float64)
-        vv, uu = np.nonzero(z > 0)
-        if len(vv) < min_points:
-            continue
-        zz = z[vv, uu]
-        cam = backproject_pixels(np.stack([uu + x0, vv + y0], axis=1), zz, intr)
-        world = transform(frame.pose, cam)
-        local = world - centers[k] if R is None else (world - centers[k]) @ R[k]
-        inside = (np.abs(local) <= radius).all(axis=1)
-        if inside.sum() < max(min_points, 1):
-            continue
-        rgb = frame.color[vv[inside] + y0, uu[inside] + x0].astype(np.float64) / 255.0
-        pts = np.concatenate([world[inside], rgb], axis=1)
-        out[k] = _normalise(pts, centers[k], radius, num_points, rng, None if R is None else R[k])
+        out[k] = _normalise(pts, centers[k], radius, num_points, rng, Rk)
         valid[k] = True
     return out, valid
+
+
+def fused_point_patch(
+    frames: list,
+    center_world: np.ndarray,
+    rng: np.random.Generator,
+    radius: float = RADIUS,
+    num_points: int = NUM_POINTS,
+    min_points: int = MIN_POINTS,
+    axes: np.ndarray | None = None,
+    voxel: float = 0.005,
+) -> tuple[np.ndarray, bool]:
+    """One 3D patch from the depth of several frames, as a map fused from a run of frames holds it.
+
+    frames: :class:`lcd.scans.Frame` s with finite poses, the first the capturing one (its
+    cube footprint must fit its image, the official rule; the others add what they see of
+    the cube); their points inside the cube are thinned to one per ``voxel`` (mean xyz and
+    colour), so the density no longer depends on which cameras saw the surface, then
+    resampled and normalised as :func:`point_patches_from_depth` does.
+    Returns the patch (num_points, 6) float32 and valid bool.
+    """
+    from lcd.registration import voxel_downsample
+
+    center = np.asarray(center_world, np.float64).reshape(3)
+    R = None if axes is None else check_rotation(np.asarray(axes, np.float64), "axes")
+    parts = []
+    for n, frame in enumerate(frames):
+        pts = cube_points_from_depth(frame, center, radius, R, require_inside=n == 0)
+        if pts is None:
+            return np.zeros((num_points, 6), np.float32), False
+        parts.append(pts)
+    pts = np.concatenate(parts)
+    if voxel > 0 and len(pts):
+        pts = voxel_downsample(pts, voxel)
+    if len(pts) < max(min_points, 1):
+        return np.zeros((num_points, 6), np.float32), False
+    return _normalise(pts, center, radius, num_points, rng, R), True
 
 
 def point_patch_from_depth(frame, center_world: np.ndarray, rng: np.random.Generator, **kwargs) -> tuple[np.ndarray, bool]:

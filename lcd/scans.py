@@ -16,6 +16,10 @@ Layouts (auto-detected by :func:`open_scan`):
   depth scale 5000; frames are depth images associated with the nearest colour image
   and pose within 0.02 s. Intrinsics from ``camera.json`` or the freiburg1/2/3 name.
 
+OpenCV is imported only to decode pixels: opening a scan (file lists, poses, intrinsics,
+the image size from a PNG header) needs numpy alone, so the SDK's map builder
+(``lcd map build``) reads scans without it.
+
 Depth values 0 and 65535 are invalid and read as 0. Frames whose pose is not finite
 (7-Scenes and TUM have some) stay in the scan with ``Scan.valid[i] == False``.
 """
@@ -27,7 +31,6 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from lcd.geometry import Intrinsics, quaternion_to_matrix
@@ -133,6 +136,8 @@ def read_color(path: Path, intr: Intrinsics | None = None) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise ScanError(f"missing colour image {path}")
+    import cv2
+
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise ScanError(f"cannot decode colour image {path} (corrupt or not an image)")
@@ -146,6 +151,8 @@ def read_depth(path: Path, intr: Intrinsics | None = None, depth_scale: float = 
     path = Path(path)
     if not path.is_file():
         raise ScanError(f"missing depth image {path}")
+    import cv2
+
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise ScanError(f"cannot decode depth image {path} (corrupt or not an image)")
@@ -159,10 +166,20 @@ def read_depth(path: Path, intr: Intrinsics | None = None, depth_scale: float = 
 
 
 def _image_size(path: Path) -> tuple[int, int]:
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ScanError(f"cannot decode depth image {path} (missing or corrupt) to read the image size")
-    return raw.shape[1], raw.shape[0]
+    """(width, height) of a PNG or JPEG from its header."""
+    from lcd.codec import image_size
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+            size = image_size(head)
+            if size is None and len(head) == 1 << 16:  # a JPEG whose metadata comes before its frame header
+                size = image_size(head + f.read())
+    except OSError as exc:
+        raise ScanError(f"cannot read depth image {path} ({exc.strerror or exc}) to read the image size") from None
+    if size is None:
+        raise ScanError(f"cannot read the image size of depth image {path} (corrupt, or not a PNG or JPEG)")
+    return size[1], size[2]
 
 
 def _read_matrix(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
@@ -407,3 +424,53 @@ def frames_str(frames: slice | None) -> str | None:
         return None
     parts = [frames.start, frames.stop] + ([frames.step] if frames.step is not None else [])
     return ":".join("" if x is None else str(x) for x in parts)
+
+
+def parse_frame_set(spec: str | None, count: int) -> set[int]:
+    """Frame indices of a comma-separated list of slices and indices (``"90:111,200,300:321"``) of a scan of ``count`` frames."""
+    out: set[int] = set()
+    if not spec:
+        return out
+    idx = np.arange(count)
+    for part in spec.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        if ":" in part:
+            out.update(int(i) for i in idx[parse_frames(part)])
+        else:
+            try:
+                i = int(part)
+            except ValueError:
+                raise ValueError(f"not a frame index or range: {part!r} (use e.g. 90:111,200)") from None
+            if not -count <= i < count:
+                raise ValueError(f"frame {i} out of range for a scan of {count} frames")
+            out.add(i % count)
+    return out
+
+
+def plan_submaps(frames: list[int] | np.ndarray, submap_frames: int = 30, overlap: int = 10, keyframe_stride: int = 3) -> list[list[int]]:
+    """Cut a scan's usable frames (sorted indices) into submaps of consecutive frames; returns each one's keyframes.
+
+    Runs of ``submap_frames`` usable frames, each starting ``submap_frames - overlap`` frames
+    after the last, the last run ending at the last frame (so every frame is in a submap);
+    every ``keyframe_stride``-th frame of a run is one of its keyframes (the run's last
+    frame too, so a submap spans its whole run). A scan shorter than one run is one submap.
+    """
+    if submap_frames < 1 or not 0 <= overlap < submap_frames or keyframe_stride < 1:
+        raise ValueError(f"need submap_frames >= 1, 0 <= overlap < submap_frames and keyframe_stride >= 1; got {submap_frames}, {overlap}, {keyframe_stride}")
+    frames = [int(i) for i in frames]
+    if not frames:
+        return []
+    step = submap_frames - overlap
+    starts = list(range(0, max(len(frames) - submap_frames, 0) + 1, step))
+    if starts[-1] + submap_frames < len(frames):
+        starts.append(len(frames) - submap_frames)
+    out = []
+    for s in starts:
+        run = frames[s : s + submap_frames]
+        keys = run[::keyframe_stride]
+        if keys[-1] != run[-1]:
+            keys.append(run[-1])
+        out.append(keys)
+    return out

@@ -83,6 +83,17 @@ def _submap(record: dict) -> lcd_pb2.Submap:
     )  # fmt: skip
 
 
+def _keyframe(kf: lcd_pb2.Keyframe, index: int) -> dict:
+    """A keyframe as the service takes it: encoded bytes or arrays, pose, intrinsics."""
+    name = f"keyframes[{index}]"
+    color = {"color": lambda: kf.color, "color_array": lambda: from_tensor(kf.color_array, f"{name}.color_array")}.get(kf.WhichOneof("color_input"), lambda: None)()
+    depth = {"depth_png": lambda: kf.depth_png, "depth": lambda: from_tensor(kf.depth, f"{name}.depth")}.get(kf.WhichOneof("depth_input"), lambda: None)()
+    return {
+        "color": color, "depth": depth, "pose": from_tensor(kf.pose, f"{name}.pose") if kf.HasField("pose") else None,
+        "intrinsics": _intrinsics(kf.intrinsics) if kf.HasField("intrinsics") else None, "depth_scale": _optional(kf, "depth_scale"),
+    }  # fmt: skip
+
+
 def _intrinsics(message: lcd_pb2.Intrinsics) -> dict:
     """{fx, fy, cx, cy[, width, height]}: a zero width/height means the image's size."""
     out = {"fx": message.fx, "fy": message.fy, "cx": message.cx, "cy": message.cy}
@@ -269,8 +280,10 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
 
     @_unary
     async def AddSubmap(self, request: lcd_pb2.AddSubmapRequest, context) -> lcd_pb2.Submap:
+        keyframes = [_keyframe(kf, i) for i, kf in enumerate(request.keyframes)] or None
+        cloud = from_tensor(request.cloud, "cloud") if request.HasField("cloud") or keyframes is None else None
         record = await self.service.add_submap(
-            request.id, from_tensor(request.cloud, "cloud"), from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=_deadline(context)
+            request.id, cloud, from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=_deadline(context), keyframes=keyframes
         )
         return _submap(record)
 
@@ -304,11 +317,13 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
             submap_id=request.submap_id if which_map == "submap_id" else None, cloud=cloud, axes=_tensor(request, "axes"),
             max_keypoints=_optional(request, "max_keypoints"), patch_size=_optional(request, "patch_size"), ratio=_optional(request, "ratio"),
             reprojection_px=_optional(request, "reprojection_px"), depth=_depth(request), depth_scale=_optional(request, "depth_scale"),
-            deadline=_deadline(context),
+            method=_optional(request, "method"), candidates=_optional(request, "candidates"), deadline=_deadline(context),
         )  # fmt: skip
         reply = lcd_pb2.LocalizeReply(
             model=self._model, success=loc.success, reason=loc.reason, num_keypoints=loc.num_keypoints, num_points=loc.num_points,
             num_matches=loc.num_matches, num_inliers=loc.num_inliers, uv=to_tensor(loc.uv), xyz=to_tensor(loc.xyz), inliers=to_tensor(loc.inliers),
+            submap_id=loc.submap_id or "", method=loc.method or "",
+            candidates=[lcd_pb2.LocalizeCandidate(**c.as_dict()) for c in loc.candidates],
         )  # fmt: skip
         if loc.pose is not None:
             reply.pose.CopyFrom(to_tensor(loc.pose))

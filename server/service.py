@@ -47,9 +47,10 @@ from lcd import DEPTH_SCALE, checks, codec
 from lcd.bundle import Bundle, ModelSpec, load_bundle
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
 from lcd.depth import complete_depth
-from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, ServiceError, TooLarge, Unavailable
-from lcd.localize import ImageLocalization, localize_image
+from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, TooLarge, Unavailable
+from lcd.maps import Keyframe, build_submap
 from lcd.matching import match_descriptors
+from lcd.relocalize import METHODS, MapData, MapLocalization, localize_in_map
 
 from .batcher import Batcher
 from .engine import Engine
@@ -484,24 +485,43 @@ class Service:
             raise InvalidInput(f"metadata is {size} bytes of JSON; the limit is {MAX_METADATA_BYTES}")
         return metadata
 
-    async def add_submap(self, id: str, cloud: np.ndarray | bytes, metadata: dict | None = None, axes: Any = None, deadline: float | None = None) -> dict:
+    async def add_submap(
+        self, id: str, cloud: np.ndarray | bytes | None = None, metadata: dict | None = None, axes: Any = None, deadline: float | None = None,
+        keyframes: list[dict] | None = None,
+    ) -> dict:  # fmt: skip
         """Store a submap: point descriptors on a voxel grid of the cloud (in ``axes``), its VLAD, indexed and persisted.
 
-        id: 1-128 characters of [A-Za-z0-9._-]; an existing id is replaced. Returns the
-        record: id, metadata, num_points, num_descriptors, voxel_size, created.
+        id: 1-128 characters of [A-Za-z0-9._-]; an existing id is replaced. The map is a
+        ``cloud`` ((M, 6) or PLY bytes) or ``keyframes``: dicts {color (PNG/JPEG bytes or
+        (H, W, 3) uint8), depth (16-bit PNG bytes, (H, W) uint16 raw or float32 metres), pose
+        (4, 4) camera-to-world, intrinsics, depth_scale}, fused into the cloud, their SIFT
+        features lifted to 3D and stored beside the descriptors (:func:`lcd.maps.build_submap`).
+        Returns the record: id, metadata, num_points, num_descriptors, voxel_size, created (+ keyframes, features).
         """
         d = self._begin(deadline)
         check_id(id)
         metadata = self._metadata(metadata)
+        checks.exactly_one(cloud=cloud, keyframes=keyframes)
         axes = check_axes(axes)
+        if keyframes is not None and axes is not None:
+            raise InvalidInput("axes go with a cloud; a submap of keyframes is cut in its middle keyframe's camera axes")
         s = self.settings
         if id not in self.store:
             self.limit(len(self.store) + 1, s.max_submaps, f"{len(self.store) + 1} submaps", "max_submaps")
-        cloud = await self._cloud(cloud)
-        descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
+        extra = {"voxel_size": s.submap_voxel_size}
+        features = None
+        if keyframes is not None:
+            frames = await self._keyframes(keyframes)
+            built = await self._pipeline(d, build_submap, frames, s.submap_voxel_size, s.submap_max_keypoints, {"features_per_keyframe": s.submap_features_per_keyframe},
+                                         seed=s.seed, max_patch_points=s.max_patch_points, max_points=s.max_cloud_points, features=s.submap_features)  # fmt: skip
+            descriptors, keypoints, num_points, axes, features = built.descriptors, built.keypoints, len(built.cloud), built.axes, built.features
+            extra["keyframes"] = len(frames)
+        else:
+            cloud = await self._cloud(cloud)
+            descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
+            num_points = len(cloud)
         if len(descriptors) == 0:
             raise InvalidInput(f"submap {id!r}: no voxel of the cloud has enough points for a {self.spec.radius} m patch")
-        extra = {"voxel_size": s.submap_voxel_size}
         if axes is not None:
             extra["axes"] = axes.tolist()
         async with self._store_lock:
@@ -509,8 +529,37 @@ class Service:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")
             # one writer, on the store's own thread: its fsyncs or database round trips never hold up inference
             return await asyncio.get_running_loop().run_in_executor(
-                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, len(cloud), extra)
+                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, num_points, extra, features)
             )
+
+    async def _keyframes(self, keyframes: Any) -> list[Keyframe]:
+        """Decoded, checked keyframes of a submap upload, within ``submap_max_keyframes`` and ``submap_max_keyframe_pixels``."""
+        s = self.settings
+        if not isinstance(keyframes, (list, tuple)) or not keyframes:
+            raise InvalidInput("keyframes must be a non-empty list of {color, depth, pose, intrinsics[, depth_scale]}")
+        self.limit(len(keyframes), s.submap_max_keyframes, f"{len(keyframes)} keyframes", "submap_max_keyframes")
+        out, pixels = [], 0
+        for i, kf in enumerate(keyframes):
+            name = f"keyframes[{i}]"
+            if not isinstance(kf, dict):
+                raise InvalidInput(f"{name} must be an object with color, depth, pose and intrinsics")
+            unknown = set(kf) - {"color", "depth", "pose", "intrinsics", "depth_scale"}
+            missing = [k for k in ("color", "depth", "pose", "intrinsics") if kf.get(k) is None]
+            if unknown or missing:
+                raise InvalidInput(f"{name}: " + "; ".join(x for x in (f"missing {missing}" if missing else "", f"unknown fields {sorted(unknown)}" if unknown else "") if x))
+            color = await self._image(kf["color"], f"{name}.color")
+            h, w = color.shape[:2]
+            pixels += h * w
+            self.limit(pixels, s.submap_max_keyframe_pixels, f"{pixels} keyframe pixels (up to {name})", "submap_max_keyframe_pixels")
+            scale = kf.get("depth_scale")
+            if scale is not None:
+                scale = checks.positive(scale, f"{name}.depth_scale")
+            depth = await self._depth(kf["depth"], h, w, scale)
+            intr = codec.intrinsics(kf["intrinsics"], w, h)
+            if (intr.width, intr.height) != (w, h):
+                raise InvalidInput(f"{name}: intrinsics are for a {intr.width}x{intr.height} image, the colour image is {w}x{h}")
+            out.append(Keyframe(color, depth, checks.pose(kf["pose"], f"{name}.pose"), intr))
+        return out
 
     def list_submaps(self) -> list[dict]:
         """Records of all stored submaps, sorted by id."""
@@ -557,29 +606,44 @@ class Service:
     async def localize(
         self, image: Image, intrinsics: Any, submap_id: str | None = None, cloud: np.ndarray | bytes | None = None, axes: Any = None,
         max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None, reprojection_px: float | None = None,
-        depth: np.ndarray | bytes | None = None, depth_scale: float | None = None, deadline: float | None = None,
-    ) -> ImageLocalization:  # fmt: skip
-        """The camera pose of an image in a stored submap or a given cloud (:func:`lcd.localize.localize_image`).
+        depth: np.ndarray | bytes | None = None, depth_scale: float | None = None, method: str | None = None, candidates: int | None = None,
+        deadline: float | None = None,
+    ) -> MapLocalization:  # fmt: skip
+        """The camera pose of an image (:func:`lcd.relocalize.localize_in_map`): in a stored submap, a given cloud,
+        or, with neither, the top ``candidates`` submaps of the store by VLAD (:func:`lcd.relocalize.retrieve`).
 
-        The map's 3D side: a stored submap's descriptors, or ``cloud`` described on the
-        submap voxel grid in ``axes`` (as :meth:`add_submap` does). The 2D footprint: a
-        fixed ``patch_size`` or the cube at each keypoint's ``depth``. A pose that cannot be
-        found is success=False with a reason, not an error.
+        method: "auto" (keyframe features where a submap has them, LCD elsewhere), "features" or
+        "lcd". A cloud is described on the submap voxel grid in ``axes`` (as :meth:`add_submap`
+        does) and matched on LCD. The 2D footprint of LCD: a fixed ``patch_size`` or the cube at
+        each keypoint's ``depth``. A pose that cannot be found is success=False with a reason
+        (and every candidate's outcome), not an error; an empty store is NotFound.
         """
         d = self._begin(deadline)
         s = self.settings
         max_keypoints = checks.integer(s.localize_keypoints if max_keypoints is None else max_keypoints, "max_keypoints", 1, s.localize_max_keypoints)
         ratio = checks.number(s.localize_ratio if ratio is None else ratio, "ratio", 0.0, 1.0, lo_open=True)
         reprojection_px = checks.positive(s.localize_reprojection_px if reprojection_px is None else reprojection_px, "reprojection_px")
+        method = checks.one_of(s.localize_method if method is None else method, "method", METHODS)
         if depth is not None and patch_size is not None:
             raise InvalidInput("give depth or patch_size for the 2D patch footprint, not both")
         if depth is None:
             patch_size = checks.integer(s.localize_patch_px if patch_size is None else patch_size, "patch_size", 1, s.max_patch_px)
-        checks.exactly_one(submap_id=submap_id, cloud=cloud)
+        if submap_id is not None and cloud is not None:
+            raise InvalidInput("give at most one of submap_id or cloud (neither: the best submaps of the store are retrieved)")
+        if candidates is not None and (submap_id is not None or cloud is not None):
+            raise InvalidInput("candidates go with retrieval: not with submap_id or cloud")
+        k = checks.integer(s.localize_candidates if candidates is None else candidates, "candidates", 1, s.localize_max_candidates)
         if submap_id is not None:
             if axes is not None:
                 raise InvalidInput("axes go with a cloud; a stored submap keeps the axes it was added with")
             self.store.get(check_id(submap_id))  # an unknown id is 404 before the image is described
+        elif cloud is None:
+            if axes is not None:
+                raise InvalidInput("axes go with a cloud")
+            if len(self.store) == 0:
+                raise NotFound("no submaps are stored to localize in: add some (POST /submaps, lcd map build), or give submap_id or cloud")
+        elif method == "features":
+            raise InvalidInput("a cloud has no keyframe features: use method lcd or auto with a cloud, or store keyframes (lcd map build)")
         axes = check_axes(axes)
         image = await self._image(image)
         h, w = image.shape[:2]
@@ -588,15 +652,26 @@ class Service:
             raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {w}x{h}")
         if depth is not None:
             depth = await self._depth(depth, h, w, depth_scale)
-        if submap_id is not None:
-            desc3d, xyz = await self._prep_run(self.store.arrays, submap_id)
-        else:
+        if cloud is not None:
             cloud = await self._cloud(cloud)
             desc3d, xyz = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
-        return await self._pipeline(
-            d, localize_image, image, intr, desc3d, xyz, max_keypoints=max_keypoints, patch_size=patch_size, depth=depth, ratio=ratio,
+            maps, load = [("cloud", None)], lambda _: MapData(desc3d, xyz)
+        else:
+            if submap_id is not None:
+                maps = [(submap_id, None)]
+            else:
+                grid = await self._pipeline(d, describe_grid, image, s.search_grid_step_px, s.search_patch_px)
+                hits = await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, grid, k)
+                maps = [(str(h["id"]), float(h["score"])) for h in hits]
+            load = self.store.map_data
+        loc = await self._pipeline(
+            d, localize_in_map, image, intr, maps, load, "lcd" if cloud is not None else method, max_keypoints=max_keypoints, patch_size=patch_size,
+            depth=depth, ratio=None if ratio >= 1.0 else ratio, feature_ratio=None if s.localize_feature_ratio >= 1.0 else s.localize_feature_ratio,
             reprojection_px=reprojection_px, iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed,
         )  # fmt: skip
+        if cloud is not None:  # not a stored submap: nothing to name
+            loc.submap_id, loc.candidates = None, []
+        return loc
 
     async def complete_depth(
         self, image: Image, sparse_uv: np.ndarray, sparse_z: np.ndarray, intrinsics: Any, grid: int | None = None, pose: Any = None,

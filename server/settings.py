@@ -16,6 +16,7 @@ from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 import lcd
+from lcd import maps as lcd_maps
 from lcd.bundle import GRAPHS
 
 DEFAULT_MODEL = Path("models") / "lcd-d256"
@@ -125,6 +126,11 @@ class Settings(BaseSettings):
     submap_voxel_size: float = Field(lcd.RADIUS, gt=0.0, description="keypoint grid of a stored submap (m)")
     submap_max_keypoints: int = Field(2048, ge=1, description="voxel keypoints of a submap beyond this are subsampled (seeded)")
     vlad_clusters: int = Field(64, ge=1)
+    # submaps built from RGB-D keyframes (POST /submaps with keyframes, lcd map build): fused cloud, LCD descriptors, lifted SIFT
+    submap_max_keyframes: int = Field(64, ge=1, description="keyframes of one submap upload")
+    submap_max_keyframe_pixels: int = Field(40_000_000, ge=1, description="colour pixels of all keyframes of one submap upload")
+    submap_features: bool = Field(True, description="store the keyframes' SIFT features lifted to 3D (feature localization)")
+    submap_features_per_keyframe: int = Field(lcd_maps.confs["default"]["features_per_keyframe"], ge=1, description="SIFT keypoints detected per keyframe")
     search_grid_step_px: int = Field(32, ge=1)
     search_patch_px: int = Field(64, ge=4)
     search_k: int = Field(5, ge=1, description="hits of a submap search unless the request says")
@@ -142,6 +148,11 @@ class Settings(BaseSettings):
     localize_reprojection_px: float = Field(8.0, gt=0.0, description="RANSAC inlier threshold (px)")
     localize_iterations: int = Field(2000, ge=1)
     localize_min_inliers: int = Field(12, ge=4, description="fewer inliers: success=false")
+    # a photo with neither submap_id nor cloud: the top localize_candidates submaps by VLAD, a pose in each, the most inliers wins
+    localize_candidates: int = Field(3, ge=1, description="submaps retrieved and tried for a photo given no submap_id or cloud")
+    localize_max_candidates: int = Field(20, ge=1, description="the most candidates a request may ask for")
+    localize_method: Literal["auto", "features", "lcd"] = Field("auto", description="auto: keyframe features where a submap has them, LCD elsewhere")
+    localize_feature_ratio: float = Field(0.9, gt=0.0, le=1.0, description="Lowe's ratio of the feature matches (1.0: off)")
     # depth completion (POST /depth/complete): sparse depth -> patches -> 2D encoder -> 3D decoder -> dense depth
     depth_grid: int = Field(50, ge=1, description="grid of depth patches unless the request says")
     depth_max_grid: int = Field(100, ge=1)

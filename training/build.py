@@ -129,7 +129,7 @@ def build_dataset(
 def main(args: argparse.Namespace) -> Path:
     """``lcd dataset build``."""
     conf = confs[getattr(args, "conf", None) or "default"]
-    for key in ("min_distance", "pairing", "axes"):
+    for key in ("min_distance", "pairing", "axes", "fuse_frames", "fuse_stride"):
         if getattr(args, key, None) is not None:
             conf = replace(conf, **{key: getattr(args, key)})
     t0 = time.perf_counter()

@@ -70,6 +70,9 @@ _official = {
     # Departures from the paper, off by default (the model study of models/lcd-d256/README.md):
     "rotate_3d": 0.0,  # degrees: each 3D patch turned about a random axis by up to this much
     "color_jitter": 0.0,  # 2D patches: brightness, contrast and saturation scaled by 1 +- this
+    "warp_2d": 0.0,  # 2D patches: a random perspective warp about the centre (a change of viewpoint), up to this much (warp_patches)
+    "roll_2d": 0.0,  # degrees: the warp also turns the 2D patch in its plane by up to this much
+    "white_balance": 0.0,  # 2D patches: per-channel gains 1 +- this and a gamma exp(+-this) (exposure and white balance between frames)
     "mining_after": None,  # switch triplet mining to this ...
     "mining_switch_step": 0,  # ... from this step on (a curriculum: batch-all first, then hardest)
     "bf16": False,  # bf16 autocast of the forward pass (CPU or CUDA)
@@ -319,6 +322,51 @@ def jitter_colors(images: torch.Tensor, amount: float, generator: torch.Generato
     gray = x.mean(dim=3, keepdim=True)
     x = (x - gray) * f[:, 2, None, None, None] + gray
     return x.clamp(0.0, 1.0)
+
+
+def warp_patches(images: torch.Tensor, amount: float, roll_deg: float = 0.0, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random perspective warps of each 2D patch about its centre: the patch of a tilted view of the surface.
+
+    In the patch's normalised coordinates x in [-1, 1]^2 (centre 0) the output samples the
+    input at ``H x``, H = R(roll) diag(s, s, 1) [[1, 0, 0], [0, 1, 0], [px, py, 1]] with
+    px, py uniform in [-amount, amount] (foreshortening: a plane tilted by up to about
+    atan(amount * 2)), s uniform in [1 - amount / 2, 1 + amount / 2] (the footprint's scale
+    error) and roll uniform in [-roll_deg, roll_deg]. The centre maps to itself, so the
+    keypoint stays the patch centre; samples leaving the patch are reflected back in.
+
+    images: (B, H, W, 3) in [0, 1] -> (B, H, W, 3) in [0, 1].
+    """
+    B, h, w, _ = images.shape
+    g = lambda *shape: (torch.rand(*shape, generator=generator, dtype=torch.float64) * 2 - 1)  # noqa: E731
+    p = g(B, 2) * amount
+    s = 1 + g(B) * amount / 2
+    a = g(B) * np.deg2rad(roll_deg)
+    H = torch.zeros(B, 3, 3, dtype=torch.float64)
+    c, n = a.cos() * s, a.sin() * s
+    H[:, 0, 0], H[:, 0, 1], H[:, 1, 0], H[:, 1, 1] = c, -n, n, c
+    H[:, 2, 0], H[:, 2, 1], H[:, 2, 2] = p[:, 0], p[:, 1], 1.0
+    ys = (torch.arange(h, dtype=torch.float64) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, dtype=torch.float64) + 0.5) / w * 2 - 1
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    xy1 = torch.stack([gx, gy, torch.ones_like(gx)], dim=-1).reshape(1, -1, 3)  # (1, HW, 3)
+    q = xy1 @ H.transpose(1, 2)  # (B, HW, 3)
+    grid = (q[..., :2] / q[..., 2:].clamp_min(1e-6)).reshape(B, h, w, 2).to(images.dtype).to(images.device)
+    out = torch.nn.functional.grid_sample(images.permute(0, 3, 1, 2), grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    return out.permute(0, 2, 3, 1).clamp(0.0, 1.0).contiguous()
+
+
+def balance_colors(images: torch.Tensor, amount: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Per-channel gains uniform in [1 - amount, 1 + amount] and a gamma exp(U(-amount, amount)) per 2D patch.
+
+    The changes of white balance and exposure between two frames of a hand-held camera.
+    images: (B, H, W, 3) in [0, 1] -> (B, H, W, 3) in [0, 1].
+    """
+    B = images.shape[0]
+    r = torch.rand(B, 4, generator=generator) * 2 - 1
+    gains = (1 + r[:, :3] * amount).to(images.device, images.dtype)
+    gamma = torch.exp(r[:, 3] * amount).to(images.device, images.dtype)
+    x = images.clamp_min(0.0) ** gamma[:, None, None, None]
+    return (x * gains[:, None, None, :]).clamp(0.0, 1.0)
 
 
 def resolve_device(device: str | None) -> torch.device:
@@ -575,6 +623,10 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
                 points = rotate_points(points, float(conf["rotate_3d"]), aug)
             if conf.get("color_jitter"):
                 images = jitter_colors(images, float(conf["color_jitter"]), aug)
+            if conf.get("white_balance"):
+                images = balance_colors(images, float(conf["white_balance"]), aug)
+            if conf.get("warp_2d") or conf.get("roll_2d"):
+                images = warp_patches(images, float(conf.get("warp_2d") or 0.0), float(conf.get("roll_2d") or 0.0), aug)
             points = points.to(device, non_blocking=True)
             images = images.to(device, non_blocking=True)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=bool(conf.get("bf16"))):

@@ -29,7 +29,7 @@ TIMEOUT_HEADER = "x-request-timeout"
 ERROR_TEXT = {
     400: "bad input: shape, dtype, value or encoding (the message says which)",
     401: "missing or wrong API key",
-    404: "unknown submap id",
+    404: "unknown submap id (or, for a localization by retrieval, no submap stored)",
     413: "over a limit: body size, points, keypoints, pixels, match size (the message names the setting)",
     499: "the client went away",
     503: "not ready, draining, or a queue is full (Retry-After)",
@@ -65,12 +65,19 @@ def _is_text(annotation: Any) -> bool:
 
 async def _multipart(request: Request, model: type[RequestModel]) -> dict[str, Any]:
     fields = model.model_fields
-    limit = request.app.state.settings.max_request_bytes
-    form = await request.form(max_files=len(model.files) + 1, max_fields=len(fields) + 1, max_part_size=limit)
+    settings = request.app.state.settings
+    limit = settings.max_request_bytes
+    repeats = 2 * len(model.multi_files) * settings.submap_max_keyframes  # beyond the service's own limit, so that it answers (413)
+    form = await request.form(max_files=len(model.files) + repeats + 1, max_fields=len(fields) + repeats + 1, max_part_size=limit)
     out: dict[str, Any] = {}
     for key, value in form.multi_items():
         if key not in fields:
             raise InvalidInput(f"unknown form field {key!r}; expected {sorted(fields)}")
+        if key in model.multi_files:  # a repeated file part: one list item each, in order
+            if not isinstance(value, UploadFile):
+                raise InvalidInput(f"form field {key!r} must be file parts, not text")
+            out.setdefault(key, []).append(await value.read())
+            continue
         if key in out:
             raise InvalidInput(f"form field {key!r} is given twice")
         if isinstance(value, UploadFile):
@@ -113,7 +120,9 @@ def openapi_body(model: type[RequestModel]) -> dict:
     if model.files:
         props = {}
         for name, field in model.model_fields.items():
-            if name in model.files:
+            if name in model.multi_files:
+                props[name] = {"type": "array", "items": {"type": "string", "format": "binary"}, "description": field.description or ""}
+            elif name in model.files:
                 props[name] = {"type": "string", "format": "binary", "description": field.description or ""}
             elif _is_text(field.annotation):
                 props[name] = {"type": "string", "description": field.description or ""}

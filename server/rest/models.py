@@ -55,10 +55,12 @@ Intrinsics = dict[str, float] | list[float] | list[list[float]]
 
 
 class Request(BaseModel):
-    """A request body; ``files``: the fields a multipart body may send as file parts."""
+    """A request body; ``files``: the fields a multipart body may send as file parts; ``multi_files``: those of
+    them that may repeat (each part one item of a list, in order)."""
 
     model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
     files: ClassVar[tuple[str, ...]] = ()
+    multi_files: ClassVar[tuple[str, ...]] = ()
 
 
 class Reply(BaseModel):
@@ -128,11 +130,30 @@ class ReconstructResponse(Reply):
 
 
 # --------------------------------------------------------------------------- submaps
+class Keyframe(BaseModel):
+    """One RGB-D keyframe of a submap. In a JSON body ``color`` and ``depth`` are arrays; in a multipart body
+    they are the k-th ``color`` and ``depth`` file parts of the request, and are left out here."""
+
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+    pose: list[list[float]] = Field(description="4x4 camera-to-world (metres)")
+    intrinsics: Intrinsics = Field(description="{fx, fy, cx, cy}, [fx, fy, cx, cy] or 3x3, of the colour image (depth registered to it)")
+    depth_scale: float | None = Field(None, description="raw depth units per metre (default 1000)")
+    color: NDArray | None = Field(None, description="(H, W, 3) uint8 RGB (JSON bodies)")
+    depth: NDArray | None = Field(None, description="(H, W) float32 metres or uint16 raw units (JSON bodies)")
+
+
 class AddSubmapRequest(Request):
+    """``id`` + exactly one of ``cloud`` or ``keyframes`` (with their ``color`` and ``depth`` file parts in a multipart body)."""
+
+    files: ClassVar[tuple[str, ...]] = ("cloud", "color", "depth")
+    multi_files: ClassVar[tuple[str, ...]] = ("color", "depth")
     id: str = Field(description="1-128 of [A-Za-z0-9._-]; an existing id is replaced")
-    cloud: NDArray = Field(description="(M, 6) xyz metres + rgb in [0, 1]")
+    cloud: ArrayOrFile | None = Field(None, description="(M, 6) xyz metres + rgb in [0, 1], or a PLY file part")
+    keyframes: list[Keyframe] | None = Field(None, description="RGB-D keyframes: their depth is fused into the submap's cloud and their SIFT features are lifted to 3D and stored")
+    color: list[bytes] | None = Field(None, description="multipart: one PNG / JPEG part per keyframe, in keyframe order")
+    depth: list[bytes] | None = Field(None, description="multipart: one 16-bit PNG part per keyframe, in keyframe order")
     metadata: dict[str, Any] | None = Field(None, description="a JSON object, stored as given")
-    axes: NDArray | None = Field(None, description="the patch axes in the cloud's frame: (3, 3) rotation or (4, 4) pose")
+    axes: NDArray | None = Field(None, description="with cloud: the patch axes in the cloud's frame, (3, 3) rotation or (4, 4) pose")
 
 
 class Submap(Reply):
@@ -142,6 +163,8 @@ class Submap(Reply):
     num_descriptors: int
     voxel_size: float | None = None
     created: str | None = None
+    keyframes: int | None = Field(None, description="keyframes the submap was built from (none for a cloud)")
+    features: dict[str, Any] | None = Field(None, description="the stored lifted features: kind, count, dim")
 
 
 class SubmapList(Reply):
@@ -170,20 +193,32 @@ class SearchHit(Reply):
 
 # --------------------------------------------------------------------------- applications
 class LocalizeRequest(Request):
-    """``image`` + ``intrinsics`` + exactly one of ``submap_id`` or ``cloud``."""
+    """``image`` + ``intrinsics``, and at most one of ``submap_id`` or ``cloud`` (neither: the best ``candidates`` submaps by retrieval)."""
 
     files: ClassVar[tuple[str, ...]] = ("image", "cloud", "depth")
     image: ArrayOrFile = Field(description="(H, W, 3) uint8 RGB, or a PNG / JPEG file part")
     intrinsics: Intrinsics = Field(description="{fx, fy, cx, cy}, [fx, fy, cx, cy] or 3x3")
-    submap_id: str | None = Field(None, description="a stored submap to localize in")
+    submap_id: str | None = Field(None, description="a stored submap to localize in (default: retrieval over the store)")
     cloud: ArrayOrFile | None = Field(None, description="(M, 6) xyz metres + rgb in [0, 1] or a PLY file part, instead of submap_id")
+    method: Literal["auto", "features", "lcd"] | None = Field(None, description="auto (default): keyframe features where a submap has them, LCD 2D-3D elsewhere")
+    candidates: int | None = Field(None, description="retrieval: submaps tried (default 3)")
     axes: NDArray | None = Field(None, description="with cloud: the patch axes in the cloud's frame, (3, 3) rotation or (4, 4) pose")
     depth: ArrayOrFile | None = Field(None, description="(H, W) float32 metres or uint16 raw units, or a 16-bit PNG: the 2D footprint from depth")
     depth_scale: float | None = Field(None, description="raw depth units per metre (default 1000)")
     max_keypoints: int | None = Field(None, description="SIFT keypoints of the image (default 1024)")
     patch_size: int | None = Field(None, description="2D patch footprint in pixels (default 64)")
-    ratio: float | None = Field(None, description="Lowe's ratio of the 2D-3D matches, (0, 1] (default 0.9)")
+    ratio: float | None = Field(None, description="Lowe's ratio of the LCD 2D-3D matches, (0, 1] (default 1.0: off)")
     reprojection_px: float | None = Field(None, description="RANSAC inlier threshold in pixels (default 8)")
+
+
+class Candidate(Reply):
+    submap_id: str
+    score: float | None = Field(None, description="retrieval score (VLAD inner product); null when the submap was named")
+    method: str
+    success: bool
+    reason: str
+    num_matches: int
+    num_inliers: int
 
 
 class LocalizeResponse(Reply):
@@ -200,6 +235,9 @@ class LocalizeResponse(Reply):
     uv: NDArray = Field(description="(M, 2) float32 pixel (x, y) of each match")
     xyz: NDArray = Field(description="(M, 3) float32 map point of each match")
     inliers: list[bool] = Field(description="(M,) RANSAC inlier flag of each match")
+    submap_id: str | None = Field(None, description="the submap the pose is in (the given one, or the best candidate)")
+    method: str | None = Field(None, description="how that pose was found: features or lcd")
+    candidates: list[Candidate] = Field(default_factory=list, description="every submap tried, best first")
 
 
 class DepthCompleteRequest(Request):

@@ -113,19 +113,45 @@ async def reconstruct(req: m.ReconstructRequest = body(m.ReconstructRequest), se
 
 
 # --------------------------------------------------------------------------- submaps
-@_post(submaps, "/submaps", m.AddSubmapRequest, m.Submap)
+@_post(submaps, "/submaps", m.AddSubmapRequest, m.Submap, response_model_exclude_none=True)
 async def add_submap(req: m.AddSubmapRequest = body(m.AddSubmapRequest), service=Service, deadline=Deadline):
-    """Store a 3D submap: voxel-grid point descriptors -> VLAD -> FAISS index, persisted."""
-    return await service.add_submap(req.id, req.cloud, req.metadata, req.axes, deadline)
+    """Store a 3D submap, of a cloud or of RGB-D keyframes: voxel-grid point descriptors -> VLAD -> FAISS index
+    (+ the keyframes' SIFT features lifted to 3D), persisted."""
+    return await service.add_submap(req.id, req.cloud, req.metadata, req.axes, deadline, keyframes=_keyframes(req))
 
 
-@submaps.get("/submaps", response_model=m.SubmapList, responses=error_responses(503))
+def _keyframes(req: m.AddSubmapRequest) -> list[dict] | None:
+    """The keyframes of an upload as the service takes them: the k-th ``color`` and ``depth`` parts joined to the k-th keyframe."""
+    parts = {"color": req.color, "depth": req.depth}
+    if req.keyframes is None:
+        given = [k for k, v in parts.items() if v is not None]
+        if given:
+            raise InvalidInput(f"{' and '.join(given)} parts go with keyframes")
+        return None
+    out = [kf.model_dump(exclude_none=True) for kf in req.keyframes]
+    for key, items in parts.items():
+        if items is None:
+            continue
+        if len(items) != len(out):
+            raise InvalidInput(f"{len(items)} {key} parts for {len(out)} keyframes: give one per keyframe, in keyframe order")
+        for kf, data in zip(out, items):
+            if key in kf:
+                raise InvalidInput(f"a keyframe's {key} is given twice: as a file part and in the keyframes JSON")
+            kf[key] = data
+    for kf, src in zip(out, req.keyframes):  # model_dump turns arrays into lists: take the arrays themselves
+        for key in ("color", "depth"):
+            if getattr(src, key) is not None:
+                kf[key] = getattr(src, key)
+    return out
+
+
+@submaps.get("/submaps", response_model=m.SubmapList, responses=error_responses(503), response_model_exclude_none=True)
 async def list_submaps(service=Service):
     """All stored submaps, and the search index in use."""
     return {"submaps": service.list_submaps(), "index": service.submap_index()}
 
 
-@submaps.get("/submaps/{submap_id}", response_model=m.Submap, responses=error_responses(400, 404, 503))
+@submaps.get("/submaps/{submap_id}", response_model=m.Submap, responses=error_responses(400, 404, 503), response_model_exclude_none=True)
 async def get_submap(submap_id: str, service=Service):
     """One stored submap."""
     return service.get_submap(submap_id)
@@ -147,14 +173,16 @@ async def search_submaps(req: m.SearchRequest = body(m.SearchRequest), service=S
 # --------------------------------------------------------------------------- localization and depth
 @_post(applications, "/localize", m.LocalizeRequest, m.LocalizeResponse, statuses=(400, 404, 413, 503, 504))
 async def localize(req: m.LocalizeRequest = body(m.LocalizeRequest), service=Service, deadline=Deadline):
-    """Camera pose of an image in a stored submap or a given cloud: SIFT keypoints -> 2D descriptors ->
-    2D-3D matches -> PnP + RANSAC. No pose found is ``success: false`` with a reason (200)."""
+    """Camera pose of an image: in a stored submap, a given cloud, or (neither) the best submaps by retrieval.
+    Keyframe features or LCD 2D descriptors -> matches -> PnP + RANSAC; the most inliers wins.
+    No pose found is ``success: false`` with a reason and every candidate's outcome (200)."""
     loc = await service.localize(
         req.image, req.intrinsics, req.submap_id, req.cloud, req.axes, req.max_keypoints, req.patch_size, req.ratio,
-        req.reprojection_px, req.depth, req.depth_scale, deadline=deadline,
+        req.reprojection_px, req.depth, req.depth_scale, method=req.method, candidates=req.candidates, deadline=deadline,
     )  # fmt: skip
-    body = {**vars(loc), "model": service.model_name, "pose": None if loc.pose is None else loc.pose.tolist(), "inliers": loc.inliers.tolist()}
-    return _reply(body, keep_none=("pose",))
+    body = {**vars(loc), "model": service.model_name, "pose": None if loc.pose is None else loc.pose.tolist(), "inliers": loc.inliers.tolist(),
+            "candidates": [c.as_dict() for c in loc.candidates]}  # fmt: skip
+    return _reply(body, keep_none=("pose", "submap_id", "method"))
 
 
 @_post(applications, "/depth/complete", m.DepthCompleteRequest, m.DepthCompleteResponse)

@@ -4,7 +4,8 @@ Layout of ``data_dir``::
 
     store.json          format, model name, point-encoder sha256, descriptor size, dictionary size
     dictionary.npy      (C, D) float32 VLAD dictionary (C = 64 words)
-    submaps/<id>.npz    descriptors (K, D) float32, keypoints (K, 3) float32, VLAD, record (JSON), version
+    submaps/<id>.npz    descriptors (K, D) float32, keypoints (K, 3) float32, VLAD, record (JSON), version;
+                        a submap built from keyframes also feature_xyz (F, 3), feature_descriptors (F, Df) float32
 
 The FAISS index is derived state: it is built from the stored VLADs at start-up, so the
 files above are the only thing that must survive a crash. Every write is atomic: a temp
@@ -28,6 +29,7 @@ from typing import Iterator
 import numpy as np
 
 from lcd.errors import NotFound
+from lcd.maps import LiftedFeatures
 from lcd.vlad import vlad
 
 from .store import StoreError, SubmapStore
@@ -157,21 +159,24 @@ class FolderStore(SubmapStore):
         return self.root / "submaps" / file_name(submap_id)
 
     # -- API ---------------------------------------------------------------------------
-    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None) -> dict:
+    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
+            features: LiftedFeatures | None = None) -> dict:  # fmt: skip
         self._check_descriptors(submap_id, descriptors)
+        self._check_features(submap_id, features)
         if self.centers is None:
             centers = self._fit_dictionary(submap_id, descriptors)
             atomic_write(self.root / "dictionary.npy", lambda f: np.save(f, centers))
             self.centers = centers
             log.info("submaps: fitted the %d-word dictionary on %r (%d descriptors)", self.clusters, submap_id, len(descriptors))
-        record = self._record(submap_id, metadata, num_points, len(descriptors), extra)
+        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features)
         payload = np.frombuffer(json.dumps(record).encode(), dtype=np.uint8)
         vector = vlad(descriptors, self.centers)
         version = time.time_ns()
+        more = {} if features is None else {"feature_xyz": features.xyz.astype(np.float32), "feature_descriptors": features.descriptors.astype(np.float32)}
 
         def write(f):
             np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload, vlad=vector,
-                     version=np.int64(version))  # fmt: skip
+                     version=np.int64(version), **more)  # fmt: skip
 
         path = self._path(submap_id)
         atomic_write(path, write)
@@ -193,6 +198,16 @@ class FolderStore(SubmapStore):
         with self._lock:
             self._files.pop(submap_id, None)
             self._drop(submap_id)
+
+    def features(self, submap_id: str) -> LiftedFeatures | None:
+        record = self.get(submap_id)
+        try:
+            with np.load(self._files[submap_id], allow_pickle=False) as z:
+                if "feature_xyz" not in z.files:
+                    return None
+                return LiftedFeatures(record["features"]["kind"], z["feature_xyz"].astype(np.float32), z["feature_descriptors"].astype(np.float32))
+        except (FileNotFoundError, KeyError):  # deleted since get()
+            raise NotFound(f"no submap with id {submap_id!r}") from None
 
     def arrays(self, submap_id: str) -> tuple[np.ndarray, np.ndarray]:
         self.get(submap_id)

@@ -9,7 +9,10 @@ if missing (under an advisory lock, so replicas that start together do not race)
                  version (bigint: the last write's)
     lcd_submaps  id (text, primary key), record (jsonb), vlad (bytea, C*D float32),
                  descriptors (bytea, K*D float32), keypoints (bytea, K*3 float32),
-                 num_descriptors (int), version (bigint)
+                 num_descriptors (int), version (bigint); for a submap built from
+                 keyframes also feature_xyz (bytea, F*3 float32), feature_descriptors
+                 (bytea, F*Df float32) and feature_dim (int), NULL otherwise (columns
+                 added to an older table at start-up)
 
 Writes, one transaction each: lock the ``lcd_store`` row (``SELECT ... FOR UPDATE``:
 the writers of every replica take turns, so versions follow commit order, and a store
@@ -44,6 +47,8 @@ from typing import Any, Callable, Iterator, TypeVar
 import numpy as np
 
 from lcd.errors import NotFound, Unavailable
+from lcd.maps import LiftedFeatures
+from lcd.relocalize import MapData
 from lcd.vlad import vlad
 
 from .store import StoreError, SubmapStore
@@ -71,6 +76,9 @@ CREATE TABLE IF NOT EXISTS lcd_submaps (
     version bigint NOT NULL
 );
 CREATE SEQUENCE IF NOT EXISTS lcd_submap_version;
+ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_xyz bytea;
+ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_descriptors bytea;
+ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_dim integer;
 """
 
 
@@ -281,12 +289,15 @@ class PostgresStore(SubmapStore):
         return len(stale) + len(gone)
 
     # -- API ---------------------------------------------------------------------------
-    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None) -> dict:
+    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
+            features: LiftedFeatures | None = None) -> dict:  # fmt: skip
         from psycopg.types.json import Jsonb
 
         self._check_descriptors(submap_id, descriptors)
-        record = self._record(submap_id, metadata, num_points, len(descriptors), extra)
+        self._check_features(submap_id, features)
+        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features)
         blobs = (_blob(descriptors), _blob(keypoints))
+        fblobs = (None, None, None) if features is None else (_blob(features.xyz), _blob(features.descriptors), int(features.descriptors.shape[1]))
 
         def write(conn):
             with conn.transaction():
@@ -302,11 +313,12 @@ class PostgresStore(SubmapStore):
                 vector = vlad(descriptors, centers)
                 version = conn.execute("SELECT nextval('lcd_submap_version')").fetchone()[0]
                 conn.execute(
-                    "INSERT INTO lcd_submaps (id, record, vlad, descriptors, keypoints, num_descriptors, version) "
-                    "VALUES (%s, %s, %s, %s, %s, %s, %s) ON CONFLICT (id) DO UPDATE SET record = EXCLUDED.record, "
+                    "INSERT INTO lcd_submaps (id, record, vlad, descriptors, keypoints, num_descriptors, version, feature_xyz, feature_descriptors, feature_dim) "
+                    "VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT (id) DO UPDATE SET record = EXCLUDED.record, "
                     "vlad = EXCLUDED.vlad, descriptors = EXCLUDED.descriptors, keypoints = EXCLUDED.keypoints, "
-                    "num_descriptors = EXCLUDED.num_descriptors, version = EXCLUDED.version",
-                    (submap_id, Jsonb(record), _blob(vector), *blobs, len(descriptors), version),
+                    "num_descriptors = EXCLUDED.num_descriptors, version = EXCLUDED.version, feature_xyz = EXCLUDED.feature_xyz, "
+                    "feature_descriptors = EXCLUDED.feature_descriptors, feature_dim = EXCLUDED.feature_dim",
+                    (submap_id, Jsonb(record), _blob(vector), *blobs, len(descriptors), version, *fblobs),
                 )  # fmt: skip
                 conn.execute("UPDATE lcd_store SET version = %s", (version,))
                 conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, f"put {version} {submap_id}"))
@@ -345,6 +357,36 @@ class PostgresStore(SubmapStore):
         if row is None:  # deleted elsewhere since get()
             raise NotFound(f"no submap with id {submap_id!r}")
         return _array(row[0], self.dim), _array(row[1], 3)
+
+    def map_data(self, submap_id: str) -> MapData:
+        """One row read: the descriptors, keypoints and features of the same write."""
+        record = self.get(submap_id)
+
+        def read(conn):
+            return conn.execute(
+                "SELECT descriptors, keypoints, feature_xyz, feature_descriptors, feature_dim FROM lcd_submaps WHERE id = %s", (submap_id,)
+            ).fetchone()
+
+        row = self._run("read", read, f"read submap {submap_id!r}")
+        if row is None:  # deleted elsewhere since get()
+            raise NotFound(f"no submap with id {submap_id!r}")
+        features = None
+        if row[2] is not None:
+            features = LiftedFeatures(record.get("features", {}).get("kind", "sift"), _array(row[2], 3), _array(row[3], int(row[4])))
+        return MapData(_array(row[0], self.dim), _array(row[1], 3), features)
+
+    def features(self, submap_id: str) -> LiftedFeatures | None:
+        record = self.get(submap_id)
+
+        def read(conn):
+            return conn.execute("SELECT feature_xyz, feature_descriptors, feature_dim FROM lcd_submaps WHERE id = %s", (submap_id,)).fetchone()
+
+        row = self._run("read", read, f"read the features of submap {submap_id!r}")
+        if row is None:  # deleted elsewhere since get()
+            raise NotFound(f"no submap with id {submap_id!r}")
+        if row[0] is None:
+            return None
+        return LiftedFeatures(record.get("features", {}).get("kind", "sift"), _array(row[0], 3), _array(row[1], int(row[2])))
 
     def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
         def read(conn):

@@ -1,8 +1,9 @@
 """The submap store interface and what every store shares: records, the dictionary, the VLAD index.
 
 A store keeps, per submap id, a record (id, metadata, sizes, when), the point
-descriptors (K, D) and keypoints (K, 3) it was described with, and one VLAD vector
-(C * D) over a C-word dictionary. Searches run on an in-memory FAISS index of the
+descriptors (K, D) and keypoints (K, 3) it was described with, one VLAD vector
+(C * D) over a C-word dictionary, and, for a submap built from keyframes, their local
+features lifted to 3D (:class:`lcd.maps.LiftedFeatures`: xyz (F, 3), descriptors (F, Df)). Searches run on an in-memory FAISS index of the
 VLADs (:class:`~lcd.server.submaps.index.VladIndex`); the persistent copy is the
 subclass's: :class:`~lcd.server.submaps.folder.FolderStore` (files in a data folder,
 one process) or :class:`~lcd.server.submaps.postgres.PostgresStore` (a PostgreSQL
@@ -31,6 +32,8 @@ from typing import Any, Iterator
 import numpy as np
 
 from lcd.errors import InvalidInput, NotFound
+from lcd.maps import LiftedFeatures
+from lcd.relocalize import MapData
 from lcd.vlad import fit_dictionary as train_dictionary, vlad
 
 from .index import MIN_IVF_THRESHOLD, VladIndex, index_confs
@@ -177,7 +180,8 @@ class SubmapStore:
         self.vlads.wait(timeout)
 
     # -- what the subclasses do --------------------------------------------------------
-    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None) -> dict:
+    def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
+            features: LiftedFeatures | None = None) -> dict:  # fmt: skip
         """Store (or replace) a submap and index its VLAD; returns the record once the write is durable.
 
         Args:
@@ -185,6 +189,8 @@ class SubmapStore:
                 of a store without a vocabulary).
             keypoints: (K, 3) float32 where they were computed.
             metadata: JSON object, stored as given.
+            features: the keyframes' lifted local features (:class:`lcd.maps.LiftedFeatures`),
+                written in the same atomic write; the record says their kind and count.
         Returns:
             the stored record: id, metadata, num_points, num_descriptors, created, ...
         """
@@ -198,6 +204,15 @@ class SubmapStore:
         """Stored descriptors (K, D) float32 and keypoints (K, 3) float32 of a submap (read from the
         stored copy: they are not kept in memory). Raises NotFound."""
         raise NotImplementedError
+
+    def features(self, submap_id: str) -> LiftedFeatures | None:
+        """The stored lifted features of a submap, None when it has none (added as a cloud). Raises NotFound."""
+        raise NotImplementedError
+
+    def map_data(self, submap_id: str) -> MapData:
+        """What localization needs of a submap (:class:`lcd.relocalize.MapData`), read from the stored copy. Raises NotFound."""
+        descriptors, keypoints = self.arrays(submap_id)
+        return MapData(descriptors, keypoints, self.features(submap_id) if self.get(submap_id).get("features") else None)
 
     def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
         raise NotImplementedError
@@ -217,8 +232,9 @@ class SubmapStore:
             )
         return train_dictionary(descriptors, self.clusters, self.seed)
 
-    def _record(self, submap_id: str, metadata: dict, num_points: int, num_descriptors: int, extra: dict | None) -> dict:
-        return {
+    def _record(self, submap_id: str, metadata: dict, num_points: int, num_descriptors: int, extra: dict | None,
+                features: LiftedFeatures | None = None) -> dict:  # fmt: skip
+        record = {
             "id": submap_id,
             "metadata": metadata,
             "num_points": int(num_points),
@@ -226,6 +242,17 @@ class SubmapStore:
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             **(extra or {}),
         }
+        if features is not None:
+            record["features"] = {"kind": features.kind, "count": len(features), "dim": int(features.descriptors.shape[1])}
+        return record
+
+    @staticmethod
+    def _check_features(submap_id: str, features: LiftedFeatures | None) -> None:
+        if features is None:
+            return
+        n = len(features.xyz)
+        if features.xyz.shape != (n, 3) or features.descriptors.ndim != 2 or len(features.descriptors) != n:
+            raise InvalidInput(f"submap {submap_id!r}: features need xyz (F, 3) and descriptors (F, Df), got {features.xyz.shape} and {features.descriptors.shape}")
 
     def _put(self, record: dict, vector: np.ndarray, version: int = 0) -> bool:
         """Record and index a stored submap; a version not newer than the one held is ignored (False)."""

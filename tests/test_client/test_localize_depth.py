@@ -69,7 +69,7 @@ class TestRequests:
         assert request.patch_size == 16 and request.reprojection_px == 4.0 and not request.HasField("ratio")
 
     def test_exception(self, scene):
-        with pytest.raises(ValueError, match="exactly one of submap_id"):
+        with pytest.raises(ValueError, match="at most one of submap_id"):
             calls.localize(scene.colors[0], scene.intrinsics, "room", np.zeros((1, 6)), None, None, None, None, None, None, None)
         with pytest.raises(ValueError, match="intrinsics"):
             calls.localize(scene.colors[0], None, "room", None, None, None, None, None, None, None, None)
@@ -145,7 +145,7 @@ class TestCli:
 
     def test_exception(self, capsys, tmp_path, server_url):
         with pytest.raises(SystemExit, match="--submap ID"):
-            main(["localize", "q.png", "--intrinsics", "[1, 1, 1, 1]", "--server", server_url])
+            main(["localize", "q.png", "--intrinsics", "[1, 1, 1, 1]", "--submap", "a", "--cloud", "c.ply", "--server", server_url])
         np.save(tmp_path / "img.npy", np.zeros((8, 8, 3), np.uint8))
         (tmp_path / "s.json").write_text("[[1, 1, -1.0]]")
         with pytest.raises(SystemExit) as info:

@@ -208,8 +208,11 @@ BAD_REST = [
     # (name, request kwargs, status, phrase in the message)
     ("unknown submap", {"json": body(submap_id="no-such-map")}, 404, "no-such-map"),
     ("bad submap id", {"json": body(submap_id="../etc")}, 400, "submap id"),
-    ("submap and cloud", {"json": body(cloud=enc(CLOUD))}, 400, "exactly one of submap_id"),
-    ("neither submap nor cloud", {"json": body(submap_id=None)}, 400, "exactly one of submap_id"),
+    ("submap and cloud", {"json": body(cloud=enc(CLOUD))}, 400, "at most one of submap_id or cloud"),
+    ("retrieval on an image too small for its grid", {"json": body(submap_id=None)}, 400, "too small for 64 px patches"),
+    ("features with a cloud", {"json": body(submap_id=None, cloud=enc(CLOUD), method="features")}, 400, "a cloud has no keyframe features"),
+    ("unknown method", {"json": body(method="sift")}, 400, "method"),
+    ("candidates with a submap", {"json": body(candidates=2)}, 400, "candidates go with retrieval"),
     ("no intrinsics", {"json": body(intrinsics=None)}, 400, "intrinsics"),
     ("zero focal length", {"json": body(intrinsics={**K, "fx": 0.0})}, 400, "fx, fy > 0"),
     ("intrinsics missing cy", {"json": body(intrinsics={"fx": 50.0, "fy": 50.0, "cx": 31.5})}, 400, "cy"),
@@ -246,7 +249,7 @@ class TestLocalizeBadInput:
         "fields,code,phrase",
         [
             ({"submap_id": "no-such-map"}, grpc.StatusCode.NOT_FOUND, "no-such-map"),
-            ({}, grpc.StatusCode.INVALID_ARGUMENT, "exactly one of submap_id"),
+            ({}, grpc.StatusCode.INVALID_ARGUMENT, "too small for 64 px patches"),
             ({"submap_id": SUBMAP, "intrinsics": None}, grpc.StatusCode.INVALID_ARGUMENT, "intrinsics"),
             ({"submap_id": SUBMAP, "intrinsics": lcd_pb2.Intrinsics(fx=-1, fy=50, cx=31.5, cy=23.5)}, grpc.StatusCode.INVALID_ARGUMENT, "fx, fy > 0"),
             ({"submap_id": SUBMAP, "image_array": None}, grpc.StatusCode.INVALID_ARGUMENT, "needs image or image_array"),
@@ -254,7 +257,7 @@ class TestLocalizeBadInput:
             ({"cloud": to_tensor(CLOUD[:, :3])}, grpc.StatusCode.INVALID_ARGUMENT, "(M, 6)"),
             ({"submap_id": SUBMAP, "ratio": 0.0}, grpc.StatusCode.INVALID_ARGUMENT, "ratio"),
         ],
-        ids=["unknown submap", "no map", "no intrinsics", "bad focal", "no image", "grey image", "bad cloud", "zero ratio"],
+        ids=["unknown submap", "retrieval, image too small", "no intrinsics", "bad focal", "no image", "grey image", "bad cloud", "zero ratio"],
     )
     def test_grpc_says_what_is_wrong(self, stub, submap, fields, code, phrase):
         request = {"image_array": to_tensor(IMG), "intrinsics": lcd_pb2.Intrinsics(**K), **fields}
@@ -270,8 +273,8 @@ class TestLocalizeBadInput:
             with pytest.raises(LCDError) as info:
                 sdk.localize(IMG, {**K, "fy": 0.0}, submap_id=SUBMAP)
             assert info.value.status == 400 and info.value.code == "INVALID_ARGUMENT" and "fx, fy > 0" in info.value.message
-            with pytest.raises(ValueError, match="exactly one of submap_id"):
-                sdk.localize(IMG, K)
+            with pytest.raises(ValueError, match="at most one of submap_id"):
+                sdk.localize(IMG, K, submap_id=SUBMAP, cloud=CLOUD)
 
     def test_expired_deadline_is_504(self, client, submap):
         r = client.post("/localize", json=body(), headers={"X-Request-Timeout": "0.000001"})

@@ -135,17 +135,37 @@ class ReconstructReply(_message.Message):
     patches: Tensor
     def __init__(self, model: _Optional[str] = ..., patches: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
+class Keyframe(_message.Message):
+    __slots__ = ("color", "color_array", "depth_png", "depth", "depth_scale", "pose", "intrinsics")
+    COLOR_FIELD_NUMBER: _ClassVar[int]
+    COLOR_ARRAY_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_PNG_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    color: bytes
+    color_array: Tensor
+    depth_png: bytes
+    depth: Tensor
+    depth_scale: float
+    pose: Tensor
+    intrinsics: Intrinsics
+    def __init__(self, color: _Optional[bytes] = ..., color_array: _Optional[_Union[Tensor, _Mapping]] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ...) -> None: ...
+
 class AddSubmapRequest(_message.Message):
-    __slots__ = ("id", "cloud", "metadata", "axes")
+    __slots__ = ("id", "cloud", "metadata", "axes", "keyframes")
     ID_FIELD_NUMBER: _ClassVar[int]
     CLOUD_FIELD_NUMBER: _ClassVar[int]
     METADATA_FIELD_NUMBER: _ClassVar[int]
     AXES_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
     id: str
     cloud: Tensor
     metadata: _struct_pb2.Struct
     axes: Tensor
-    def __init__(self, id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    keyframes: _containers.RepeatedCompositeFieldContainer[Keyframe]
+    def __init__(self, id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ...) -> None: ...
 
 class Submap(_message.Message):
     __slots__ = ("id", "num_points", "num_descriptors", "metadata", "info")
@@ -234,7 +254,7 @@ class ModelCard(_message.Message):
     def __init__(self, name: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., trained: _Optional[bool] = ..., card: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px", "axes")
+    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px", "axes", "method", "candidates")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
@@ -249,6 +269,8 @@ class LocalizeRequest(_message.Message):
     RATIO_FIELD_NUMBER: _ClassVar[int]
     REPROJECTION_PX_FIELD_NUMBER: _ClassVar[int]
     AXES_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATES_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     image_array: Tensor
     intrinsics: Intrinsics
@@ -263,10 +285,30 @@ class LocalizeRequest(_message.Message):
     ratio: float
     reprojection_px: float
     axes: Tensor
-    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    method: str
+    candidates: int
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., method: _Optional[str] = ..., candidates: _Optional[int] = ...) -> None: ...
+
+class LocalizeCandidate(_message.Message):
+    __slots__ = ("submap_id", "score", "method", "success", "reason", "num_matches", "num_inliers")
+    SUBMAP_ID_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    SUCCESS_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    NUM_MATCHES_FIELD_NUMBER: _ClassVar[int]
+    NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
+    submap_id: str
+    score: float
+    method: str
+    success: bool
+    reason: str
+    num_matches: int
+    num_inliers: int
+    def __init__(self, submap_id: _Optional[str] = ..., score: _Optional[float] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ...) -> None: ...
 
 class LocalizeReply(_message.Message):
-    __slots__ = ("model", "success", "reason", "pose", "num_keypoints", "num_points", "num_matches", "num_inliers", "uv", "xyz", "inliers")
+    __slots__ = ("model", "success", "reason", "pose", "num_keypoints", "num_points", "num_matches", "num_inliers", "uv", "xyz", "inliers", "submap_id", "method", "candidates")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     SUCCESS_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
@@ -278,6 +320,9 @@ class LocalizeReply(_message.Message):
     UV_FIELD_NUMBER: _ClassVar[int]
     XYZ_FIELD_NUMBER: _ClassVar[int]
     INLIERS_FIELD_NUMBER: _ClassVar[int]
+    SUBMAP_ID_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATES_FIELD_NUMBER: _ClassVar[int]
     model: str
     success: bool
     reason: str
@@ -289,7 +334,10 @@ class LocalizeReply(_message.Message):
     uv: Tensor
     xyz: Tensor
     inliers: Tensor
-    def __init__(self, model: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_keypoints: _Optional[int] = ..., num_points: _Optional[int] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ..., uv: _Optional[_Union[Tensor, _Mapping]] = ..., xyz: _Optional[_Union[Tensor, _Mapping]] = ..., inliers: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    submap_id: str
+    method: str
+    candidates: _containers.RepeatedCompositeFieldContainer[LocalizeCandidate]
+    def __init__(self, model: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_keypoints: _Optional[int] = ..., num_points: _Optional[int] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ..., uv: _Optional[_Union[Tensor, _Mapping]] = ..., xyz: _Optional[_Union[Tensor, _Mapping]] = ..., inliers: _Optional[_Union[Tensor, _Mapping]] = ..., submap_id: _Optional[str] = ..., method: _Optional[str] = ..., candidates: _Optional[_Iterable[_Union[LocalizeCandidate, _Mapping]]] = ...) -> None: ...
 
 class CompleteDepthRequest(_message.Message):
     __slots__ = ("image", "image_array", "sparse_uv", "sparse_z", "intrinsics", "grid", "pose")

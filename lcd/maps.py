@@ -1,0 +1,177 @@
+"""Maps from RGB-D keyframes: the fused cloud, its LCD descriptors, and local image features lifted to 3D.
+
+A submap of a scan is a run of its frames; the client uploads a few of them, the
+*keyframes* (colour, depth, camera-to-world pose, intrinsics). From them this module builds
+what the submap store keeps (:func:`build_submap`):
+
+1. **cloud**: every keyframe's valid depth (every ``cloud_stride``-th row and column, up
+   to ``max_depth``) back-projected through its pose, fused and thinned to one point per
+   ``cloud_voxel`` (mean xyz and colour): an (M, 6) world cloud, as ``lcd eval
+   localization`` fuses its maps;
+2. **LCD 3D descriptors** on a voxel grid of that cloud (:func:`lcd.describe.describe_map`),
+   the patches cut in the axes of the middle keyframe's camera for a camera-axes model
+   (:func:`map_axes`), so that they meet the 2D descriptors of a photo of the same place;
+3. **lifted features**: each keyframe's OpenCV SIFT keypoints (:func:`lcd.localize.sift_features`)
+   with valid depth, lifted to world points through its pose, thinned to one per
+   ``feature_voxel`` (the first seen: a point seen by several keyframes would otherwise
+   split its matches), with their SIFT descriptors (:class:`LiftedFeatures`).
+
+A photo is then localized on the lifted features (the structure-based baseline of
+hloc, as a service) or on the LCD descriptors (:mod:`lcd.relocalize`). Numpy and
+OpenCV only; the service and the evaluation call the same functions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lcd import checks
+from lcd.bundle import ModelSpec
+from lcd.describe import Encode, describe_map
+from lcd.geometry import Intrinsics, backproject, backproject_pixels, transform
+
+FEATURE_KINDS = ("sift",)
+
+confs = {
+    # The service's and the evaluation's defaults (the evaluation's localization maps use the same numbers).
+    "default": {
+        "cloud_stride": 2,  # every 2nd depth row and column: a 640x480 keyframe gives ~77k points before thinning
+        "max_depth": 4.0,  # metres; farther Kinect depth is noise (as in the dataset builder)
+        "cloud_voxel": 0.005,  # metres; about the pixel spacing of single-view patches at 1.5-2 m
+        "feature": "sift",
+        "features_per_keyframe": 2048,  # SIFT keypoints detected per keyframe (strongest first)
+        "feature_voxel": 0.02,  # metres; one lifted feature per voxel
+    },
+}
+
+
+@dataclass
+class Keyframe:
+    """One RGB-D keyframe of a submap: color (H, W, 3) uint8 RGB, depth (H, W) float32 metres (0 = none),
+    pose (4, 4) float64 camera-to-world, intrinsics of the colour camera (depth registered to it)."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+    intrinsics: Intrinsics
+
+
+@dataclass
+class LiftedFeatures:
+    """Local image features of keyframes at their 3D points: kind (e.g. "sift"), xyz (F, 3) float32 world
+    metres, descriptors (F, Df) float32, row i of each one feature."""
+
+    kind: str
+    xyz: np.ndarray
+    descriptors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+@dataclass
+class Submap:
+    """What :func:`build_submap` makes of keyframes: cloud (M, 6) float32, LCD descriptors (P, D) float32 at
+    keypoints (P, 3) float32, the patch axes (3, 3) or None, and the lifted features."""
+
+    cloud: np.ndarray = field(repr=False)
+    descriptors: np.ndarray = field(repr=False)
+    keypoints: np.ndarray = field(repr=False)
+    axes: np.ndarray | None
+    features: LiftedFeatures | None
+
+
+def check_keyframe(kf: Keyframe, index: int = 0) -> Keyframe:
+    """The keyframe with checked arrays: colour (H, W, 3) uint8, depth (H, W) finite >= 0, a rigid pose, matching intrinsics."""
+    name = f"keyframes[{index}]"
+    color = checks.image(kf.color, f"{name}.color")
+    h, w = color.shape[:2]
+    depth = checks.array(kf.depth, f"{name}.depth", (h, w), dtype="float32")
+    if float(depth.min()) < 0:
+        raise checks.InvalidInput(f"{name}.depth must be metres >= 0 (0 = no depth), got a minimum of {float(depth.min()):.4g}")
+    pose = checks.pose(kf.pose, f"{name}.pose")
+    intr = kf.intrinsics
+    if (intr.width, intr.height) != (w, h):
+        raise checks.InvalidInput(f"{name}: intrinsics are for a {intr.width}x{intr.height} image, the colour image is {w}x{h}")
+    return Keyframe(color, depth, pose, intr)
+
+
+def fuse(keyframes: list[Keyframe], conf: dict | None = None) -> np.ndarray:
+    """The keyframes' depth fused into one world cloud thinned to ``cloud_voxel``: (M, 6) float32 xyz + rgb in [0, 1]."""
+    from lcd.registration import voxel_downsample
+
+    conf = {**confs["default"], **(conf or {})}
+    s = int(conf["cloud_stride"])
+    parts = []
+    for kf in keyframes:
+        pts = backproject(kf.depth, kf.intrinsics)[::s, ::s]
+        z = pts[..., 2]
+        ok = (z > 0) & (z <= conf["max_depth"])
+        rgb = kf.color[::s, ::s][ok].astype(np.float64) / 255.0
+        parts.append(np.concatenate([transform(kf.pose, pts[ok]), rgb], axis=1))
+    cloud = np.concatenate(parts) if parts else np.zeros((0, 6))
+    if len(cloud) and conf["cloud_voxel"] > 0:
+        cloud = voxel_downsample(cloud, conf["cloud_voxel"])
+    return cloud.astype(np.float32)
+
+
+def map_axes(keyframes: list[Keyframe], point_axes: str) -> np.ndarray | None:
+    """The patch axes of a map's 3D descriptors: the middle keyframe camera's rotation (3, 3) for a model that
+    cuts its patches in a camera's axes, None (the map's own world axes) for a world-axes model."""
+    if point_axes == "world" or not keyframes:
+        return None
+    if point_axes == "gravity":
+        from lcd.geometry import estimate_down
+        from lcd.pairs import patch_axes_for
+
+        poses = np.stack([kf.pose for kf in keyframes])
+        return patch_axes_for("gravity", keyframes[len(keyframes) // 2].pose, estimate_down(poses))
+    return np.asarray(keyframes[len(keyframes) // 2].pose, np.float64)[:3, :3].copy()
+
+
+def lift_features(keyframes: list[Keyframe], conf: dict | None = None) -> LiftedFeatures:
+    """Each keyframe's SIFT keypoints with valid depth, lifted through its pose, one per ``feature_voxel`` (see the module docstring)."""
+    from lcd.localize import sift_features
+
+    conf = {**confs["default"], **(conf or {})}
+    if conf["feature"] not in FEATURE_KINDS:
+        raise ValueError(f"feature must be one of {FEATURE_KINDS}, got {conf['feature']!r}")
+    xyz, desc = [np.zeros((0, 3))], [np.zeros((0, 128), np.float32)]
+    for kf in keyframes:
+        uv, d = sift_features(kf.color, int(conf["features_per_keyframe"]))
+        r = np.floor(uv + 0.5).astype(np.int64)
+        z = kf.depth[r[:, 1], r[:, 0]].astype(np.float64) if len(r) else np.zeros(0)
+        ok = (z > 0) & (z <= conf["max_depth"])
+        xyz.append(transform(kf.pose, backproject_pixels(uv[ok], z[ok], kf.intrinsics)))
+        desc.append(d[ok])
+    xyz_all, desc_all = np.concatenate(xyz), np.concatenate(desc)
+    if len(xyz_all) and conf["feature_voxel"] > 0:
+        _, first = np.unique(np.floor(xyz_all / conf["feature_voxel"]).astype(np.int64), axis=0, return_index=True)
+        keep = np.sort(first)
+        xyz_all, desc_all = xyz_all[keep], desc_all[keep]
+    return LiftedFeatures(conf["feature"], xyz_all.astype(np.float32), desc_all.astype(np.float32))
+
+
+def build_submap(
+    encode: Encode, spec: ModelSpec, keyframes: list[Keyframe], voxel_size: float, max_keypoints: int | None = None, conf: dict | None = None,
+    seed: int = 0, max_patch_points: int | None = None, max_points: int | None = None, features: bool = True,
+) -> Submap:  # fmt: skip
+    """A submap from keyframes: the fused cloud, its LCD descriptors on a ``voxel_size`` grid (at most
+    ``max_keypoints``) in :func:`map_axes`, and (``features``) the lifted SIFT features.
+
+    max_points: a fused cloud larger than this is an error (ValueError naming the limit), so the
+    work per submap is bounded. Raises ValueError when the keyframes give no usable depth.
+    """
+    if not keyframes:
+        raise ValueError("a submap needs at least one keyframe")
+    keyframes = [check_keyframe(kf, i) for i, kf in enumerate(keyframes)]
+    cloud = fuse(keyframes, conf)
+    if not len(cloud):
+        raise ValueError(f"the {len(keyframes)} keyframes have no valid depth (0 < depth <= max_depth)")
+    if max_points is not None and len(cloud) > max_points:
+        raise ValueError(f"the keyframes fuse into {len(cloud)} points, over the limit of {max_points} (setting max_cloud_points)")
+    axes = map_axes(keyframes, spec.point_axes)
+    descriptors, keypoints = describe_map(encode, spec, cloud, voxel_size, max_keypoints, axes=axes, seed=seed, max_patch_points=max_patch_points)
+    return Submap(cloud, descriptors, keypoints, axes, lift_features(keyframes, conf) if features else None)

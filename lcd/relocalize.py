@@ -1,0 +1,202 @@
+"""Where was this photo taken? Retrieval of candidate submaps, then a pose against each, the best kept.
+
+Hierarchical localization (the design of hloc, Sarlin et al. 2019) over a store of submaps:
+
+1. **retrieval** (:func:`retrieve`): the photo's LCD 2D descriptors on a regular grid
+   (:func:`lcd.describe.describe_grid`) -> the caller's ``search`` (the store's VLAD index)
+   -> the top ``k`` submaps, best first;
+2. **pose per candidate** (:func:`localize_in_map`): with ``method="features"`` the
+   photo's SIFT keypoints and descriptors are matched to the candidate's lifted keyframe
+   features (:class:`lcd.maps.LiftedFeatures`; mutual nearest neighbours with Lowe's
+   ``feature_ratio``); with ``"lcd"`` its LCD 2D descriptors are matched to the candidate's
+   LCD 3D descriptors (the image-less case: LiDAR scans, meshes, fused clouds); ``"auto"``
+   takes features where the candidate has them and LCD elsewhere. Then PnP + RANSAC
+   (:func:`lcd.localize.estimate_pose`);
+3. the answer is the candidate pose with the most inliers; every candidate's outcome is
+   reported, so a client can see why a photo failed.
+
+The query's SIFT and LCD descriptors are computed once, for all candidates. The service
+(``POST /localize``) and ``lcd eval localization`` run these functions; only where the
+submaps come from differs (the store, or maps the evaluation builds in memory).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from lcd import checks
+from lcd.bundle import ModelSpec
+from lcd.describe import Encode, describe_grid
+from lcd.geometry import Intrinsics
+from lcd.localize import ImageLocalization, detect_keypoints, localize, sift_features
+from lcd.maps import LiftedFeatures
+
+METHODS = ("auto", "features", "lcd")
+
+
+@dataclass
+class MapData:
+    """What a submap offers a localization: LCD descriptors (P, D) float32 at xyz (P, 3) float32 world
+    metres, and its lifted keyframe features (None for a submap added as a bare cloud)."""
+
+    descriptors: np.ndarray
+    xyz: np.ndarray
+    features: LiftedFeatures | None = None
+
+
+@dataclass
+class Candidate:
+    """The outcome of one candidate submap: its retrieval score (None when the caller named it), the method
+    used, success / reason, matches and inliers, and the pose (4, 4) camera-to-world or None."""
+
+    submap_id: str
+    score: float | None
+    method: str
+    success: bool
+    reason: str
+    num_matches: int
+    num_inliers: int
+    pose: np.ndarray | None = field(default=None, repr=False)
+
+    def as_dict(self) -> dict:
+        return {"submap_id": self.submap_id, "score": self.score, "method": self.method, "success": self.success, "reason": self.reason,
+                "num_matches": self.num_matches, "num_inliers": self.num_inliers}  # fmt: skip
+
+
+@dataclass
+class MapLocalization(ImageLocalization):
+    """:class:`lcd.localize.ImageLocalization` of the chosen candidate, plus ``submap_id`` and ``method`` (that
+    candidate's, None when no candidate could be tried) and every candidate's outcome, best first by inliers."""
+
+    submap_id: str | None = None
+    method: str | None = None
+    candidates: list[Candidate] = field(default_factory=list)
+
+
+def retrieve(encode: Encode, spec: ModelSpec, image: np.ndarray, search: Callable[[np.ndarray, int], list[dict]], k: int,
+             grid_step: int = 32, patch_size: int = 64) -> list[tuple[str, float]]:  # fmt: skip
+    """The ``k`` submaps most like the image, best first: ``[(submap_id, score)]``.
+
+    search(descriptors (L, D), k) -> [{"id", "score", ...}] is the store's search (VLAD + inner product).
+    """
+    descriptors = describe_grid(encode, spec, image, grid_step, patch_size)
+    return [(str(h["id"]), float(h["score"])) for h in search(descriptors, k)]
+
+
+class _Query:
+    """The photo's descriptors, computed on first use: SIFT (uv, desc) and LCD (uv, desc)."""
+
+    def __init__(self, encode, spec, image, intrinsics, max_keypoints, patch_size, depth):
+        self.encode, self.spec, self.image, self.intrinsics = encode, spec, image, intrinsics
+        self.max_keypoints, self.patch_size, self.depth = max_keypoints, patch_size, depth
+        self._sift: tuple[np.ndarray, np.ndarray] | None = None
+        self._lcd: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def sift(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._sift is None:
+            self._sift = sift_features(self.image, self.max_keypoints)
+        return self._sift
+
+    @property
+    def lcd(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._lcd is None:
+            self._lcd = lcd_query(self.encode, self.spec, self.image, self.intrinsics, self.max_keypoints, self.patch_size, self.depth)
+        return self._lcd
+
+
+def lcd_query(encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, max_keypoints: int = 1024,
+              patch_size: int | None = 64, depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """The LCD side of a query photo: SIFT locations (half a patch from the border without depth) and their 2D
+    descriptors (a ``patch_size`` px footprint, or the cube at each keypoint's ``depth``).
+    Returns uv (K, 2) float32 and descriptors (K, D) float32 of the patches that could be cut."""
+    from lcd.describe import describe_image
+
+    margin = int(patch_size) // 2 if depth is None else 0
+    uv = np.asarray(detect_keypoints(image, max_keypoints=max_keypoints, margin_px=margin), np.float32).reshape(-1, 2)
+    if not len(uv):
+        return uv, np.zeros((0, spec.descriptor_dim), np.float32)
+    desc, valid = describe_image(encode, spec, image, uv, depth=depth, intrinsics=intrinsics, patch_size=None if depth is not None else patch_size)
+    return uv[valid], desc[valid]
+
+
+def _method_for(method: str, data: MapData) -> str:
+    if method == "auto":
+        return "features" if data.features is not None and len(data.features) else "lcd"
+    return method
+
+
+def localize_in_map(
+    encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, candidates: list[tuple[str, float | None]],
+    load: Callable[[str], MapData], method: str = "auto", *, max_keypoints: int = 1024, patch_size: int | None = 64,
+    depth: np.ndarray | None = None, ratio: float | None = None, feature_ratio: float | None = 0.9, reprojection_px: float = 8.0,
+    iterations: int = 2000, min_inliers: int = 12, seed: int = 0, check: Callable[[str], None] | None = None,
+) -> MapLocalization:  # fmt: skip
+    """The pose of a photo against each candidate submap; the one with the most inliers wins.
+
+    image (H, W, 3) uint8 with its intrinsics; candidates: ``[(submap_id, score or None)]`` in
+    retrieval order; load(submap_id) -> :class:`MapData` (run once per candidate); method: one of
+    :data:`METHODS`; ratio: Lowe's ratio of LCD matches (None: mutual nearest neighbours only);
+    feature_ratio: that of feature matches; check(what): called before each candidate (default:
+    ``encode.check`` when it has one: the service's deadline and cancellation). A photo that no candidate localizes is
+    ``success=False`` with every candidate's reason, not an error.
+    """
+    if method not in METHODS:
+        raise checks.InvalidInput(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    check = check if check is not None else getattr(encode, "check", None)  # the service's encode bridge has one
+    query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth)
+    pnp = {"reprojection_px": reprojection_px, "iterations": iterations, "min_inliers": min_inliers, "seed": seed}
+    outcomes: list[tuple[Candidate, ImageLocalization | None]] = []
+    for submap_id, score in candidates:
+        if check is not None:
+            check(f"before localizing in submap {submap_id!r}")
+        data = load(submap_id)
+        used = _method_for(method, data)
+        if used == "features" and (data.features is None or not len(data.features)):
+            why = "the submap has no keyframe features (it was added as a cloud): use method lcd or auto"
+            outcomes.append((Candidate(submap_id, score, used, False, why, 0, 0), None))
+            continue
+        if used == "features":
+            uv, desc2d = query.sift
+            desc3d, xyz, r = data.features.descriptors, data.features.xyz, feature_ratio
+        else:
+            uv, desc2d = query.lcd
+            desc3d, xyz, r = data.descriptors, data.xyz, ratio
+        loc = _pose(uv, desc2d, desc3d, xyz, intrinsics, r, used, pnp)
+        outcomes.append((Candidate(submap_id, score, used, loc.success, loc.reason, loc.num_matches, loc.num_inliers, loc.pose), loc))
+    # best first: a success before any failure, then by inliers; ties keep retrieval order
+    order = sorted(range(len(outcomes)), key=lambda i: (not outcomes[i][0].success, -outcomes[i][0].num_inliers, i))
+    ranked = [outcomes[i][0] for i in order]
+    tried = [outcomes[i] for i in order if outcomes[i][1] is not None]
+    if not tried:
+        reason = "; ".join(f"{c.submap_id}: {c.reason}" for c in ranked) or "no candidate submap"
+        empty = np.zeros((0, 2), np.float32)
+        return MapLocalization(False, reason, None, 0, 0, 0, 0, empty, np.zeros((0, 3), np.float32), np.zeros(0, bool),
+                               submap_id=None, method=None, candidates=ranked)  # fmt: skip
+    best, loc = tried[0]
+    reason = loc.reason
+    if not best.success and len(ranked) > 1:
+        reason = "no candidate submap gave a pose: " + "; ".join(f"{c.submap_id} ({c.method}): {c.reason}" for c in ranked)
+    return MapLocalization(**{**vars(loc), "reason": reason}, submap_id=best.submap_id, method=best.method, candidates=ranked)
+
+
+def _pose(uv, desc2d, desc3d, xyz, intrinsics, ratio, used: str, pnp: dict) -> ImageLocalization:
+    """One candidate: matches of the query's descriptors to the map's, then PnP + RANSAC."""
+    empty = ImageLocalization(False, "", None, int(len(uv)), int(len(desc3d)), 0, 0, np.zeros((0, 2), np.float32),
+                              np.zeros((0, 3), np.float32), np.zeros(0, bool))  # fmt: skip
+    if not len(uv):
+        empty.reason = "no keypoint of the image could be described (a featureless image, or every patch leaves it)"
+        return empty
+    if not len(desc3d):
+        empty.reason = "no point of the map could be described (no voxel holds enough points for a patch)" if used == "lcd" else "the submap has no lifted features"
+        return empty
+    est = localize(desc2d, np.asarray(uv, np.float64), desc3d, np.asarray(xyz, np.float64), intrinsics, ratio=ratio, mutual=True, **pnp)
+    matches = np.asarray(est.matches, np.int64).reshape(-1, 2)
+    return ImageLocalization(
+        success=bool(est.success), reason=str(est.reason), pose=None if est.T_wc is None or not est.success else np.asarray(est.T_wc, np.float64),
+        num_keypoints=int(len(uv)), num_points=int(len(desc3d)), num_matches=int(len(matches)), num_inliers=int(est.num_inliers),
+        uv=np.asarray(uv, np.float32)[matches[:, 0]], xyz=np.asarray(xyz, np.float32)[matches[:, 1]], inliers=np.asarray(est.inliers, bool).reshape(-1),
+    )  # fmt: skip
