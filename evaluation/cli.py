@@ -130,6 +130,15 @@ def _eval_localization(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--ratio", type=float, default=0.0, help="Lowe's ratio test of the matches (default 0: off, mutual nearest neighbours only)")
     p.add_argument("--reprojection", type=float, default=8.0, help="RANSAC inlier threshold (px)")
     p.add_argument("--no-baselines", action="store_true", help="skip the sift-map and oracle baselines")
+    p.add_argument("--protocol", choices=["window", "retrieval"], default="window",
+                   help="window: each query against a map of the frames around it; retrieval: the service's pipeline, a map of the whole scan "
+                        "minus the queries (lcd map build's submaps), each query localized by retrieval, methods auto / features / lcd")
+    p.add_argument("--submap-frames", type=int, default=30, help="retrieval: consecutive frames per submap (lcd map build's default)")
+    p.add_argument("--overlap", type=int, default=10, help="retrieval: frames two neighbouring submaps share")
+    p.add_argument("--keyframe-stride", type=int, default=3, help="retrieval: every n-th frame of a submap is a keyframe")
+    p.add_argument("--candidates", type=int, default=3, help="retrieval: submaps tried per query (the service's default)")
+    p.add_argument("--submap-voxel", type=float, default=None, help="retrieval: the submaps' LCD keypoint grid (m; default 0.15, the service's)")
+    p.add_argument("--quiet", action="store_true", help="retrieval: no progress lines on stderr")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_run_eval)
 

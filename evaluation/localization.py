@@ -153,16 +153,14 @@ def build_map(scan: Scan, frame_ids: list[int], conf: dict) -> Map:
 
 def map_axes(mp: Map, point_axes: str) -> np.ndarray | None:
     """The patch axes of a map's 3D descriptors: the map's own, or, for a model that cuts its patches in a
-    camera's (or a gravity-aligned camera's) axes, those of the map's middle frame: a map fused from other
-    frames, given to the service with that camera's pose as ``axes``."""
+    camera's (or a gravity-aligned camera's) axes, those of the map's middle frame (:func:`lcd.maps.map_axes`,
+    as the service cuts a submap of keyframes): a map fused from other frames, given to the service with that
+    camera's pose as ``axes``."""
     if mp.axes is not None or point_axes == "world":
         return mp.axes
-    from lcd.geometry import estimate_down
-    from lcd.pairs import patch_axes_for
+    from lcd.maps import map_axes as keyframe_axes
 
-    ref = mp.frames_data[len(mp.frames_data) // 2].pose
-    down = estimate_down(np.stack([f.pose for f in mp.frames_data])) if point_axes == "gravity" else None
-    return patch_axes_for(point_axes, ref, down)
+    return keyframe_axes(mp.frames_data, point_axes)
 
 
 def fixed_patch_px(intrinsics, depth: float, radius: float = 0.15) -> int:
@@ -409,6 +407,8 @@ def plot_cdf(result: dict, path: str | Path) -> Path:
 
 def main(args: argparse.Namespace) -> dict:
     """``lcd eval localization``: evaluate, print the table, write localization.json and localization_cdf.png."""
+    if getattr(args, "protocol", "window") == "retrieval":
+        return _main_retrieval(args)
     conf = {"queries": args.queries, "map_frames": args.map_frames, "exclude": args.exclude, "map_stride": args.map_stride,
             "keypoint_voxel": args.keypoint_voxel, "max_keypoints": args.max_keypoints, "reprojection_px": args.reprojection,
             "ratio": args.ratio if args.ratio > 0 else None}  # fmt: skip
@@ -419,4 +419,24 @@ def main(args: argparse.Namespace) -> dict:
     plot_cdf(result, out / "localization_cdf.png")
     print(table(result))
     print(f"{len(result['queries'])} queries of {args.scan} in {result['seconds']['total']:.1f} s; wrote {out / 'localization.json'} and {out / 'localization_cdf.png'}")
+    return result
+
+
+def _main_retrieval(args: argparse.Namespace) -> dict:
+    """``lcd eval localization --protocol retrieval`` (:mod:`lcd.evaluation.relocalization`): relocalization.json + the CDF plot."""
+    from lcd.evaluation import relocalization
+
+    conf = {"queries": args.queries, "exclude": args.exclude, "submap_frames": args.submap_frames, "overlap": args.overlap,
+            "keyframe_stride": args.keyframe_stride, "candidates": args.candidates, "query_keypoints": args.max_keypoints,
+            "reprojection_px": args.reprojection, "ratio": args.ratio if args.ratio > 0 else None}  # fmt: skip
+    if args.submap_voxel is not None:
+        conf["voxel_size"] = args.submap_voxel
+    result = relocalization.evaluate_relocalization(args.scan, args.model, frames=args.frames, conf=conf, seed=args.seed, quiet=args.quiet)
+    out = Path(args.out)
+    result["files"] = {"json": str(out / "relocalization.json"), "plot": str(out / "relocalization_cdf.png")}
+    write_json(out / "relocalization.json", result)
+    plot_cdf(result, out / "relocalization_cdf.png")
+    print(relocalization.table(result))
+    print(f"{len(result['queries'])} queries of {args.scan} in {result['seconds']['total']:.1f} s (map {result['seconds']['map']:.1f} s); "
+          f"wrote {out / 'relocalization.json'} and {out / 'relocalization_cdf.png'}")  # fmt: skip
     return result

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lcd import checks
+from lcd import RADIUS, checks
 from lcd.bundle import ModelSpec
 from lcd.describe import Encode, describe_map
 from lcd.geometry import Intrinsics, backproject, backproject_pixels, transform
@@ -43,6 +43,8 @@ confs = {
         "feature": "sift",
         "features_per_keyframe": 2048,  # SIFT keypoints detected per keyframe (strongest first)
         "feature_voxel": 0.02,  # metres; one lifted feature per voxel
+        "voxel_size": RADIUS,  # metres; the LCD keypoint grid of a submap (the service's submap_voxel_size)
+        "max_keypoints": 2048,  # LCD keypoints of a submap beyond this are subsampled, seeded (submap_max_keypoints)
     },
 }
 

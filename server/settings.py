@@ -15,7 +15,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-import lcd
+
 from lcd import maps as lcd_maps
 from lcd.bundle import GRAPHS
 
@@ -123,8 +123,8 @@ class Settings(BaseSettings):
 
     # patch extraction / submaps (the cube radius is the model's own, from model.json)
     seed: int = 0
-    submap_voxel_size: float = Field(lcd.RADIUS, gt=0.0, description="keypoint grid of a stored submap (m)")
-    submap_max_keypoints: int = Field(2048, ge=1, description="voxel keypoints of a submap beyond this are subsampled (seeded)")
+    submap_voxel_size: float = Field(lcd_maps.confs["default"]["voxel_size"], gt=0.0, description="keypoint grid of a stored submap (m)")
+    submap_max_keypoints: int = Field(lcd_maps.confs["default"]["max_keypoints"], ge=1, description="voxel keypoints of a submap beyond this are subsampled (seeded)")
     vlad_clusters: int = Field(64, ge=1)
     # submaps built from RGB-D keyframes (POST /submaps with keyframes, lcd map build): fused cloud, LCD descriptors, lifted SIFT
     submap_max_keyframes: int = Field(64, ge=1, description="keyframes of one submap upload")

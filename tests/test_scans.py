@@ -163,3 +163,57 @@ class TestIntrinsicsJson:
         path.write_text(json.dumps({"width": 640}))
         with pytest.raises(ScanError, match="camera.json needs fx"):
             read_intrinsics_json(path)
+
+
+class TestPlanSubmaps:
+    def test_runs_overlap_and_cover_every_frame(self):
+        from lcd.scans import plan_submaps
+
+        frames = list(range(0, 100, 2))  # 50 usable frames
+        runs = plan_submaps(frames, submap_frames=20, overlap=5, keyframe_stride=3)
+        assert [r[0] for r in runs] == [0, 30, 60]  # starts 15 usable frames apart; the last run ends on the last frame
+        assert runs[-1][-1] == 98 and all(r == sorted(r) for r in runs)
+        assert set().union(*map(set, runs)) <= set(frames)
+        assert runs[0] == frames[0:20:3] + [frames[19]]  # every 3rd frame and the run's last
+        assert plan_submaps(frames[:7], 20, 5, 3) == [[0, 6, 12]]  # shorter than a run: one submap
+
+    def test_exception(self):
+        from lcd.scans import plan_submaps
+
+        for args in ((0, 0, 1), (10, 10, 1), (10, -1, 1), (10, 2, 0)):
+            with pytest.raises(ValueError, match="submap_frames"):
+                plan_submaps(range(30), *args)
+        assert plan_submaps([], 10, 2, 1) == []
+
+
+class TestParseFrameSet:
+    def test_ranges_and_indices(self):
+        from lcd.scans import parse_frame_set
+
+        assert sorted(parse_frame_set("1:4, 7,-1", 10)) == [1, 2, 3, 7, 9] and parse_frame_set(None, 5) == set()
+
+    def test_exception(self):
+        from lcd.scans import parse_frame_set
+
+        with pytest.raises(ValueError, match="out of range"):
+            parse_frame_set("12", 10)
+        with pytest.raises(ValueError, match="not a frame index"):
+            parse_frame_set("a", 10)
+
+
+def test_opening_a_scan_decodes_no_pixel(tmp_path):
+    """The SDK's map builder opens scans without OpenCV: layouts, poses and the image size come from files and headers."""
+    import subprocess
+    import sys
+
+    scene = make_scene(seed=1, width=64, height=48, num_frames=3)
+    for layout in ("3dmatch", "redwood", "tum"):
+        write_scene(scene, tmp_path / layout, layout=layout)
+    script = (
+        "import sys; sys.modules['cv2'] = None\n"  # any import of cv2 fails
+        "from lcd.scans import open_scan\n"
+        f"print([(s.layout, len(s), s.intrinsics.width, s.intrinsics.height) for s in (open_scan(r'{tmp_path}/' + n) for n in ('3dmatch', 'redwood', 'tum'))])"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[('3dmatch', 3, 64, 48), ('redwood', 3, 64, 48), ('tum', 3, 64, 48)]"

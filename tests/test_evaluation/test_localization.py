@@ -178,6 +178,31 @@ class TestCli:
             cli_main(["eval", "localization", "--scan", str(tmp_path / "missing"), "--model", str(DEFAULT_BASELINE), "--out", str(tmp_path)])
 
 
+class TestRetrievalProtocol:
+    def test_the_services_pipeline_localizes_held_out_frames(self, synthetic_scan, tmp_path):
+        out = tmp_path / "eval"
+        cli_main(["eval", "localization", "--protocol", "retrieval", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE),
+                  "--out", str(out), "--queries", "2", "--exclude", "1", "--submap-frames", "6", "--overlap", "2", "--keyframe-stride", "2",
+                  "--candidates", "2", "--submap-voxel", "0.4", "--quiet"])  # fmt: skip
+        r = json.loads((out / "relocalization.json").read_text())
+        assert r["order"] == ["auto", "features", "lcd", "features (oracle retrieval)", "lcd (oracle retrieval)"]
+        held = {f for q in r["queries"] for f in range(q["frame"] - 1, q["frame"] + 2)}
+        assert not held & {f for s in r["submaps"] for f in s["keyframes"]} and len(r["submaps"]) >= 2
+        for name in ("auto", "features", "features (oracle retrieval)"):
+            assert r["methods"][name]["localized"]["0.25m_10deg"] == 1.0, name
+        assert all(q["methods"]["auto"]["method"] == "features" for q in r["queries"])
+        assert all(len(q["retrieved"]) == 2 for q in r["queries"]) and 0.0 <= r["retrieval"]["recall@1"] <= 1.0
+        assert (out / "relocalization_cdf.png").read_bytes()[:8] == PNG
+
+    def test_exception(self, synthetic_scan):
+        from lcd.evaluation.relocalization import evaluate_relocalization
+
+        with pytest.raises(EvalError, match="no frame is left for the map"):
+            evaluate_relocalization(synthetic_scan, DEFAULT_BASELINE, conf={"queries": 2, "exclude": 10})
+        with pytest.raises(EvalError, match="unknown settings"):
+            evaluate_relocalization(synthetic_scan, DEFAULT_BASELINE, conf={"voxel": 0.1})
+
+
 class TestMapAxes:
     def test_the_models_convention(self, synthetic_scan):
         """World models keep the map's own axes; camera models cut the map's patches in its middle frame's camera axes."""

@@ -81,6 +81,30 @@ class TestOneStore:
         finally:
             b.close()
 
+    def test_features_are_stored_in_the_same_row(self, pg_url, views):
+        from lcd.maps import LiftedFeatures
+
+        rng = np.random.default_rng(2)
+        feats = LiftedFeatures("sift", rng.random((25, 3)).astype(np.float32), rng.random((25, 128)).astype(np.float32))
+        a = pg(pg_url)
+        try:
+            a.add("kf", views["room-0"], np.zeros((len(views["room-0"]), 3), np.float32), {}, num_points=5, features=feats)
+            add(a, "bare", views["room-1"])
+        finally:
+            a.close()
+        b = pg(pg_url)  # another replica, after a restart: everything comes from the table
+        try:
+            data = b.map_data("kf")
+            np.testing.assert_array_equal(data.features.xyz, feats.xyz)
+            np.testing.assert_array_equal(data.features.descriptors, feats.descriptors)
+            np.testing.assert_array_equal(data.descriptors, views["room-0"])
+            assert b.get("kf")["features"] == {"kind": "sift", "count": 25, "dim": 128}
+            assert b.features("bare") is None and b.map_data("bare").features is None
+            add(b, "kf", views["room-2"])  # replaced by a bare cloud: the features go with the old row
+            assert b.features("kf") is None
+        finally:
+            b.close()
+
     def test_first_submap_needs_enough_descriptors_and_nothing_is_stored(self, pg_url):
         a = pg(pg_url)
         try:

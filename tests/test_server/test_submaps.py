@@ -123,6 +123,46 @@ class TestPersistence:
             FolderStore(tmp_path, D, {"model": "other", "point_encoder_sha256": "def"}, clusters=8)
 
 
+class TestFeatures:
+    def test_stored_with_the_submap_and_read_back_after_reopen(self, tmp_path):
+        from lcd.maps import LiftedFeatures
+
+        rng = np.random.default_rng(5)
+        s = store(tmp_path)
+        feats = LiftedFeatures("sift", rng.random((30, 3)).astype(np.float32), rng.random((30, 128)).astype(np.float32))
+        record = s.add("kf", unit(rng, 60), np.zeros((60, 3), np.float32), {}, num_points=600, features=feats)
+        add(s, "bare", unit(rng, 60))
+        assert record["features"] == {"kind": "sift", "count": 30, "dim": 128} and "features" not in s.get("bare")
+        again = store(tmp_path)
+        got = again.features("kf")
+        assert got.kind == "sift"
+        np.testing.assert_array_equal(got.xyz, feats.xyz)
+        np.testing.assert_array_equal(got.descriptors, feats.descriptors)
+        assert again.features("bare") is None and again.map_data("bare").features is None
+        data = again.map_data("kf")
+        assert data.descriptors.shape == (60, D) and len(data.features) == 30
+
+    def test_replace_without_features_drops_them(self, tmp_path):
+        from lcd.maps import LiftedFeatures
+
+        rng = np.random.default_rng(6)
+        s = store(tmp_path)
+        feats = LiftedFeatures("sift", np.zeros((4, 3), np.float32), np.zeros((4, 128), np.float32))
+        s.add("x", unit(rng, 60), np.zeros((60, 3), np.float32), {}, num_points=1, features=feats)
+        add(s, "x", unit(rng, 60))
+        assert s.features("x") is None and "features" not in s.get("x")
+
+    def test_exception(self, tmp_path):
+        from lcd.maps import LiftedFeatures
+
+        rng = np.random.default_rng(7)
+        bad = LiftedFeatures("sift", np.zeros((4, 3), np.float32), np.zeros((5, 128), np.float32))
+        with pytest.raises(InvalidInput, match="features need xyz"):
+            store(tmp_path).add("x", unit(rng, 60), np.zeros((60, 3), np.float32), {}, num_points=1, features=bad)
+        with pytest.raises(NotFound):
+            store(tmp_path).features("missing")
+
+
 class TestRemove:
     def test_unknown_is_not_found(self, tmp_path):
         with pytest.raises(NotFound, match="nope"):

@@ -1,0 +1,119 @@
+"""lcd.maps: keyframes -> fused cloud, LCD descriptors in the middle keyframe's axes, SIFT features lifted to 3D."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lcd.bundle import ModelSpec
+from lcd.geometry import project, rigid_inverse, transform
+from lcd.localize import sift_features
+from lcd.maps import Keyframe, LiftedFeatures, build_submap, check_keyframe, fuse, lift_features, map_axes
+
+SPEC = ModelSpec(descriptor_dim=4, point_axes="camera")
+
+
+def fake_encode(graph: str, rows: np.ndarray) -> np.ndarray:
+    flat = rows.reshape(len(rows), -1, rows.shape[-1]).mean(axis=1)[:, :3]
+    z = np.concatenate([flat, np.ones((len(rows), 1), np.float32)], axis=1)
+    return (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def keyframes(synthetic_scene):
+    s = synthetic_scene
+    return [Keyframe(s.colors[i], s.depths[i], s.poses[i], s.intrinsics) for i in (4, 6, 8)]
+
+
+def reference_fuse(keyframes, stride: int, max_depth: float, voxel: float) -> np.ndarray:
+    """Brute force: every kept pixel back-projected one by one, then averaged per voxel in a dict."""
+    cells: dict[tuple, list] = {}
+    for kf in keyframes:
+        K = kf.intrinsics
+        for v in range(0, kf.depth.shape[0], stride):
+            for u in range(0, kf.depth.shape[1], stride):
+                z = float(kf.depth[v, u])
+                if not 0 < z <= max_depth:
+                    continue
+                p = kf.pose @ np.array([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z, 1.0])
+                cells.setdefault(tuple(np.floor(p[:3] / voxel).astype(int)), []).append(np.concatenate([p[:3], kf.color[v, u] / 255.0]))
+    return np.array([np.mean(c, axis=0) for c in cells.values()])
+
+
+class TestFuse:
+    def test_equals_a_brute_force_fusion(self, keyframes):
+        shift = np.eye(4)
+        shift[:3, 3] = 0.00731  # the room's floor and walls sit on round coordinates, voxel boundaries: move them off
+        moved = [Keyframe(kf.color, kf.depth, shift @ kf.pose, kf.intrinsics) for kf in keyframes]
+        conf = {"cloud_stride": 8, "max_depth": 4.0, "cloud_voxel": 0.02}
+        got = fuse(moved, conf)
+        want = reference_fuse(moved, 8, 4.0, 0.02)
+        assert got.dtype == np.float32 and got.shape == want.shape
+        from scipy.spatial import cKDTree
+
+        dist, idx = cKDTree(want[:, :3]).query(got[:, :3].astype(np.float64))
+        assert dist.max() < 1e-5 and len(np.unique(idx)) == len(want)  # one to one
+        np.testing.assert_allclose(got[:, 3:], want[idx, 3:], atol=1e-6)
+
+    def test_max_depth_and_no_depth(self, keyframes):
+        kf = keyframes[0]
+        near = fuse([kf], {"max_depth": 1.5})
+        cam = transform(rigid_inverse(kf.pose), near[:, :3].astype(np.float64))
+        assert len(near) and cam[:, 2].max() <= 1.5 + 0.01
+        empty = Keyframe(kf.color, np.zeros_like(kf.depth), kf.pose, kf.intrinsics)
+        assert fuse([empty]).shape == (0, 6)
+
+
+class TestMapAxes:
+    def test_camera_model_takes_the_middle_keyframe(self, keyframes):
+        np.testing.assert_array_equal(map_axes(keyframes, "camera"), keyframes[1].pose[:3, :3])
+        assert map_axes(keyframes, "world") is None
+        R = map_axes(keyframes, "gravity")
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-9)
+
+
+class TestLiftFeatures:
+    def test_each_feature_is_a_sift_keypoint_at_its_depth(self, keyframes):
+        feats = lift_features(keyframes, {"feature_voxel": 0.0})
+        assert isinstance(feats, LiftedFeatures) and feats.kind == "sift" and feats.descriptors.shape == (len(feats), 128)
+        kf = keyframes[0]
+        uv, desc = sift_features(kf.color, 2048)
+        first = feats.xyz[: len(uv)]  # the first keyframe's come first, in SIFT order (every synthetic pixel has depth)
+        proj, z = project(transform(rigid_inverse(kf.pose), first.astype(np.float64)), kf.intrinsics)
+        np.testing.assert_allclose(proj, uv, atol=1e-3)
+        r = np.floor(uv + 0.5).astype(int)
+        np.testing.assert_allclose(z, kf.depth[r[:, 1], r[:, 0]], atol=1e-5)
+        np.testing.assert_array_equal(feats.descriptors[: len(uv)], desc)
+
+    def test_one_per_voxel(self, keyframes):
+        feats = lift_features(keyframes, {"feature_voxel": 0.05})
+        cells = np.floor(feats.xyz / 0.05).astype(np.int64)
+        assert len(np.unique(cells, axis=0)) == len(feats) < len(lift_features(keyframes, {"feature_voxel": 0.0}))
+
+    def test_exception(self, keyframes):
+        with pytest.raises(ValueError, match="feature must be"):
+            lift_features(keyframes, {"feature": "orb"})
+
+
+class TestBuildSubmap:
+    def test_smoke(self, keyframes):
+        sub = build_submap(fake_encode, SPEC, keyframes, voxel_size=0.3, max_keypoints=50)
+        assert sub.cloud.shape[1] == 6 and 0 < len(sub.descriptors) == len(sub.keypoints) <= 50
+        np.testing.assert_array_equal(sub.axes, keyframes[1].pose[:3, :3])
+        assert len(sub.features) > 100
+        assert build_submap(fake_encode, SPEC, keyframes, 0.3, features=False).features is None
+
+    def test_exception(self, keyframes):
+        kf = keyframes[0]
+        with pytest.raises(ValueError, match="at least one keyframe"):
+            build_submap(fake_encode, SPEC, [], 0.3)
+        with pytest.raises(ValueError, match="no valid depth"):
+            build_submap(fake_encode, SPEC, [Keyframe(kf.color, np.zeros_like(kf.depth), kf.pose, kf.intrinsics)], 0.3)
+        with pytest.raises(ValueError, match="over the limit of 10"):
+            build_submap(fake_encode, SPEC, keyframes, 0.3, max_points=10)
+        with pytest.raises(ValueError, match="intrinsics are for a"):
+            check_keyframe(Keyframe(kf.color[:, :100], kf.depth[:, :100], kf.pose, kf.intrinsics))
+        with pytest.raises(ValueError, match="depth"):
+            check_keyframe(Keyframe(kf.color, -kf.depth, kf.pose, kf.intrinsics))
+        with pytest.raises(ValueError, match="pose"):
+            check_keyframe(Keyframe(kf.color, kf.depth, np.ones((4, 4)), kf.intrinsics))

@@ -1,0 +1,97 @@
+"""lcd.relocalize: retrieval, a pose per candidate submap (keyframe features or LCD), the most inliers wins."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lcd.bundle import ModelSpec
+from lcd.errors import InvalidInput
+from lcd.localize import pose_error
+from lcd.maps import Keyframe, LiftedFeatures, lift_features
+from lcd.relocalize import MapData, localize_in_map, retrieve
+
+SPEC = ModelSpec(descriptor_dim=4, point_axes="camera")
+
+
+def fake_encode(graph: str, rows: np.ndarray) -> np.ndarray:
+    flat = rows.reshape(len(rows), -1, rows.shape[-1]).mean(axis=1)[:, :3]
+    z = np.concatenate([flat, np.ones((len(rows), 1), np.float32)], axis=1)
+    return (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def maps(synthetic_scene):
+    """Three submaps of the scene: "near" (keyframes around query frame 10), "far" (frames 0-2) and "bare" (no features)."""
+    s = synthetic_scene
+
+    def data(frames, features=True):
+        kfs = [Keyframe(s.colors[i], s.depths[i], s.poses[i], s.intrinsics) for i in frames]
+        rng = np.random.default_rng(0)
+        xyz = rng.uniform(-1, 1, (50, 3)).astype(np.float32)
+        return MapData(fake_encode("point_encoder", rng.random((50, 1024, 6)).astype(np.float32)), xyz, lift_features(kfs) if features else None)
+
+    return {"near": data([8, 12, 14]), "far": data([0, 1, 2]), "bare": data([8, 12], features=False)}
+
+
+def run(scene, maps, candidates, method="auto", **kw):
+    loads = []
+
+    def load(sid):
+        loads.append(sid)
+        return maps[sid]
+
+    out = localize_in_map(fake_encode, SPEC, scene.colors[10], scene.intrinsics, candidates, load, method, **kw)
+    return out, loads
+
+
+class TestLocalizeInMap:
+    def test_features_find_the_pose_in_the_right_submap(self, synthetic_scene, maps):
+        loc, loads = run(synthetic_scene, maps, [("far", 0.9), ("near", 0.5)])
+        assert loads == ["far", "near"]
+        assert loc.success and loc.submap_id == "near" and loc.method == "features"
+        rot, trans = pose_error(loc.pose, synthetic_scene.poses[10])
+        assert rot < 1.0 and trans < 0.02
+        assert [c.submap_id for c in loc.candidates] == ["near", "far"] and loc.candidates[0].score == 0.5
+        assert loc.num_inliers == loc.candidates[0].num_inliers == int(loc.inliers.sum()) and loc.uv.shape == (loc.num_matches, 2)
+
+    def test_auto_uses_lcd_where_there_are_no_features(self, synthetic_scene, maps):
+        loc, _ = run(synthetic_scene, maps, [("bare", None)])
+        assert loc.candidates[0].method == "lcd" and loc.candidates[0].score is None
+        assert loc.num_points == 50  # the LCD descriptors of the submap were matched
+
+    def test_features_on_a_bare_submap_say_why(self, synthetic_scene, maps):
+        loc, _ = run(synthetic_scene, maps, [("bare", 0.7)], method="features")
+        assert not loc.success and loc.submap_id is None and "no keyframe features" in loc.reason and loc.pose is None
+
+    def test_every_failure_is_reported(self, synthetic_scene, maps):
+        loc, _ = run(synthetic_scene, maps, [("far", 0.9), ("bare", 0.8)], method="lcd")
+        assert not loc.success and loc.pose is None and loc.reason.startswith("no candidate submap gave a pose: ")
+        assert {c.submap_id for c in loc.candidates} == {"far", "bare"} and all(c.method == "lcd" for c in loc.candidates)
+
+    def test_check_runs_before_each_candidate(self, synthetic_scene, maps):
+        seen = []
+        run(synthetic_scene, maps, [("far", 0.9), ("near", 0.5)], check=seen.append)
+        assert seen == ["before localizing in submap 'far'", "before localizing in submap 'near'"]
+
+    def test_exception(self, synthetic_scene, maps):
+        with pytest.raises(InvalidInput, match="method must be one of"):
+            run(synthetic_scene, maps, [("near", None)], method="orb")
+        loc, _ = run(synthetic_scene, maps, [])
+        assert not loc.success and loc.reason == "no candidate submap" and loc.candidates == []
+
+
+class TestRetrieve:
+    def test_grid_descriptors_go_to_the_search(self, synthetic_scene):
+        got = {}
+
+        def search(descriptors, k):
+            got["shape"], got["k"] = descriptors.shape, k
+            return [{"id": "b", "score": 0.5, "metadata": {}}, {"id": "a", "score": 0.25}]
+
+        assert retrieve(fake_encode, SPEC, synthetic_scene.colors[0], search, 2, grid_step=32, patch_size=64) == [("b", 0.5), ("a", 0.25)]
+        assert got["k"] == 2 and got["shape"][1] == 4 and got["shape"][0] > 10
+
+
+def test_lifted_features_len():
+    assert len(LiftedFeatures("sift", np.zeros((3, 3), np.float32), np.zeros((3, 128), np.float32))) == 3
