@@ -113,6 +113,8 @@ def _export(commands) -> None:
     t.add_argument("--max-batch-size", type=int, default=None, help="rows per batch of every graph (default: LCD_MAX_BATCH_SIZE(S))")
     t.add_argument("--instances", type=int, default=None, help="model instances per graph (default: LCD_INFERENCE_WORKERS)")
     t.add_argument("--kind", choices=["cpu", "gpu"], default="cpu", help="instance_group kind")
+    t.add_argument("--backend", choices=["onnxruntime", "python"], default="onnxruntime",
+                   help="Triton backend: onnxruntime (NGC images), or python (a model.py that runs the graph in onnxruntime)")
     t.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     t.set_defaults(func=_run_export_triton)
     v = sub.add_parser("vocabulary", help="fit the VLAD vocabulary of a bundle on training pairs (both domains) and ship it in the bundle",
@@ -162,7 +164,7 @@ def _run_export_triton(args: argparse.Namespace) -> None:
         raise SystemExit("lcd export triton: --checkpoint/--untrained belong to `lcd export`; triton takes --model BUNDLE")
     try:
         conf = TritonConf.from_settings(_service_settings(), max_batch_size=args.max_batch_size, instances=args.instances, kind=args.kind)
-        out = write_repository(args.model, args.out, conf, overwrite=args.overwrite)
+        out = write_repository(args.model, args.out, conf, overwrite=args.overwrite, backend=args.backend)
     except TritonExportError as exc:
         raise SystemExit(f"lcd export triton: {exc}") from None
     print(f"wrote {out} (models: patch_encoder, patch_decoder, point_encoder, point_decoder); serve: tritonserver --model-repository={out}")

@@ -1,4 +1,4 @@
-"""A Triton model repository of an LCD bundle: ``lcd export triton --model BUNDLE --out DIR``.
+"""A Triton model repository of an LCD bundle: ``lcd export triton --model BUNDLE --out DIR [--backend python]``.
 
 What it writes (Triton's repository layout; only sub-folders are models, so Triton
 ignores the top-level README)::
@@ -6,6 +6,11 @@ ignores the top-level README)::
     DIR/README.md                  what this is and how to serve it
     DIR/<graph>/config.pbtxt       a ModelConfig in protobuf text format
     DIR/<graph>/1/model.onnx       a byte copy of the bundle's graph (sha256 checked)
+    DIR/<graph>/1/model.py         --backend python only: runs model.onnx in onnxruntime (:data:`PYTHON_MODEL`)
+
+The two backends share every other field of the config (:func:`model_config`): the
+onnxruntime backend is what NVIDIA's NGC images ship; the python backend is what the
+``nvidia-pytriton`` wheel's Triton 2.51 has, the server the tests start.
 
 for each graph of :data:`lcd.bundle.GRAPHS`. Tensor dims exclude the batch dimension
 (``max_batch_size > 0``: Triton prepends ``-1``)::
@@ -52,7 +57,96 @@ from lcd.bundle import GRAPHS, Bundle, BundleError, load_bundle, sha256_file
 
 VERSION = "1"  # Triton versions are numeric folders; one version per repository
 MODEL_FILE = "model.onnx"
+PYTHON_FILE = "model.py"
 KINDS = {"cpu": "KIND_CPU", "gpu": "KIND_GPU"}
+BACKENDS = ("onnxruntime", "python")  # Triton's onnxruntime backend (NGC images), or its python backend running onnxruntime
+
+# The python backend's model: the bundle's graph in onnxruntime with the repository's thread settings
+# (lcd.runtime.session_options: sequential, one inter-op thread, no spinning); every request of one
+# execute() call goes through one session run, split back in order.
+PYTHON_MODEL = '''"""Triton python-backend model of one graph of an LCD bundle, written by `lcd export triton --backend python`.
+
+Runs model.onnx (next to this file) in onnxruntime: sequential execution, one inter-op thread, no
+spin-waiting, and the intra-op threads of this model's config (parameter intra_op_thread_count, 0 =
+onnxruntime's choice). All requests of one execute() call are concatenated along the batch axis and
+run as one session run; the output rows go back to each request in order. The graph's sha256 is checked
+against the config's lcd_graph_sha256 when the model loads.
+"""
+
+import hashlib
+import json
+import os
+import site
+import sys
+
+# Triton's python backend stub embeds the system's libpython in isolated mode: sys.prefix is that of the
+# `python3` found first on PATH (a venv's, or the one that installed onnxruntime), but its site-packages are
+# not on sys.path (the frozen `site` of a distribution's libpython may look for dist-packages instead): add them.
+_SITE = os.path.join(sys.prefix, "lib", "python%d.%d" % sys.version_info[:2], "site-packages")
+if os.path.isdir(_SITE) and _SITE not in sys.path:
+    site.addsitedir(_SITE)
+
+import numpy as np  # noqa: E402
+import onnxruntime as ort  # noqa: E402
+import triton_python_backend_utils as pb_utils  # noqa: E402
+
+
+class _Capsule:
+    """np.from_dlpack takes an object with __dlpack__; the stub's Tensor.to_dlpack() hands out the capsule itself."""
+
+    def __init__(self, capsule):
+        self.capsule = capsule
+
+    def __dlpack__(self, stream=None, **kwargs):
+        return self.capsule
+
+    def __dlpack_device__(self):
+        return (1, 0)  # kDLCPU
+
+
+def as_numpy(tensor):
+    """A request tensor as numpy through DLPack (the stub's as_numpy() reads zeros under numpy 2)."""
+    return np.from_dlpack(_Capsule(tensor.to_dlpack()))
+
+
+def as_tensor(name, array):
+    """An output tensor through DLPack (a pb_utils.Tensor made from a numpy 2 array goes out empty)."""
+    return pb_utils.Tensor.from_dlpack(name, np.ascontiguousarray(array).__dlpack__())
+
+
+class TritonPythonModel:
+    def initialize(self, args):
+        config = json.loads(args["model_config"])
+        params = {k: v["string_value"] for k, v in config.get("parameters", {}).items()}
+        self.input, self.output = config["input"][0]["name"], config["output"][0]["name"]
+        path = os.path.join(args["model_repository"], args["model_version"], "model.onnx")
+        with open(path, "rb") as f:
+            digest = hashlib.sha256(f.read()).hexdigest()
+        if params.get("lcd_graph_sha256") and digest != params["lcd_graph_sha256"]:
+            raise pb_utils.TritonModelException(f"{path}: sha256 {digest} differs from the config's lcd_graph_sha256")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(params.get("intra_op_thread_count", "0"))
+        so.inter_op_num_threads = int(params.get("inter_op_thread_count", "1"))
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+        so.log_severity_level = 3
+        self.session = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+
+    def execute(self, requests):
+        arrays = [as_numpy(pb_utils.get_input_tensor_by_name(r, self.input)) for r in requests]
+        try:
+            batch = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+            out = self.session.run([self.output], {self.input: np.ascontiguousarray(batch, dtype=np.float32)})[0]
+        except Exception as exc:  # every request of the batch gets the error
+            return [pb_utils.InferenceResponse(error=pb_utils.TritonError(f"{type(exc).__name__}: {exc}")) for _ in requests]
+        responses, start = [], 0
+        for a in arrays:
+            responses.append(pb_utils.InferenceResponse(output_tensors=[as_tensor(self.output, out[start : start + len(a)])]))
+            start += len(a)
+        return responses
+'''
 
 
 class TritonExportError(ValueError):
@@ -176,8 +270,11 @@ def _tensor(name: str, dims: tuple[int, ...]) -> dict[str, Any]:
     return {"name": name, "data_type": Enum("TYPE_FP32"), "dims": list(dims)}
 
 
-def model_config(bundle: Bundle, graph: str, conf: TritonConf) -> dict[str, Any]:
-    """The ModelConfig of one graph, as the dict :func:`to_pbtxt` writes."""
+def model_config(bundle: Bundle, graph: str, conf: TritonConf, backend: str = "onnxruntime") -> dict[str, Any]:
+    """The ModelConfig of one graph, as the dict :func:`to_pbtxt` writes: the same names, tensors, batching,
+    instance groups and parameters for either backend; only how Triton runs the graph differs."""
+    if backend not in BACKENDS:
+        raise TritonExportError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     g = bundle.graphs[graph]
     in_shape, out_shape = bundle.spec.item_shapes()[graph]
     params = {
@@ -191,11 +288,12 @@ def model_config(bundle: Bundle, graph: str, conf: TritonConf) -> dict[str, Any]
         "lcd_format": str(bundle.card.get("format")),
         "lcd_graph_sha256": g.sha256,
     }
+    runs = {"platform": "onnxruntime_onnx", "backend": "onnxruntime", "default_model_filename": MODEL_FILE}
+    if backend == "python":
+        runs = {"backend": "python"}  # model.py beside model.onnx in the version folder
     return {
         "name": graph,
-        "platform": "onnxruntime_onnx",
-        "backend": "onnxruntime",
-        "default_model_filename": MODEL_FILE,
+        **runs,
         "version_policy": {"latest": {"num_versions": 1}},
         "max_batch_size": conf.max_batch_sizes[graph],
         "input": [_tensor(g.input, in_shape)],
@@ -246,8 +344,11 @@ def check_graph(bundle: Bundle, graph: str) -> None:
             raise TritonExportError(f"{g.path}: {kind} {name!r} has item dims {item}, the bundle spec says {tuple(shape)}")
 
 
-def readme(bundle: Bundle, conf: TritonConf) -> str:
+def readme(bundle: Bundle, conf: TritonConf, backend: str = "onnxruntime") -> str:
     """The repository's README.md (deterministic: no paths, no dates)."""
+    how = ("each a Triton model on the onnxruntime backend" if backend == "onnxruntime" else
+           "each a Triton model on the python backend: `<model>/1/model.py` runs the graph in onnxruntime "
+           "(the Python that runs Triton's python backend stub needs numpy and onnxruntime)")  # fmt: skip
     shapes = bundle.spec.item_shapes()
     rows = "\n".join(
         f"| `{g}` | `{bundle.graphs[g].input}` {list(shapes[g][0])} | `{bundle.graphs[g].output}` {list(shapes[g][1])} "
@@ -257,7 +358,7 @@ def readme(bundle: Bundle, conf: TritonConf) -> str:
     return f"""# Triton model repository: {bundle.name}
 
 Written by `lcd export triton` from the LCD bundle `{bundle.name}` (D = {bundle.descriptor_dim}, format
-`{bundle.card.get("format")}`): the four ONNX graphs of the bundle, each a Triton model on the onnxruntime backend.
+`{bundle.card.get("format")}`): the four ONNX graphs of the bundle, {how}.
 `<model>/1/model.onnx` is a byte copy of the bundle's graph (its sha256 is in `config.pbtxt`, parameter
 `lcd_graph_sha256`). Triton reads only the sub-folders; this file is for people.
 
@@ -299,13 +400,18 @@ partial batch (the service's `LCD_DISPATCH_WHEN_IDLE=false`). Regenerate with ot
 `lcd export triton --model <bundle> --out <folder> [--max-batch-size N] [--instances N] [--kind cpu|gpu]`
 (the `LCD_*` environment variables are read too).
 
-Checked by the LCD test suite: every `config.pbtxt` parses as Triton's `ModelConfig` and every `model.onnx` runs in
-onnxruntime with the config's shapes. It has not been served by a Triton server in that suite.
+Checked by the LCD test suite: every `config.pbtxt` of both variants parses as Triton's `ModelConfig`, every
+`model.onnx` runs in onnxruntime with the config's shapes, and the python-backend variant is served by a real Triton
+2.51 server (the `nvidia-pytriton` wheel's) and answers tritonclient over HTTP and gRPC with the service's numbers.
 """
 
 
-def write_repository(model: str | Path, out: str | Path, conf: TritonConf, overwrite: bool = False) -> Path:
+def write_repository(model: str | Path, out: str | Path, conf: TritonConf, overwrite: bool = False, backend: str = "onnxruntime") -> Path:
     """Write the Triton repository of bundle ``model`` into ``out``; return ``out``.
+
+    backend: "onnxruntime" (Triton's onnxruntime backend, as NGC images ship it) or "python"
+    (Triton's python backend: each version folder also holds :data:`PYTHON_MODEL` as ``model.py``,
+    which runs the graph in onnxruntime; the server's Python needs numpy and onnxruntime).
 
     The bundle is loaded with sha256 verification, every graph checked (:func:`check_graph`),
     and every copy's sha256 compared with ``model.json``. The folder is built next to ``out``
@@ -315,6 +421,8 @@ def write_repository(model: str | Path, out: str | Path, conf: TritonConf, overw
         TritonExportError: bad bundle or graph, or ``out`` exists (not empty) and not ``overwrite``.
     """
     out = Path(out)
+    if backend not in BACKENDS:
+        raise TritonExportError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     try:
         bundle = load_bundle(model)
     except BundleError as exc:
@@ -335,8 +443,10 @@ def write_repository(model: str | Path, out: str | Path, conf: TritonConf, overw
             shutil.copyfile(g.path, copy)
             if sha256_file(copy) != g.sha256.lower():
                 raise TritonExportError(f"{graph}: the copy {copy} does not match model.json's sha256 {g.sha256}")
-            (tmp / graph / "config.pbtxt").write_text(to_pbtxt(model_config(bundle, graph, conf)) + "\n")
-        (tmp / "README.md").write_text(readme(bundle, conf))
+            if backend == "python":
+                (tmp / graph / VERSION / PYTHON_FILE).write_text(PYTHON_MODEL)
+            (tmp / graph / "config.pbtxt").write_text(to_pbtxt(model_config(bundle, graph, conf, backend)) + "\n")
+        (tmp / "README.md").write_text(readme(bundle, conf, backend))
         if out.is_dir():
             shutil.rmtree(out)
         elif out.exists():

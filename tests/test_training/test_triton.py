@@ -1,8 +1,8 @@
 """Tests for lcd.training.triton (``lcd export triton``): a Triton model repository of a stand-in bundle.
 
 Every ``config.pbtxt`` is parsed into Triton's own ``ModelConfig`` (tritonclient ships the
-proto) and every ``1/model.onnx`` runs in onnxruntime with the config's dims. No Triton
-server runs here.
+proto) and every ``1/model.onnx`` runs in onnxruntime with the config's dims. A real Triton
+server serves the python-backend variant in ``test_triton_server.py``.
 """
 
 from __future__ import annotations
