@@ -283,7 +283,7 @@ class SyncAPI(API):
         records = []
         with bar(len(p.submaps), progress) as b:
             for sub in p.submaps:
-                records.append(self._call(sub.call(), timeout))
+                records.append(self._call(add_submap(sub.id, None, sub.metadata, None, sub.keyframes()), timeout))
                 b.update(1)
                 if on_submap is not None:
                     on_submap(records[-1])
@@ -321,7 +321,7 @@ class AsyncAPI(API):
         records = []
         with bar(len(p.submaps), progress) as b:
             for sub in p.submaps:
-                records.append(await self._call(sub.call(), timeout))
+                records.append(await self._call(add_submap(sub.id, None, sub.metadata, None, sub.keyframes()), timeout))
                 b.update(1)
                 if on_submap is not None:
                     on_submap(records[-1])

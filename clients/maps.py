@@ -28,15 +28,13 @@ import numpy as np
 
 from lcd.scans import ScanError, open_scan, parse_frame_set, parse_frames, plan_submaps
 
-from .calls import Call, add_submap
-
 DEFAULT_MAX_REQUEST_BYTES = 60 * 2**20  # under the server's default 64 MiB body limit
 
 
 @dataclass
 class SubmapPlan:
-    """One submap of a plan: its id, the scan frames of its keyframes, their files and metadata; :meth:`call` reads
-    the files into the add_submap call that uploads them (one submap's images in memory at a time)."""
+    """One submap of a plan: its id, the scan frames of its keyframes, their files and metadata; :meth:`keyframes` reads
+    the files for the add_submap call that uploads them (one submap's images in memory at a time)."""
 
     id: str
     frames: list[int]
@@ -47,10 +45,10 @@ class SubmapPlan:
     metadata: dict = field(repr=False)
     bytes: int = 0
 
-    def call(self) -> Call:
-        keyframes = [{"color": _read(c, "colour"), "depth": _read(d, "depth"), "pose": pose, "intrinsics": self.intrinsics, "depth_scale": self.depth_scale}
-                     for (c, d), pose in zip(self.files, self.poses)]  # fmt: skip
-        return add_submap(self.id, None, self.metadata, None, keyframes)
+    def keyframes(self) -> list[dict]:
+        """The keyframes as ``add_submap(keyframes=...)`` takes them: the files' bytes, poses, intrinsics, depth scale."""
+        return [{"color": _read(c, "colour"), "depth": _read(d, "depth"), "pose": pose, "intrinsics": self.intrinsics, "depth_scale": self.depth_scale}
+                for (c, d), pose in zip(self.files, self.poses)]  # fmt: skip
 
 
 @dataclass

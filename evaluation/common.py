@@ -109,9 +109,9 @@ def subsample_curve(x: np.ndarray, y: np.ndarray, points: int = 200) -> tuple[li
 def voxel_downsample(cloud: np.ndarray, voxel: float) -> np.ndarray:
     """Mean xyz and rgb of the points in each occupied voxel: cloud (M, 6) -> (K, 6) float32.
 
-    :func:`lcd.registration.voxel_downsample` (Open3D's definition) on coloured clouds.
+    :func:`lcd.patches.voxel_mean` (Open3D's definition) on coloured clouds.
     """
-    from lcd.registration import voxel_downsample as voxel_mean
+    from lcd.patches import voxel_mean
 
     cloud = np.asarray(cloud)
     if cloud.ndim != 2 or cloud.shape[1] != 6:

@@ -102,7 +102,7 @@ def check_keyframe(kf: Keyframe, index: int = 0) -> Keyframe:
 
 def fuse(keyframes: list[Keyframe], conf: dict | None = None) -> np.ndarray:
     """The keyframes' depth fused into one world cloud thinned to ``cloud_voxel``: (M, 6) float32 xyz + rgb in [0, 1]."""
-    from lcd.registration import voxel_downsample
+    from lcd.patches import voxel_mean
 
     conf = {**confs["default"], **(conf or {})}
     s = int(conf["cloud_stride"])
@@ -115,7 +115,7 @@ def fuse(keyframes: list[Keyframe], conf: dict | None = None) -> np.ndarray:
         parts.append(np.concatenate([transform(kf.pose, pts[ok]), rgb], axis=1))
     cloud = np.concatenate(parts) if parts else np.zeros((0, 6))
     if len(cloud) and conf["cloud_voxel"] > 0:
-        cloud = voxel_downsample(cloud, conf["cloud_voxel"])
+        cloud = voxel_mean(cloud, conf["cloud_voxel"])
     return cloud.astype(np.float32)
 
 

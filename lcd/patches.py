@@ -163,6 +163,31 @@ class CloudPatcher:
         valid[rows] = True
 
 
+def voxel_mean(cloud: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean of every column over the points of each occupied voxel (as Open3D's voxel_down_sample).
+
+    cloud: (M, C) with xyz in columns 0-2 (C >= 3). Returns (K, C) float64, ordered by voxel.
+    """
+    cloud = np.asarray(cloud)
+    if cloud.ndim != 2 or cloud.shape[1] < 3:
+        raise ValueError(f"cloud must have shape (M, C >= 3), got {cloud.shape}")
+    if not voxel > 0:
+        raise ValueError(f"voxel must be > 0, got {voxel}")
+    if not len(cloud):
+        return np.zeros((0, cloud.shape[1]))
+    keys = np.floor(cloud[:, :3] / voxel).astype(np.int64)
+    keys -= keys.min(0)
+    dims = keys.max(0) + 1
+    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
+        raise ValueError(f"cloud extent {dims * voxel} m is too large for voxel {voxel}")
+    # one int64 code per voxel: a 1-D unique is far faster than unique(axis=0)
+    code = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
+    _, inverse = np.unique(code, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    counts = np.bincount(inverse).astype(np.float64)
+    return np.stack([np.bincount(inverse, weights=cloud[:, c].astype(np.float64)) / counts for c in range(cloud.shape[1])], axis=1)
+
+
 def cloud_from_frame(frame, stride: int = 1, max_depth: float | None = None) -> np.ndarray:
     """Back-project a frame's valid depth pixels to world points.
 
@@ -277,8 +302,6 @@ def fused_point_patch(
     resampled and normalised as :func:`point_patches_from_depth` does.
     Returns the patch (num_points, 6) float32 and valid bool.
     """
-    from lcd.registration import voxel_downsample
-
     center = np.asarray(center_world, np.float64).reshape(3)
     R = None if axes is None else check_rotation(np.asarray(axes, np.float64), "axes")
     parts = []
@@ -289,7 +312,7 @@ def fused_point_patch(
         parts.append(pts)
     pts = np.concatenate(parts)
     if voxel > 0 and len(pts):
-        pts = voxel_downsample(pts, voxel)
+        pts = voxel_mean(pts, voxel)
     if len(pts) < max(min_points, 1):
         return np.zeros((num_points, 6), np.float32), False
     return _normalise(pts, center, radius, num_points, rng, R), True

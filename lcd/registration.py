@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 
 from lcd import RADIUS
 from lcd.geometry import rigid_inverse, transform
-from lcd.patches import MIN_POINTS, cloud_from_frame
+from lcd.patches import MIN_POINTS, cloud_from_frame, voxel_mean
 
 FPFH_BINS = 11  # per angle feature; 3 features -> 33-D
 
@@ -106,28 +106,15 @@ class Fragment:
 
 
 def voxel_downsample(cloud: np.ndarray, voxel: float) -> np.ndarray:
-    """Mean of every column over the points of each occupied voxel (as Open3D's voxel_down_sample).
+    """Mean of every column over the points of each occupied voxel (as Open3D's voxel_down_sample): :func:`lcd.patches.voxel_mean`.
 
     cloud: (M, C) with xyz in columns 0-2 (C >= 3). Returns (K, C) float64, ordered by voxel.
+    Raises RegistrationError on bad input.
     """
-    cloud = np.asarray(cloud)
-    if cloud.ndim != 2 or cloud.shape[1] < 3:
-        raise RegistrationError(f"cloud must have shape (M, C >= 3), got {cloud.shape}")
-    if not voxel > 0:
-        raise RegistrationError(f"voxel must be > 0, got {voxel}")
-    if not len(cloud):
-        return np.zeros((0, cloud.shape[1]))
-    keys = np.floor(cloud[:, :3] / voxel).astype(np.int64)
-    keys -= keys.min(0)
-    dims = keys.max(0) + 1
-    if float(np.prod(dims.astype(np.float64))) >= 2.0**62:
-        raise RegistrationError(f"cloud extent {dims * voxel} m is too large for voxel {voxel}")
-    # one int64 code per voxel: a 1-D unique is far faster than unique(axis=0)
-    code = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-    _, inverse = np.unique(code, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    counts = np.bincount(inverse).astype(np.float64)
-    return np.stack([np.bincount(inverse, weights=cloud[:, c].astype(np.float64)) / counts for c in range(cloud.shape[1])], axis=1)
+    try:
+        return voxel_mean(cloud, voxel)
+    except ValueError as exc:
+        raise RegistrationError(str(exc)) from None
 
 
 def fragment_runs(num_frames: int, frames: slice | None = None, fragment_frames: int = 50, frame_stride: int = 1) -> list[list[int]]:

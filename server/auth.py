@@ -63,11 +63,14 @@ class Keys:
 class RestAuth:
     """ASGI middleware: 401 with the error body unless the request carries a valid key (or its path is open)."""
 
-    def __init__(self, app, keys: Keys, metrics=None):
+    def __init__(self, app, keys: Keys, metrics=None, open_paths: tuple[str, ...] = (), open_prefixes: tuple[str, ...] = ()):
         self.app, self.keys, self.metrics = app, keys, metrics
+        self.open_paths = frozenset(OPEN_PATHS + tuple(open_paths))
+        self.open_prefixes = tuple(open_prefixes)
 
     async def __call__(self, scope, receive, send):
-        if scope["type"] != "http" or not self.keys.enabled or scope.get("path") in OPEN_PATHS:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or not self.keys.enabled or path in self.open_paths or (self.open_prefixes and path.startswith(self.open_prefixes)):
             return await self.app(scope, receive, send)
         header = next((v.decode("latin-1") for k, v in scope.get("headers", ()) if k == b"authorization"), None)
         if self.keys.accepts(Keys.bearer(header)):

@@ -26,11 +26,10 @@ are refused by gRPC itself with RESOURCE_EXHAUSTED.
 from __future__ import annotations
 
 import asyncio
-import functools
 import json
 import logging
-import time
-from typing import TYPE_CHECKING, Any, AsyncIterator, Callable
+
+from typing import TYPE_CHECKING, Any, AsyncIterator
 
 import grpc
 import numpy as np
@@ -40,7 +39,9 @@ from grpc_reflection.v1alpha import reflection
 from lcd.codec import from_struct, from_tensor, to_struct, to_tensor
 from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 
-from lcd.errors import Internal, InvalidInput, ServiceError
+from lcd.errors import InvalidInput, ServiceError
+
+from . import rpc
 
 if TYPE_CHECKING:
     from .service import Service
@@ -102,56 +103,6 @@ def _intrinsics(message: lcd_pb2.Intrinsics) -> dict:
     return out
 
 
-def _deadline(context: grpc.aio.ServicerContext) -> float | None:
-    """The client's deadline as an absolute ``time.monotonic()`` value (None: the server default)."""
-    remaining = context.time_remaining()
-    return None if remaining is None else time.monotonic() + remaining
-
-
-# -- error translation ------------------------------------------------------------------
-async def _abort(context: grpc.aio.ServicerContext, err: ServiceError) -> None:
-    trailing = ()
-    retry_after = getattr(err, "retry_after", None)
-    if retry_after is not None:
-        trailing = (("retry-after", str(retry_after)),)
-    await context.abort(getattr(grpc.StatusCode, err.grpc_code), err.message, trailing_metadata=trailing)
-
-
-def _translate_error(exc: Exception) -> ServiceError:
-    if isinstance(exc, ServiceError):
-        return exc
-    log.exception("unhandled error in a gRPC call", exc_info=exc)
-    return Internal(f"internal error: {type(exc).__name__}")  # as REST: details go to the log, not the client
-
-
-def _unary(method: Callable) -> Callable:
-    """Wrap a unary handler: ServiceError -> abort with its code; count the call."""
-
-    @functools.wraps(method)
-    async def handler(self: "LCDServicer", request: Any, context: grpc.aio.ServicerContext) -> Any:
-        code = "OK"
-        try:
-            with self.service.track():
-                return await method(self, request, context)
-        except asyncio.CancelledError:  # the client went away: the awaited batcher request is dropped
-            code = "CANCELLED"
-            raise
-        except Exception as exc:  # noqa: BLE001 - every failure becomes a status
-            if _is_abort(exc):
-                raise
-            err = _translate_error(exc)
-            code = err.grpc_code
-            await _abort(context, err)
-        finally:
-            self._count(method.__name__, code)
-
-    return handler
-
-
-def _is_abort(exc: BaseException) -> bool:
-    return isinstance(exc, grpc.aio.AbortError)  # raised by context.abort() itself
-
-
 # -- the service ------------------------------------------------------------------------
 class LCDServicer(lcd_pb2_grpc.LCDServicer):
     """``lcd.v1.LCD`` handlers; each translates and calls one :class:`Service` method."""
@@ -169,9 +120,9 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         if metrics is not None and hasattr(metrics, "grpc_requests"):
             metrics.grpc_requests.labels(method=method, code=code).inc()
 
-    @_unary
+    @rpc.unary
     async def DescribeImage(self, request: lcd_pb2.DescribeImageRequest, context) -> lcd_pb2.DescribeImageReply:
-        deadline = _deadline(context)
+        deadline = rpc.deadline(context)
         which = request.WhichOneof("input")
         if which == "patches":
             descriptors = await self.service.describe_image_patches(from_tensor(request.patches, "patches"), deadline=deadline)
@@ -218,7 +169,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
                 yield reply
 
     async def _describe_stream(self, request_iterator, context) -> AsyncIterator[lcd_pb2.DescribePointsReply]:
-        deadline = _deadline(context)
+        deadline = rpc.deadline(context)
         window: asyncio.Queue = asyncio.Queue(maxsize=self.window)
         code = "OK"
 
@@ -245,9 +196,9 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
                 except asyncio.CancelledError:
                     raise
                 except Exception as exc:  # noqa: BLE001
-                    err = _translate_error(exc)
+                    err = rpc.translate_error(exc)
                     code = err.grpc_code
-                    await _abort(context, err)
+                    await rpc.abort(context, err)
                 yield reply
         except asyncio.CancelledError:
             code = "CANCELLED"
@@ -265,50 +216,50 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
                     task.cancel()
             self._count("DescribePoints", code)
 
-    @_unary
+    @rpc.unary
     async def Match(self, request: lcd_pb2.MatchRequest, context) -> lcd_pb2.MatchReply:
         matches, distances = await self.service.amatch(
             from_tensor(request.a, "a"), from_tensor(request.b, "b"), mutual=_optional(request, "mutual"), ratio=_optional(request, "ratio"),
-            max_distance=_optional(request, "max_distance"), deadline=_deadline(context),
+            max_distance=_optional(request, "max_distance"), deadline=rpc.deadline(context),
         )  # fmt: skip
         return lcd_pb2.MatchReply(matches=to_tensor(np.asarray(matches, np.int64)), distances=to_tensor(np.asarray(distances, np.float32)))
 
-    @_unary
+    @rpc.unary
     async def Reconstruct(self, request: lcd_pb2.ReconstructRequest, context) -> lcd_pb2.ReconstructReply:
-        patches = await self.service.reconstruct(from_tensor(request.descriptors, "descriptors"), request.domain, deadline=_deadline(context))
+        patches = await self.service.reconstruct(from_tensor(request.descriptors, "descriptors"), request.domain, deadline=rpc.deadline(context))
         return lcd_pb2.ReconstructReply(model=self._model, patches=to_tensor(patches))
 
-    @_unary
+    @rpc.unary
     async def AddSubmap(self, request: lcd_pb2.AddSubmapRequest, context) -> lcd_pb2.Submap:
         keyframes = [_keyframe(kf, i) for i, kf in enumerate(request.keyframes)] or None
         cloud = from_tensor(request.cloud, "cloud") if request.HasField("cloud") or keyframes is None else None
         record = await self.service.add_submap(
-            request.id, cloud, from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=_deadline(context), keyframes=keyframes
+            request.id, cloud, from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=rpc.deadline(context), keyframes=keyframes
         )
         return _submap(record)
 
-    @_unary
+    @rpc.unary
     async def ListSubmaps(self, request: lcd_pb2.ListSubmapsRequest, context) -> lcd_pb2.ListSubmapsReply:
         return lcd_pb2.ListSubmapsReply(submaps=[_submap(r) for r in self.service.list_submaps()])
 
-    @_unary
+    @rpc.unary
     async def GetSubmap(self, request: lcd_pb2.GetSubmapRequest, context) -> lcd_pb2.Submap:
         return _submap(self.service.get_submap(request.id))
 
-    @_unary
+    @rpc.unary
     async def DeleteSubmap(self, request: lcd_pb2.DeleteSubmapRequest, context) -> lcd_pb2.DeleteSubmapReply:
         await self.service.delete_submap(request.id)
         return lcd_pb2.DeleteSubmapReply()
 
-    @_unary
+    @rpc.unary
     async def SearchSubmaps(self, request: lcd_pb2.SearchSubmapsRequest, context) -> lcd_pb2.SearchSubmapsReply:
         hits = await self.service.search_submaps(
             _image(request, "input", "SearchSubmaps"), _optional(request, "k"), patch_size=_optional(request, "patch_size"),
-            grid_step=_optional(request, "grid_step"), deadline=_deadline(context),
+            grid_step=_optional(request, "grid_step"), deadline=rpc.deadline(context),
         )  # fmt: skip
         return lcd_pb2.SearchSubmapsReply(hits=[lcd_pb2.SearchHit(id=str(h["id"]), score=float(h["score"]), metadata=to_struct(h.get("metadata", {}))) for h in hits])
 
-    @_unary
+    @rpc.unary
     async def Localize(self, request: lcd_pb2.LocalizeRequest, context) -> lcd_pb2.LocalizeReply:
         which_map = request.WhichOneof("map")
         cloud = {"cloud": lambda: from_tensor(request.cloud, "cloud"), "cloud_ply": lambda: request.cloud_ply}.get(which_map, lambda: None)()
@@ -317,7 +268,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
             submap_id=request.submap_id if which_map == "submap_id" else None, cloud=cloud, axes=_tensor(request, "axes"),
             max_keypoints=_optional(request, "max_keypoints"), patch_size=_optional(request, "patch_size"), ratio=_optional(request, "ratio"),
             reprojection_px=_optional(request, "reprojection_px"), depth=_depth(request), depth_scale=_optional(request, "depth_scale"),
-            method=_optional(request, "method"), candidates=_optional(request, "candidates"), deadline=_deadline(context),
+            method=_optional(request, "method"), candidates=_optional(request, "candidates"), deadline=rpc.deadline(context),
         )  # fmt: skip
         reply = lcd_pb2.LocalizeReply(
             model=self._model, success=loc.success, reason=loc.reason, num_keypoints=loc.num_keypoints, num_points=loc.num_points,
@@ -329,7 +280,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
             reply.pose.CopyFrom(to_tensor(loc.pose))
         return reply
 
-    @_unary
+    @rpc.unary
     async def CompleteDepth(self, request: lcd_pb2.CompleteDepthRequest, context) -> lcd_pb2.CompleteDepthReply:
         image = _image(request, "image_input", "CompleteDepth")
         for field in ("sparse_uv", "sparse_z"):
@@ -338,63 +289,17 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         depth = await self.service.complete_depth(
             image, from_tensor(request.sparse_uv, "sparse_uv"), from_tensor(request.sparse_z, "sparse_z"),
             _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None, grid=_optional(request, "grid"),
-            pose=_tensor(request, "pose"), deadline=_deadline(context),
+            pose=_tensor(request, "pose"), deadline=rpc.deadline(context),
         )  # fmt: skip
         return lcd_pb2.CompleteDepthReply(model=self._model, depth=to_tensor(depth))
 
-    @_unary
+    @rpc.unary
     async def GetModel(self, request: lcd_pb2.GetModelRequest, context) -> lcd_pb2.ModelCard:
         card = self.service.card
         return lcd_pb2.ModelCard(
             name=str(card.get("name", "")), descriptor_dim=int(card.get("descriptor_dim", 0)), trained=bool(card.get("trained", False)),
             card=to_struct(json.loads(json.dumps(card, default=str))),
         )  # fmt: skip
-
-
-# -- registration: requests that do not parse are INVALID_ARGUMENT, not INTERNAL ---------
-class Malformed:
-    """What a request that is not a valid protobuf message decodes to (the handler then says so)."""
-
-    def __init__(self, kind: str, error: Exception):
-        self.message = f"the request is not a valid {kind} message ({type(error).__name__}: {error})"
-
-
-def _safe_parser(cls):
-    def parse(data: bytes):
-        try:
-            return cls.FromString(data)
-        except Exception as exc:  # noqa: BLE001 - DecodeError, RuntimeWarning on deep nesting, ...
-            return Malformed(cls.DESCRIPTOR.full_name, exc)
-
-    return parse
-
-
-def _checked(handler: Callable) -> Callable:
-    """A unary handler that answers a Malformed request with INVALID_ARGUMENT."""
-
-    @functools.wraps(handler)
-    async def run(request, context):
-        if isinstance(request, Malformed):
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
-        return await handler(request, context)
-
-    return run
-
-
-async def _parsed(request_iterator) -> AsyncIterator:
-    async for request in request_iterator:
-        if isinstance(request, Malformed):
-            raise InvalidInput(request.message)  # the stream reports it in order, naming the chunk
-        yield request
-
-
-def _streaming(handler: Callable) -> Callable:
-    @functools.wraps(handler)
-    async def run(request_iterator, context):
-        async for reply in handler(_parsed(request_iterator), context):
-            yield reply
-
-    return run
 
 
 def add_servicer(servicer: LCDServicer, server: grpc.aio.Server) -> None:
@@ -405,11 +310,11 @@ def add_servicer(servicer: LCDServicer, server: grpc.aio.Server) -> None:
         req_cls = getattr(lcd_pb2, method.input_type.name)
         rep_cls = getattr(lcd_pb2, method.output_type.name)
         impl = getattr(servicer, method.name)
-        kwargs = {"request_deserializer": _safe_parser(req_cls), "response_serializer": rep_cls.SerializeToString}
+        kwargs = {"request_deserializer": rpc.safe_parser(req_cls), "response_serializer": rep_cls.SerializeToString}
         if method.client_streaming and method.server_streaming:
-            handlers[method.name] = grpc.stream_stream_rpc_method_handler(_streaming(impl), **kwargs)
+            handlers[method.name] = grpc.stream_stream_rpc_method_handler(rpc.streaming(impl), **kwargs)
         else:
-            handlers[method.name] = grpc.unary_unary_rpc_method_handler(_checked(impl), **kwargs)
+            handlers[method.name] = grpc.unary_unary_rpc_method_handler(rpc.checked(impl), **kwargs)
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name, handlers),))
     server.add_registered_method_handlers(service.full_name, handlers)
 

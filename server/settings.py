@@ -59,6 +59,7 @@ class Settings(BaseSettings):
     grpc_enabled: bool = True
     max_request_bytes: int = Field(64 * 2**20, gt=0, description="REST body limit; larger bodies get 413")
     grpc_max_receive_bytes: int = Field(64 * 2**20, gt=0)
+    docs: bool = Field(True, description="serve /docs, /redoc and /openapi.json (with their assets, no network needed; open with keys on)")
     log_level: str = "info"
     access_log: bool = False
     # API keys (lcd.server.auth): set them whenever the service binds to anything but loopback

@@ -70,3 +70,33 @@ def test_layer_rules(layer):
 def test_onnxruntime_only_in_the_runtime_and_its_users():
     users = {p.relative_to(ROOT).as_posix() for _, pkg, p in modules() if "onnxruntime" in imports(p, pkg)}
     assert users <= {"lcd/runtime.py", "training/export.py", "training/quantize.py"}, users
+
+
+def test_no_import_cycles():
+    """No two modules of the package import each other, directly or around a loop (every import statement, lazy ones too)."""
+    graph: dict[str, set[str]] = {}
+    names = {}
+    for package, pkg, path in modules():
+        sub = path.relative_to(ROOT / next(f for f, p in FOLDERS.items() if p == package)).with_suffix("").parts
+        name = ".".join([package, *sub]) if sub[-1] != "__init__" else ".".join([package, *sub[:-1]])
+        names[name] = path
+        graph[name] = imports(path, pkg)
+    known = set(graph)
+    edges = {m: {t for t in targets if t in known and t != m} for m, targets in graph.items()}
+    cycles, state = [], {}
+
+    def visit(node: str, stack: list[str]) -> None:
+        state[node] = "open"
+        for nxt in sorted(edges[node]):
+            if state.get(nxt) == "open":
+                cycles.append(stack[stack.index(nxt):] + [nxt] if nxt in stack else [node, nxt])
+            elif nxt not in state:
+                visit(nxt, stack + [nxt])
+        state[node] = "done"
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node, [node])
+    # a package's __init__ re-exporting its own submodules is not a cycle worth breaking
+    real = [c for c in cycles if not any(a.startswith(b + ".") or b.startswith(a + ".") for a, b in zip(c, c[1:]))]
+    assert not real, "\n".join(" -> ".join(c) for c in real)

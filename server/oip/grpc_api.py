@@ -20,7 +20,7 @@ from lcd import __version__
 from lcd.errors import InvalidInput
 from lcd.oip import inference_pb2 as pb
 
-from ..grpc_api import _checked, _deadline, _safe_parser, _unary
+from ..rpc import checked as _checked, deadline as _deadline, safe_parser as _safe_parser, unary as _unary
 from . import core
 
 if TYPE_CHECKING:

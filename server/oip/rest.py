@@ -183,6 +183,7 @@ async def model_version_ready(name: str, version: str, request: Request):
 
 
 # --------------------------------------------------------------------------- inference
+REQUEST_MODELS = (InferRequest,)  # their $defs go into components.schemas (lcd.server.rest.schema)
 INFER_DOC = {
     "requestBody": {
         "required": True,

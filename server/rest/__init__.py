@@ -28,7 +28,10 @@ from lcd.status import grpc_code_for_status
 from ..auth import RestAuth
 from ..service import Service
 from ..settings import Settings, keys_of
-from ..oip.rest import router as oip_router
+from ..oip.rest import REQUEST_MODELS as OIP_REQUEST_MODELS, router as oip_router
+import lcd
+
+from . import docs, schema
 from .body import TIMEOUT_HEADER, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
 from .middleware import BodyLimitAndMetrics
 from ..http_errors import error_body, error_headers, is_oip
@@ -45,16 +48,22 @@ def error_response(err: ServiceError, path: str = "") -> JSONResponse:
 
 def create_app(service: Service, settings: Settings) -> FastAPI:
     """The FastAPI app over ``service`` (which may still be loading: /readyz says so)."""
+    title = "LCD descriptor service"
     app = FastAPI(
-        title="LCD descriptor service",
+        title=title,
         version="1",
         description="Learned cross-domain descriptors for 2D image patches and 3D point patches. "
         "Data flow: image or cloud -> patch extraction -> micro-batcher -> ONNX session -> unit descriptors -> matching / FAISS -> response.",
-    )
+        docs_url=None, redoc_url=None, openapi_url="/openapi.json" if settings.docs else None,
+    )  # fmt: skip
     app.state.service = service
     app.state.settings = settings
+    keys = keys_of(settings)
     app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics, service=service)
-    app.add_middleware(RestAuth, keys=keys_of(settings))  # outermost: no body is read for a caller without a key
+    # outermost: no body is read for a caller without a key; the API's description (docs, schema) stays open
+    app.add_middleware(RestAuth, keys=keys, open_paths=docs.PATHS if settings.docs else (), open_prefixes=(docs.STATIC + "/",) if settings.docs else ())
+    if settings.docs:
+        docs.add_docs(app, title)
     for router in (*ROUTERS, oip_router):
         app.include_router(router)
 
@@ -82,9 +91,9 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
 
     def openapi():
         if app.openapi_schema is None:
-            schema = base_openapi()
-            schema.setdefault("components", {}).setdefault("schemas", {}).update(json_schema_defs(*REQUEST_MODELS))
-            app.openapi_schema = schema
+            radius = service.spec.radius if service.spec is not None else lcd.RADIUS
+            defs = json_schema_defs(*REQUEST_MODELS, *OIP_REQUEST_MODELS)
+            app.openapi_schema = schema.finish(base_openapi(), settings, defs, radius=radius, keys=keys.enabled)
         return app.openapi_schema
 
     app.openapi = openapi
