@@ -40,22 +40,28 @@ def percentile(x, q):
     return float(np.percentile(np.asarray(x, np.float64), q)) if len(x) else float("nan")
 
 
-def localize_all(url: str, scan, queries: list[int], repeats: int) -> dict:
+def localize_all(url: str, scan, queries: list[int], repeats: int, method: str | None = None) -> dict:
+    """Each query ``repeats`` times through ``POST /localize`` (image + intrinsics only): latency and, from the first
+    answer of each, success within (0.25 m, 10 deg) and the median errors (a failure counts as infinite)."""
     from lcd.client import LCDClient
     from lcd.localize import pose_error
 
-    lat, ok = [], 0
+    lat, rots, trans = [], [], []
     with LCDClient(url, timeout=120.0, retries=0) as c:
-        c.localize(scan.color_paths[queries[0]], scan.intrinsics)  # warm-up: sessions, page cache
+        c.localize(scan.color_paths[queries[0]], scan.intrinsics, method=method)  # warm-up: sessions, page cache
         for q in queries:
             for r in range(repeats):
                 t = time.perf_counter()
-                loc = c.localize(scan.color_paths[q], scan.intrinsics)
+                loc = c.localize(scan.color_paths[q], scan.intrinsics, method=method)
                 lat.append(time.perf_counter() - t)
-                if r == 0 and loc.success:
-                    rot, trans = pose_error(loc.pose, scan.poses[q])
-                    ok += rot < 10.0 and trans < 0.25
-    return {"p50_ms": 1000 * percentile(lat, 50), "p99_ms": 1000 * percentile(lat, 99), "requests": len(lat), "localized": ok / len(queries)}
+                if r == 0:
+                    rot, tr = pose_error(loc.pose, scan.poses[q]) if loc.success else (np.inf, np.inf)
+                    rots.append(rot)
+                    trans.append(tr)
+    rots, trans = np.asarray(rots), np.asarray(trans)
+    return {"method": method or "auto", "p50_ms": 1000 * percentile(lat, 50), "p99_ms": 1000 * percentile(lat, 99), "requests": len(lat),
+            "localized": float(np.mean((rots < 10.0) & (trans < 0.25))), "median_rotation_deg": float(np.median(rots)),
+            "median_translation_m": float(np.median(trans))}  # fmt: skip
 
 
 def pad_store(data_dir: Path, model: Path, size: int) -> int:
@@ -102,11 +108,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scan", type=Path, default=None, help="an RGB-D scan with poses (default: a synthetic room)")
     p.add_argument("--model", type=Path, default=REPO / "models" / "lcd-d256")
-    p.add_argument("--map-frames", type=int, default=200, help="the first N frames of the scan are mapped (minus the queries)")
-    p.add_argument("--queries", type=int, default=10)
+    p.add_argument("--map-frames", type=int, default=300, help="the first N frames of the scan are mapped, minus the queries and their neighbours")
+    p.add_argument("--queries", type=int, default=5)
     p.add_argument("--exclude", type=int, default=10, help="frames on each side of a query left out of the map")
     p.add_argument("--repeats", type=int, default=3, help="requests per query")
     p.add_argument("--sizes", type=int, nargs="+", default=[20, 200], help="stored submaps the store is padded to")
+    p.add_argument("--lcd", action="store_true", help="also localize each query with method=lcd (LCD 2D-3D descriptors only)")
     p.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = p.parse_args()
 
@@ -136,9 +143,14 @@ def main() -> None:
             build = time.perf_counter() - t
         result["build"] = {"seconds": build, "submaps": len(records), "keyframes": sum(r["keyframes"] for r in records),
                            "features": sum(r["features"]["count"] for r in records), "descriptors": sum(r["num_descriptors"] for r in records)}  # fmt: skip
-        print(f"map build: {len(records)} submaps ({result['build']['keyframes']} keyframes) of {n} frames in {build:.1f} s")
+        mapped = len(valid) - len({i for q in queries for i in range(q - args.exclude, q + args.exclude + 1)} & set(valid))
+        result["build"]["frames"] = mapped
+        print(f"map build: {mapped} frames of 0:{n} -> {len(records)} submaps ({result['build']['keyframes']} keyframes) in {build:.1f} s")
         result[str(len(records))] = localize_all(srv.url, scan, queries, args.repeats)
         print(f"localize, {len(records)} submaps (as built): {json.dumps(result[str(len(records))])}")
+        if args.lcd:
+            result["lcd"] = localize_all(srv.url, scan, queries, 1, method="lcd")
+            print(f"localize, LCD only (method lcd), {len(records)} submaps: {json.dumps(result['lcd'])}")
     finally:
         srv.stop()
     for size in args.sizes:

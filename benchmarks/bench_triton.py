@@ -9,7 +9,7 @@ callers, each sending ``infer("point_encoder", points (n, 1024, 6))`` back to ba
 ``--seconds``, with n = 1 and 16 rows a request; every (server, n) cell runs ``--repeats`` times,
 the servers alternating cell by cell so that both see the same machine. Printed per cell: the
 median over repeats of patches/s, p50 and p99 latency, the run-to-run spread, and the ratio ours /
-Triton's; also in-process onnxruntime on the same rows (all cores, batch 256) as the ceiling.
+Triton's; also in-process onnxruntime on the same rows (all cores, the best of batches 1-256) as the reference.
 
     python benchmarks/bench_triton.py [--model models/lcd-d256] [--clients 32] [--seconds 10] [--repeats 3] [--rows 1 16]
 
@@ -70,18 +70,21 @@ async def load(url: str, rows: int, clients: int, seconds: float, seed: int = 0)
             "requests": len(lat), "errors": errors}  # fmt: skip
 
 
-def in_process(model: Path, batch: int = 256, seconds: float = 3.0) -> float:
-    """Point-encoder rows/s of in-process onnxruntime, all cores (lcd.runtime.Model)."""
+def in_process(model: Path, batches=(1, 4, 16, 64, 256), seconds: float = 2.0) -> dict[int, float]:
+    """Point-encoder rows/s of in-process onnxruntime, all cores (lcd.runtime.Model), at each batch size."""
     from lcd.runtime import Model
 
     m = Model(model, graphs=("point_encoder",))
-    x = np.random.default_rng(0).random((batch, 1024, 6), dtype=np.float32)
-    m.encode("point_encoder", x)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
+    out = {}
+    for batch in batches:
+        x = np.random.default_rng(0).random((batch, 1024, 6), dtype=np.float32)
         m.encode("point_encoder", x)
-        n += batch
-    return n / (time.perf_counter() - t0)
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            m.encode("point_encoder", x)
+            n += batch
+        out[batch] = n / (time.perf_counter() - t0)
+    return out
 
 
 def main() -> None:
@@ -120,11 +123,13 @@ def main() -> None:
     finally:
         ours.stop()
         peer.stop()
-    ceiling = in_process(args.model)
-    print(f"\nin-process onnxruntime, point encoder, batch 256, all cores: {ceiling:.0f} patches/s\n")
+    rates = in_process(args.model)
+    ceiling = max(rates.values())
+    print("\nin-process onnxruntime, point encoder, all cores: " + ", ".join(f"batch {b}: {r:.0f}" for b, r in rates.items())
+          + f" patches/s (best {ceiling:.0f}: the reference)\n")
     print("| rows a request | Triton patches/s | lcd serve patches/s | ratio | Triton p50 / p99 ms | lcd serve p50 / p99 ms | spread (Triton, ours) | ours / in-process |")
     print("|---|---|---|---|---|---|---|---|")
-    summary = {"ceiling_patches_s": ceiling, "cells": cells}
+    summary = {"in_process": rates, "ceiling_patches_s": ceiling, "cells": cells}
     for rows in args.rows:
         t, o = cells[f"triton|{rows}"], cells[f"lcd serve|{rows}"]
 
