@@ -24,7 +24,7 @@ __all__ = ["AsyncLCDClient", "AsyncLCDGrpcClient", "LCDClient", "LCDError", "LCD
 
 
 def connect(server: str, **kwargs) -> LCDClient | LCDGrpcClient:
-    """A client for ``server``: ``http(s)://host:port`` -> :class:`LCDClient`, ``grpc://host:port`` -> :class:`LCDGrpcClient`."""
-    if server.startswith("grpc://"):
+    """A client for ``server``: ``http(s)://host:port`` -> :class:`LCDClient`, ``grpc://`` / ``grpcs://`` (TLS) -> :class:`LCDGrpcClient`."""
+    if server.startswith(("grpc://", "grpcs://")):
         return LCDGrpcClient(server, **kwargs)
     return LCDClient(server, **kwargs)

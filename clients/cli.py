@@ -12,8 +12,9 @@
     lcd localize query.png --submap room-1 --intrinsics K.json       # in one stored submap
     lcd complete-depth query.png --samples samples.npz --intrinsics K.json --grid 50 --out depth.png
 
-``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC; ``$LCD_API_KEY``
-is sent as the API key when set.
+``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC (``grpcs://`` and
+``https://``: TLS); ``$LCD_API_KEY`` is sent as the API key when set; ``$LCD_TLS_CA`` (the server's CA, PEM) and
+``$LCD_TLS_CLIENT_CERT`` / ``$LCD_TLS_CLIENT_KEY`` (a client certificate for mutual TLS) configure TLS.
 Results print as JSON on stdout; ``--out`` writes arrays (.npy: the descriptors / matches,
 .npz: every array of the result). Errors print the server's status and message and exit 1.
 The parsers are :func:`register`'s (the ``lcd.commands`` entry point of the SDK).
@@ -38,7 +39,9 @@ def _client(args: argparse.Namespace):
     from lcd.client import connect
 
     server = args.server or os.environ.get("LCD_SERVER") or DEFAULT_SERVER
-    return connect(server, timeout=args.timeout, api_key=os.environ.get("LCD_API_KEY") or None)
+    tls = {"ca": os.environ.get("LCD_TLS_CA") or None, "cert": os.environ.get("LCD_TLS_CLIENT_CERT") or None,
+           "key": os.environ.get("LCD_TLS_CLIENT_KEY") or None}  # fmt: skip
+    return connect(server, timeout=args.timeout, api_key=os.environ.get("LCD_API_KEY") or None, **tls)
 
 
 def _load_array(path: Path, name: str) -> np.ndarray:

@@ -138,18 +138,33 @@ def _error(exc: grpc.RpcError) -> LCDError:
 
 
 def _target(url: str) -> str:
-    for scheme in ("grpc://", "http://"):
+    for scheme in ("grpcs://", "grpc://", "https://", "http://"):
         if url.startswith(scheme):
             return url[len(scheme) :]
     return url
 
 
+def _read(path) -> bytes | None:
+    if path is None:
+        return None
+    with open(path, "rb") as f:
+        return f.read()
+
+
+def credentials(ca=None, cert=None, key=None):
+    """``grpc.ssl_channel_credentials``: the server verified against ``ca`` (a PEM file; default: the system's CAs),
+    and a client certificate ``cert`` + ``key`` (PEM files) for mutual TLS."""
+    return grpc.ssl_channel_credentials(root_certificates=_read(ca), private_key=_read(key), certificate_chain=_read(cert))
+
+
 class _Grpc:
     """What both gRPC clients share: the target, defaults, the API key metadata, the reply checks."""
 
-    def _setup(self, url: str, timeout: float | None, retries: int | retry.Retry, options: list | None, api_key: str | None) -> None:
+    def _setup(self, url: str, timeout: float | None, retries: int | retry.Retry, options: list | None, api_key: str | None,
+               ca=None, cert=None, key=None) -> None:  # fmt: skip
         self.url = url
         self.target = _target(url)
+        self.tls = credentials(ca, cert, key) if url.startswith(("grpcs://", "https://")) or ca is not None or cert is not None else None
         self.timeout = timeout
         self.retry = retry.as_retry(retries)
         self.options = list(_CHANNEL_OPTIONS) + list(options or [])
@@ -174,16 +189,21 @@ class LCDGrpcClient(_Grpc, SyncAPI):
     """Blocking gRPC client.
 
     Args:
-        url: ``"host:port"`` (``grpc://`` prefix allowed).
+        url: ``"host:port"`` (``grpc://`` prefix allowed; ``grpcs://``: TLS).
         timeout: default seconds per call (its gRPC deadline); None for no deadline.
         retries: extra attempts on UNAVAILABLE (int), or a :class:`~lcd.client.retry.Retry`.
         options: extra gRPC channel options; api_key: sent as ``authorization`` metadata.
+        ca: PEM file of the CA that signed the server's certificate (TLS; default: the system's CAs);
+        cert, key: PEM files of a client certificate and its key, for mutual TLS.
     """
 
     def __init__(self, url: str = "localhost:50051", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
-                 options: list | None = None, api_key: str | None = None):  # fmt: skip
-        self._setup(url, timeout, retries, options, api_key)
-        self.channel = grpc.insecure_channel(self.target, options=self.options)
+                 options: list | None = None, api_key: str | None = None, ca=None, cert=None, key=None):  # fmt: skip
+        self._setup(url, timeout, retries, options, api_key, ca, cert, key)
+        if self.tls is not None:
+            self.channel = grpc.secure_channel(self.target, self.tls, options=self.options)
+        else:
+            self.channel = grpc.insecure_channel(self.target, options=self.options)
         self.stub = lcd_pb2_grpc.LCDStub(self.channel)
         self.health_stub = health_pb2_grpc.HealthStub(self.channel)
 
@@ -258,9 +278,12 @@ class AsyncLCDGrpcClient(_Grpc, AsyncAPI):
     """asyncio gRPC client (``grpc.aio``); the methods of :class:`LCDGrpcClient`, awaitable."""
 
     def __init__(self, url: str = "localhost:50051", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
-                 options: list | None = None, api_key: str | None = None):  # fmt: skip
-        self._setup(url, timeout, retries, options, api_key)
-        self.channel = grpc.aio.insecure_channel(self.target, options=self.options)
+                 options: list | None = None, api_key: str | None = None, ca=None, cert=None, key=None):  # fmt: skip
+        self._setup(url, timeout, retries, options, api_key, ca, cert, key)
+        if self.tls is not None:
+            self.channel = grpc.aio.secure_channel(self.target, self.tls, options=self.options)
+        else:
+            self.channel = grpc.aio.insecure_channel(self.target, options=self.options)
         self.stub = lcd_pb2_grpc.LCDStub(self.channel)
         self.health_stub = health_pb2_grpc.HealthStub(self.channel)
 

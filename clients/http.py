@@ -147,16 +147,20 @@ def _reply(response: httpx.Response) -> Any:
 class _Http:
     """What both HTTP clients share: the base URL, defaults and headers (an API key as a bearer token)."""
 
-    def _setup(self, url: str, timeout: float | None, retries: int | retry.Retry, headers: dict | None, api_key: str | None) -> dict:
+    def _setup(self, url: str, timeout: float | None, retries: int | retry.Retry, headers: dict | None, api_key: str | None,
+               ca=None, cert=None, key=None) -> dict:  # fmt: skip
         if not url.startswith(("http://", "https://")):
-            url = "http://" + url
+            url = ("https://" if ca is not None or cert is not None else "http://") + url
         self.url = url.rstrip("/")
         self.timeout = timeout
         self.retry = retry.as_retry(retries)
         self.headers = dict(headers or {})
         if api_key:
             self.headers["Authorization"] = f"Bearer {api_key}"
-        return {"base_url": self.url, "headers": self.headers}
+        out = {"base_url": self.url, "headers": self.headers}
+        if self.url.startswith("https://"):
+            out["verify"] = tls_context(ca, cert, key)
+        return out
 
     def _request(self, call: Call, timeout: float | None) -> dict[str, Any]:
         return encode(call, self.timeout if timeout is None else timeout)
@@ -165,20 +169,34 @@ class _Http:
         return (self.timeout if timeout is None else timeout) or 5.0
 
 
+def tls_context(ca=None, cert=None, key=None):
+    """The ``ssl.SSLContext`` of an https client: the system's CAs or ``ca`` (a PEM file), and a client certificate
+    ``cert`` + ``key`` (PEM files) for mutual TLS."""
+    import ssl
+
+    ctx = ssl.create_default_context(cafile=str(ca) if ca is not None else None)
+    if cert is not None:
+        ctx.load_cert_chain(str(cert), str(key) if key is not None else None)
+    return ctx
+
+
 class LCDClient(_Http, SyncAPI):
     """Blocking HTTP client.
 
     Args:
-        url: ``"http://host:8000"``.
+        url: ``"http://host:8000"`` or ``"https://host:8000"`` (a server with ``LCD_TLS_CERT``).
         timeout: default seconds per call (also the server-side deadline); None for none.
         retries: extra attempts on 503 / unreachable (int), or a :class:`~lcd.client.retry.Retry`.
         headers: extra headers for every request; api_key: sent as ``Authorization: Bearer``.
         transport: an ``httpx`` transport (tests, proxies).
+        ca: PEM file of the CA that signed the server's certificate (default: the system's);
+        cert, key: PEM files of a client certificate and its key, for mutual TLS.
     """
 
     def __init__(self, url: str = "http://localhost:8000", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
-                 headers: dict | None = None, transport: httpx.BaseTransport | None = None, api_key: str | None = None):  # fmt: skip
-        self.http = httpx.Client(transport=transport, **self._setup(url, timeout, retries, headers, api_key))
+                 headers: dict | None = None, transport: httpx.BaseTransport | None = None, api_key: str | None = None,
+                 ca=None, cert=None, key=None):  # fmt: skip
+        self.http = httpx.Client(transport=transport, **self._setup(url, timeout, retries, headers, api_key, ca, cert, key))
 
     def _send(self, call: Call, timeout: float | None) -> Any:
         kwargs = self._request(call, timeout)
@@ -217,8 +235,9 @@ class AsyncLCDClient(_Http, AsyncAPI):
     """asyncio HTTP client (``httpx.AsyncClient``); the methods of :class:`LCDClient`, awaitable."""
 
     def __init__(self, url: str = "http://localhost:8000", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
-                 headers: dict | None = None, transport: httpx.AsyncBaseTransport | None = None, api_key: str | None = None):  # fmt: skip
-        self.http = httpx.AsyncClient(transport=transport, **self._setup(url, timeout, retries, headers, api_key))
+                 headers: dict | None = None, transport: httpx.AsyncBaseTransport | None = None, api_key: str | None = None,
+                 ca=None, cert=None, key=None):  # fmt: skip
+        self.http = httpx.AsyncClient(transport=transport, **self._setup(url, timeout, retries, headers, api_key, ca, cert, key))
 
     async def _send(self, call: Call, timeout: float | None) -> Any:
         kwargs = self._request(call, timeout)

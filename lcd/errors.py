@@ -14,6 +14,7 @@ InvalidInput       400   INVALID_ARGUMENT     bad shape, dtype, value, encoding
 NotFound           404   NOT_FOUND            unknown submap id
 TooLarge           413   RESOURCE_EXHAUSTED   body or request over a limit
 Unauthenticated    401   UNAUTHENTICATED      no or wrong API key
+PermissionDenied   403   PERMISSION_DENIED    a read key on a write (submap add, delete)
 Unavailable        503   UNAVAILABLE          queue full, not ready, draining
 DeadlineExceeded   504   DEADLINE_EXCEEDED    deadline passed before the result
 Cancelled          499   CANCELLED            the caller went away
@@ -74,6 +75,13 @@ class Unavailable(ServiceError):
 class Unauthenticated(ServiceError):
     http_status = 401
     grpc_code = "UNAUTHENTICATED"
+
+
+class PermissionDenied(ServiceError):
+    """The key is valid but its role may not make this call (a ``read`` key on a submap write)."""
+
+    http_status = 403
+    grpc_code = "PERMISSION_DENIED"
 
 
 class DeadlineExceeded(ServiceError):

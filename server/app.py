@@ -8,7 +8,11 @@ SERVING, a "ready" log line).
 Shutdown on SIGTERM / SIGINT drains: readiness goes off, new requests get 503 /
 UNAVAILABLE, both servers stop accepting and let in-flight calls finish (up to
 ``drain_timeout_s``), the batchers finish what is queued, then the process exits.
-A second signal stops at once.
+A second signal stops at once. SIGHUP re-reads ``LCD_API_KEYS_FILE`` (:meth:`lcd.server.auth.Keys.reload`)
+without dropping a call; a file that cannot be read keeps the old keys and logs why.
+
+TLS (``LCD_TLS_CERT`` / ``LCD_TLS_KEY`` / ``LCD_TLS_CLIENT_CA``, :mod:`lcd.server.tls`) is checked before
+anything binds; ``LCD_HEALTH_PORT`` adds a plain-HTTP port with ``/healthz`` and ``/readyz`` only.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from .grpc_api import create_grpc_server
 from .rest import create_app
 from .service import Service
 from .settings import Settings
+from .tls import TLSError, load as load_tls
 
 log = logging.getLogger("lcd.server")
 
@@ -37,8 +42,8 @@ class _Uvicorn(uvicorn.Server):
         yield
 
 
-def _grpc_server(service: Service, settings: Settings):
-    return create_grpc_server(service, settings) if settings.grpc_enabled else None
+def _grpc_server(service: Service, settings: Settings, tls=None):
+    return create_grpc_server(service, settings, tls) if settings.grpc_enabled else None
 
 
 async def _run_http(http: _Uvicorn) -> int:
@@ -50,18 +55,48 @@ async def _run_http(http: _Uvicorn) -> int:
     return 0
 
 
+def health_app(service: Service):
+    """The plain-HTTP health port (``LCD_HEALTH_PORT``): ``/healthz`` and ``/readyz`` only, as on the main port."""
+    from starlette.applications import Starlette
+    from starlette.responses import JSONResponse
+    from starlette.routing import Route
+
+    async def healthz(request):
+        return JSONResponse({"status": "ok"})
+
+    async def readyz(request):
+        status = "draining" if service.draining else ("ready" if service.ready else "loading")
+        return JSONResponse({"ready": status == "ready", "status": status, "model": service.model_name}, status_code=200 if status == "ready" else 503)
+
+    return Starlette(routes=[Route("/healthz", healthz), Route("/readyz", readyz)])
+
+
 async def serve(settings: Settings) -> None:
-    """Run the service until SIGTERM/SIGINT; raises SystemExit(1) if the model cannot load."""
+    """Run the service until SIGTERM/SIGINT (SIGHUP re-reads the API keys); raises SystemExit(1) if it cannot start."""
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     log.setLevel(settings.log_level.upper())
+    logging.getLogger("lcd.audit").setLevel(logging.INFO)  # the audit trail of submap writes is written whatever the log level
     loop = asyncio.get_running_loop()
-    service = Service(settings)
+    try:
+        tls = load_tls(settings)
+    except TLSError as exc:
+        log.error("cannot start: %s", exc)
+        raise SystemExit(1) from None
+    try:
+        service = Service(settings)
+    except (OSError, ValueError) as exc:  # an unreadable or malformed keys file
+        log.error("cannot start: API keys: %s", exc)
+        raise SystemExit(1) from None
     app = create_app(service, settings)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="off",
-        access_log=settings.access_log, timeout_graceful_shutdown=max(settings.drain_timeout_s, 0.1),
-    )
+        access_log=settings.access_log, timeout_graceful_shutdown=max(settings.drain_timeout_s, 0.1), **(tls.uvicorn() if tls else {}),
+    )  # fmt: skip
     http = _Uvicorn(config)
+    health = None
+    if settings.health_port is not None:
+        health = _Uvicorn(uvicorn.Config(health_app(service), host=settings.host, port=settings.health_port, log_level="warning", lifespan="off",
+                                         access_log=False))  # fmt: skip
 
     stop = asyncio.Event()
     signals = {"count": 0}
@@ -76,20 +111,34 @@ async def serve(settings: Settings) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, on_signal, sig)
 
+    def on_hup() -> None:
+        # the new set replaces the old one at once: a call checks the set it read when it arrived
+        try:
+            count = service.keys.reload()
+            log.warning("SIGHUP: API keys reloaded (%d keys)", count)  # a security event: logged whatever the level
+        except (OSError, ValueError) as exc:
+            log.error("SIGHUP: API keys not reloaded, the old ones stay: %s", exc)
+
+    loop.add_signal_handler(signal.SIGHUP, on_hup)
+
     try:
-        grpc_server = _grpc_server(service, settings)
+        grpc_server = _grpc_server(service, settings, tls)
     except RuntimeError as exc:  # e.g. the gRPC port is taken
         log.error("%s", exc)
         raise SystemExit(1) from None
     if grpc_server is not None:
         await grpc_server.start()
     http_task = asyncio.create_task(_run_http(http), name="uvicorn")
-    while not http.started and not http_task.done():
+    health_task = asyncio.create_task(_run_http(health), name="uvicorn-health") if health is not None else None
+    while not (http.started and (health is None or health.started)) and not http_task.done() and not (health_task and health_task.done()):
         await asyncio.sleep(0.01)
-    if http_task.done():  # could not bind; uvicorn logged why
+    if http_task.done() or (health_task is not None and health_task.done()):  # could not bind; uvicorn logged why
+        http.should_exit = True
+        if health is not None:
+            health.should_exit = True
         if grpc_server is not None:
             await grpc_server.stop(0)
-        await http_task
+        await asyncio.gather(http_task, *([health_task] if health_task else []), return_exceptions=True)
         raise SystemExit(1)
 
     starting = asyncio.create_task(service.start())
@@ -100,6 +149,9 @@ async def serve(settings: Settings) -> None:
         if failed:
             log.error("cannot start the service: %s", starting.exception())
         http.should_exit = True
+        if health is not None:
+            health.should_exit = True
+            await health_task
         if grpc_server is not None:
             await grpc_server.stop(0)
         await http_task
@@ -110,7 +162,11 @@ async def serve(settings: Settings) -> None:
         await grpc_server.set_serving(True)
     grpc_where = f", gRPC {settings.host}:{grpc_server.port}" if grpc_server is not None else ""
     trained = "" if service.card.get("trained") else " (untrained)"
-    log.info("ready: REST http://%s:%d%s, model %s%s", settings.host, settings.port, grpc_where, service.model_name, trained)
+    scheme = "https" if tls else "http"
+    where = f"REST {scheme}://{settings.host}:{settings.port}{grpc_where}" + (" (TLS" + (", client certificates required)" if tls.mutual else ")") if tls else "")
+    if health is not None:
+        where += f", health http://{settings.host}:{settings.health_port}"
+    log.info("ready: %s, model %s%s", where, service.model_name, trained)
 
     await asyncio.wait([http_task, stopping], return_when=asyncio.FIRST_COMPLETED)
     # drain: readiness off first; new requests get 503 / UNAVAILABLE from the service while the
@@ -130,6 +186,9 @@ async def serve(settings: Settings) -> None:
     grace = 1.0 if done else max(0.1, settings.drain_timeout_s - (loop.time() - t0))
     http.should_exit = True
     stops = [http_task]
+    if health is not None:
+        health.should_exit = True
+        stops.append(health_task)
     if grpc_server is not None:
         stops.append(asyncio.create_task(grpc_server.stop(grace)))
     await asyncio.gather(*stops, return_exceptions=True)

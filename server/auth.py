@@ -1,55 +1,143 @@
-"""Optional API keys: a bearer token on REST, the ``authorization`` metadata on gRPC.
+"""API keys with roles, on REST (a bearer token) and gRPC (the ``authorization`` metadata); the audit trail of writes.
 
-``LCD_API_KEYS`` (comma-separated) and / or ``LCD_API_KEYS_FILE`` (one key a line, ``#``
+Keys: ``LCD_API_KEYS`` (comma-separated) and / or ``LCD_API_KEYS_FILE`` (one a line, ``#``
 comments) turn authentication on; with neither, every call is open (the default, for a
-service on loopback). A call without a valid key gets 401 / UNAUTHENTICATED; keys are
-compared in constant time (``hmac.compare_digest`` against every key) and never logged.
-Liveness and readiness stay open (``/healthz``, ``/readyz``, ``/v2/health/*``, gRPC
-``grpc.health.v1.Health``), so orchestrators can probe without a key.
+service on loopback). Each entry is ``key`` or ``key:role``:
+
+- ``read``: every call but the writes: describe, match, reconstruct, submap list / get / search,
+  localize, depth, model metadata, the Open Inference Protocol;
+- ``write``: those and the writes (:data:`WRITE_ROUTES`, :data:`WRITE_METHODS`: submap add,
+  replace and delete). A bare key is ``write``, as keys were before roles.
+
+A call without a valid key is 401 / UNAUTHENTICATED; a ``read`` key on a write is 403 /
+PERMISSION_DENIED, naming the role it needs. Keys are compared in constant time (every key,
+``hmac.compare_digest``) and never logged: logs and the store carry a fingerprint
+(``sha256:`` + 12 hex digits of the key's SHA-256). Liveness and readiness stay open
+(``/healthz``, ``/readyz``, ``/v2/health/*``, ``grpc.health.v1.Health``), so orchestrators can
+probe without a key. :meth:`Keys.reload` swaps the whole set at once (``lcd serve`` calls it on
+SIGHUP): a call checks the set it read when it arrived, so none in flight is dropped.
+
+Audit: every submap write and delete, allowed or not, writes one JSON line to the
+``lcd.audit`` logger (:func:`audit`): time, transport, route, submap id, key fingerprint
+(null without keys), client address and outcome (the HTTP status / gRPC code).
+``lcd_auth_requests_total{role, outcome}`` counts the checks.
 """
 
 from __future__ import annotations
 
+import hashlib
 import hmac
+import json
+import logging
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
 import grpc
 
-from lcd.errors import Unauthenticated
+from lcd.errors import PermissionDenied, Unauthenticated
 
 from .http_errors import error_bytes
 
 OPEN_PATHS = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
 OPEN_GRPC_PREFIXES = ("/grpc.health.v1.Health/", "/inference.GRPCInferenceService/ServerLive", "/inference.GRPCInferenceService/ServerReady")
+ROLES = ("read", "write")
+WRITE_METHODS = ("/lcd.v1.LCD/AddSubmap", "/lcd.v1.LCD/DeleteSubmap")
+
+audit_log = logging.getLogger("lcd.audit")
+
+
+def write_route(method: str, path: str) -> str | None:
+    """The audit name of a REST write (``POST /submaps``, ``DELETE /submaps/{id}``), None for any other call."""
+    if method == "POST" and path == "/submaps":
+        return "POST /submaps"
+    if method == "DELETE" and path.startswith("/submaps/") and len(path) > len("/submaps/"):
+        return "DELETE /submaps/{id}"
+    return None
+
+
+WRITE_ROUTES = ("POST /submaps", "DELETE /submaps/{id}")
+
+
+def fingerprint(key: str | bytes | None) -> str | None:
+    """``sha256:<12 hex>`` of a key: who it was, never what it is. None for no key."""
+    if not key:
+        return None
+    return "sha256:" + hashlib.sha256(key.encode() if isinstance(key, str) else key).hexdigest()[:12]
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who made a call: the key's role and fingerprint (both None when authentication is off)."""
+
+    role: str | None
+    key: str | None
+
+
+ANONYMOUS = Principal(None, None)
+
+
+def parse_entry(entry: str, where: str) -> tuple[str, str]:
+    """``key`` or ``key:role`` -> (key, role); a suffix that is not a role is part of the key (role write)."""
+    key, sep, role = entry.rpartition(":")
+    if sep and role in ROLES and key:
+        return key, role
+    if sep and role.lower() in ROLES:
+        raise ValueError(f"{where}: the role must be lower case, {' or '.join(ROLES)}; got {role!r}")
+    return entry, "write"
 
 
 class Keys:
-    """The accepted keys (empty: authentication is off)."""
+    """The accepted keys and their roles (empty: authentication is off)."""
 
-    def __init__(self, keys: Iterable[str] = ()):
-        self._keys = tuple(k.encode() for k in keys if k)
+    def __init__(self, entries: Iterable[tuple[str, str]] = (), inline: str = "", path: Path | None = None):
+        self._entries = tuple((k.encode(), r, fingerprint(k)) for k, r in entries if k)
+        self._inline, self._path = inline, path
+
+    @staticmethod
+    def _entries_of(inline: str, path: Path | None) -> list[tuple[str, str]]:
+        entries = [parse_entry(k.strip(), "LCD_API_KEYS") for k in inline.split(",") if k.strip()] if inline else []
+        if path is not None:
+            for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+                if line.strip() and not line.lstrip().startswith("#"):
+                    entries.append(parse_entry(line.strip(), f"{path}:{n}"))
+        return entries
 
     @classmethod
     def from_settings(cls, inline: str, path: Path | None) -> "Keys":
-        keys = [k.strip() for k in inline.split(",")] if inline else []
-        if path is not None:
-            keys += [line.strip() for line in Path(path).read_text().splitlines() if line.strip() and not line.lstrip().startswith("#")]
-        return cls(keys)
+        return cls(cls._entries_of(inline, path), inline, path)
+
+    def reload(self) -> int:
+        """Read the keys file (and the inline keys) again and swap the whole set at once; returns how many keys.
+
+        Raises OSError / ValueError (the old set stays) when the file cannot be read or parsed.
+        """
+        entries = self._entries_of(self._inline, self._path)
+        self._entries = tuple((k.encode(), r, fingerprint(k)) for k, r in entries if k)
+        return len(self._entries)
 
     @property
     def enabled(self) -> bool:
-        return bool(self._keys)
+        return bool(self._entries)
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def identify(self, token: str | None) -> Principal | None:
+        """The principal of ``token``, None when it is no key; every key is compared, so the time does not tell which matched."""
+        entries = self._entries
+        if not entries:
+            return ANONYMOUS
+        given = (token or "").encode()
+        found = None
+        for key, role, fp in entries:
+            if hmac.compare_digest(given, key) and found is None:
+                found = Principal(role, fp)
+        return found
 
     def accepts(self, token: str | None) -> bool:
-        """Whether ``token`` is one of the keys; every key is compared, so the time does not tell which one matched."""
-        if not self._keys:
-            return True
-        given = (token or "").encode()
-        ok = False
-        for key in self._keys:
-            ok |= hmac.compare_digest(given, key)
-        return ok
+        return self.identify(token) is not None
 
     @staticmethod
     def bearer(header: str | None) -> str | None:
@@ -60,8 +148,37 @@ class Keys:
         return token.strip() if scheme.lower() == "bearer" else None
 
 
+def check(keys: Keys, token: str | None, write: bool, metrics=None) -> Principal:
+    """The caller's principal, or Unauthenticated / PermissionDenied; counted in ``lcd_auth_requests_total``."""
+    principal = keys.identify(token)
+    if principal is None:
+        _count(metrics, "none", "unauthenticated")
+        raise Unauthenticated("a valid API key is required: send 'Authorization: Bearer <key>' (gRPC: the 'authorization' metadata)")
+    if write and principal.role not in (None, "write"):
+        _count(metrics, principal.role, "permission_denied")
+        raise PermissionDenied(f"this call writes submaps and needs a key with the 'write' role; the key {principal.key} has the '{principal.role}' role")
+    _count(metrics, principal.role or "open", "allowed")
+    return principal
+
+
+def _count(metrics, role: str, outcome: str) -> None:
+    if metrics is not None:
+        metrics.auth_requests.labels(role, outcome).inc()
+
+
+def audit(transport: str, route: str, submap_id: str | None, key: str | None, client: str | None, outcome: str | int) -> None:
+    """One JSON line on the ``lcd.audit`` logger for a submap write or delete."""
+    line = {"time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + f".{int(time.time() * 1000) % 1000:03d}Z", "transport": transport,
+            "route": route, "submap_id": submap_id, "key": key, "client": client, "outcome": outcome}  # fmt: skip
+    audit_log.info(json.dumps(line, separators=(",", ":")))
+
+
 class RestAuth:
-    """ASGI middleware: 401 with the error body unless the request carries a valid key (or its path is open)."""
+    """ASGI middleware: the key check (401 / 403 with the error body) and, for submap writes, the audit line.
+
+    The principal goes into ``scope["state"]["principal"]`` (``request.state.principal``); a write route
+    may put the submap id it wrote into ``scope["state"]["audit_submap_id"]``.
+    """
 
     def __init__(self, app, keys: Keys, metrics=None, open_paths: tuple[str, ...] = (), open_prefixes: tuple[str, ...] = ()):
         self.app, self.keys, self.metrics = app, keys, metrics
@@ -69,39 +186,87 @@ class RestAuth:
         self.open_prefixes = tuple(open_prefixes)
 
     async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
         path = scope.get("path", "")
-        if scope["type"] != "http" or not self.keys.enabled or path in self.open_paths or (self.open_prefixes and path.startswith(self.open_prefixes)):
+        route = write_route(scope.get("method", ""), path)
+        if route is None and (path in self.open_paths or (self.open_prefixes and path.startswith(self.open_prefixes))):
             return await self.app(scope, receive, send)
         header = next((v.decode("latin-1") for k, v in scope.get("headers", ()) if k == b"authorization"), None)
-        if self.keys.accepts(Keys.bearer(header)):
+        token = Keys.bearer(header)
+        client = scope.get("client")
+        client = f"{client[0]}:{client[1]}" if client else None
+        state = scope.setdefault("state", {})
+        try:
+            state["principal"] = check(self.keys, token, write=route is not None, metrics=self.metrics if self.keys.enabled else None)
+        except (Unauthenticated, PermissionDenied) as err:
+            if route is not None:
+                audit("rest", route, _path_id(path), fingerprint(token), client, err.http_status)
+                if self.metrics is not None:
+                    self.metrics.submap_writes.labels(route, str(err.http_status)).inc()
+            return await _deny(send, err, path)
+        if route is None:
             return await self.app(scope, receive, send)
-        err = Unauthenticated("a valid API key is required: send 'Authorization: Bearer <key>'")
-        body = error_bytes(err, scope.get("path", ""))
-        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"www-authenticate", b"Bearer")]
-        await send({"type": "http.response.start", "status": 401, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
+        status = {"code": 500}
+
+        async def send_status(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            audit("rest", route, state.get("audit_submap_id") or _path_id(path), state["principal"].key, client, status["code"])
+            if self.metrics is not None:
+                self.metrics.submap_writes.labels(route, str(status["code"])).inc()
+
+
+def _path_id(path: str) -> str | None:
+    from urllib.parse import unquote
+
+    return unquote(path[len("/submaps/"):]) if path.startswith("/submaps/") else None
+
+
+async def _deny(send, err, path: str) -> None:
+    body = error_bytes(err, path)
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    if err.http_status == 401:
+        headers.append((b"www-authenticate", b"Bearer"))
+    await send({"type": "http.response.start", "status": err.http_status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
 
 
 class GrpcAuth(grpc.aio.ServerInterceptor):
-    """UNAUTHENTICATED for a call without a valid ``authorization: Bearer <key>`` (health stays open)."""
+    """UNAUTHENTICATED without a valid ``authorization: Bearer <key>``, PERMISSION_DENIED for a read key on a write (health stays open)."""
 
-    def __init__(self, keys: Keys):
-        self.keys = keys
+    def __init__(self, keys: Keys, metrics=None):
+        self.keys, self.metrics = keys, metrics
 
     async def intercept_service(self, continuation, details):
         handler = await continuation(details)
+        write = details.method in WRITE_METHODS
         if handler is None or not self.keys.enabled or details.method.startswith(OPEN_GRPC_PREFIXES):
             return handler
         metadata = dict(details.invocation_metadata or ())
-        if self.keys.accepts(Keys.bearer(metadata.get("authorization"))):
+        token = Keys.bearer(metadata.get("authorization"))
+        try:
+            check(self.keys, token, write=write, metrics=self.metrics)
             return handler
-        message = "a valid API key is required: send the metadata 'authorization: Bearer <key>'"
+        except (Unauthenticated, PermissionDenied) as err:
+            code, message = getattr(grpc.StatusCode, err.grpc_code), err.message
+
+        metrics = self.metrics
 
         async def deny(request, context):
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+            if write:
+                audit("grpc", details.method, getattr(request, "id", None) or None, fingerprint(token), context.peer(), code.name)
+                if metrics is not None:
+                    metrics.submap_writes.labels(details.method, code.name).inc()
+            await context.abort(code, message)
 
         async def deny_stream(request_iterator, context):
-            await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+            await context.abort(code, message)
             yield  # pragma: no cover - abort raises
 
         make = {
@@ -112,3 +277,9 @@ class GrpcAuth(grpc.aio.ServerInterceptor):
         }[(handler.request_streaming, handler.response_streaming)]
         fn = deny_stream if handler.response_streaming else deny
         return make(fn, request_deserializer=handler.request_deserializer, response_serializer=handler.response_serializer)
+
+
+def grpc_caller(context) -> str | None:
+    """The key fingerprint of a gRPC call (its ``authorization`` metadata), for the audit line and the store."""
+    metadata = dict(context.invocation_metadata() or ())
+    return fingerprint(Keys.bearer(metadata.get("authorization")))

@@ -42,6 +42,7 @@ from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 from lcd.errors import InvalidInput, ServiceError
 
 from . import rpc
+from .auth import grpc_caller
 
 if TYPE_CHECKING:
     from .service import Service
@@ -234,7 +235,8 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         keyframes = [_keyframe(kf, i) for i, kf in enumerate(request.keyframes)] or None
         cloud = from_tensor(request.cloud, "cloud") if request.HasField("cloud") or keyframes is None else None
         record = await self.service.add_submap(
-            request.id, cloud, from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=rpc.deadline(context), keyframes=keyframes
+            request.id, cloud, from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=rpc.deadline(context), keyframes=keyframes,
+            writer=grpc_caller(context),
         )
         return _submap(record)
 
@@ -351,13 +353,14 @@ def _address(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
 
 
-def create_grpc_server(service: "Service", settings: "Settings") -> GrpcServer:
+def create_grpc_server(service: "Service", settings: "Settings", tls=None) -> GrpcServer:
     """The gRPC server of ``service``, bound to ``settings.host:settings.grpc_port``, not started.
 
     Args:
         service: the :class:`~lcd.server.service.Service` REST uses too.
         settings: uses ``host``, ``grpc_port`` (0 picks a free port, see ``.port``) and
             ``grpc_max_receive_bytes``.
+        tls: a :class:`lcd.server.tls.TLS` (TLS, mutual with a client CA), or None for plain text.
 
     Returns:
         :class:`GrpcServer`; health reports NOT_SERVING until ``await set_serving(True)``.
@@ -372,9 +375,8 @@ def create_grpc_server(service: "Service", settings: "Settings") -> GrpcServer:
         ("grpc.so_reuseport", 0),
     ]
     from .auth import GrpcAuth
-    from .settings import keys_of
 
-    server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs, interceptors=[GrpcAuth(keys_of(settings))])
+    server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs, interceptors=[GrpcAuth(service.keys, service.metrics)])
     servicer = LCDServicer(service)
     add_servicer(servicer, server)
     from .oip.grpc_api import InferenceServicer, add_inference_servicer
@@ -385,7 +387,7 @@ def create_grpc_server(service: "Service", settings: "Settings") -> GrpcServer:
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
     address = _address(settings.host, settings.grpc_port)
     try:
-        port = server.add_insecure_port(address)
+        port = server.add_secure_port(address, tls.grpc_credentials()) if tls is not None else server.add_insecure_port(address)
     except RuntimeError as exc:
         raise RuntimeError(f"cannot bind gRPC to {address}: {exc}") from None
     if port == 0:

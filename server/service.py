@@ -54,7 +54,7 @@ from lcd.relocalize import METHODS, MapData, MapLocalization, localize_in_map
 
 from .batcher import Batcher
 from .engine import Engine
-from .settings import Settings
+from .settings import Settings, keys_of
 from .submaps import MAX_METADATA_BYTES, SubmapStore, check_id, open_store
 from .telemetry import Metrics
 
@@ -142,6 +142,7 @@ class Service:
     def __init__(self, settings: Settings, metrics: Metrics | None = None):
         self.settings = settings
         self.metrics = metrics or Metrics()
+        self.keys = keys_of(settings)  # the API keys both transports check; reloaded on SIGHUP (lcd.server.auth)
         self.ready = False
         self.draining = False
         self.bundle: Bundle | None = None
@@ -487,7 +488,7 @@ class Service:
 
     async def add_submap(
         self, id: str, cloud: np.ndarray | bytes | None = None, metadata: dict | None = None, axes: Any = None, deadline: float | None = None,
-        keyframes: list[dict] | None = None,
+        keyframes: list[dict] | None = None, writer: str | None = None,
     ) -> dict:  # fmt: skip
         """Store a submap: point descriptors on a voxel grid of the cloud (in ``axes``), its VLAD, indexed and persisted.
 
@@ -496,7 +497,9 @@ class Service:
         (H, W, 3) uint8), depth (16-bit PNG bytes, (H, W) uint16 raw or float32 metres), pose
         (4, 4) camera-to-world, intrinsics, depth_scale}, fused into the cloud, their SIFT
         features lifted to 3D and stored beside the descriptors (:func:`lcd.maps.build_submap`).
-        Returns the record: id, metadata, num_points, num_descriptors, voxel_size, created (+ keyframes, features).
+        writer: the fingerprint of the key that writes it (:func:`lcd.server.auth.fingerprint`), kept in the
+        record as ``written_by`` (both stores; in PostgreSQL in the row's record).
+        Returns the record: id, metadata, num_points, num_descriptors, voxel_size, created (+ keyframes, features, written_by).
         """
         d = self._begin(deadline)
         check_id(id)
@@ -509,6 +512,8 @@ class Service:
         if id not in self.store:
             self.limit(len(self.store) + 1, s.max_submaps, f"{len(self.store) + 1} submaps", "max_submaps")
         extra = {"voxel_size": s.submap_voxel_size}
+        if writer is not None:
+            extra["written_by"] = writer
         features = None
         if keyframes is not None:
             frames = await self._keyframes(keyframes)

@@ -64,7 +64,12 @@ class Settings(BaseSettings):
     access_log: bool = False
     # API keys (lcd.server.auth): set them whenever the service binds to anything but loopback
     api_keys: SecretStr = Field(SecretStr(""), description="comma-separated API keys; empty = no authentication")
-    api_keys_file: Path | None = Field(None, description="a file with one API key a line")
+    api_keys_file: Path | None = Field(None, description="a file with one API key a line, 'key' or 'key:role' (read | write; bare: write); re-read on SIGHUP")
+    # TLS (lcd.server.tls): both transports on their usual ports; with a client CA, mutual TLS
+    tls_cert: Path | None = Field(None, description="PEM certificate chain of the server: REST and gRPC serve TLS")
+    tls_key: Path | None = Field(None, description="PEM private key of tls_cert")
+    tls_client_ca: Path | None = Field(None, description="PEM CA certificates: clients must present a certificate they signed (mutual TLS)")
+    health_port: int | None = Field(None, ge=0, le=65535, description="a plain-HTTP port with /healthz and /readyz only, for probes that cannot do (mutual) TLS")
 
     # model and data
     model: Path | None = Field(None, description="bundle folder; default models/lcd-d256")

@@ -42,6 +42,8 @@ class Metrics:
         self.submaps = Gauge("lcd_submaps", "submaps in the index", registry=r)
         self.prep_queue = Gauge("lcd_prep_queue_depth", "preparation jobs (patch extraction, decoding, matching) queued or running", registry=r)
         self.limit_rejections = Counter("lcd_limit_rejections", "requests refused by a work limit before any work", ["limit"], registry=r)
+        self.auth_requests = Counter("lcd_auth_requests", "API key checks by the key's role (none: no valid key) and outcome", ["role", "outcome"], registry=r)
+        self.submap_writes = Counter("lcd_submap_writes", "submap writes and deletes (the audit trail) by route and outcome", ["route", "outcome"], registry=r)
         # every series exists (at 0) from the start, so dashboards and rate() see them before traffic
         for model in GRAPHS:
             for metric in (self.inference_count, self.inference_execs, self.batch_size, self.queue_time, self.compute_time, self.queue_depth):
@@ -50,6 +52,8 @@ class Metrics:
                 self.inference_requests.labels(model, outcome)
             for reason in REJECTIONS:
                 self.rejections.labels(model, reason)
+        for role, outcome in (("read", "allowed"), ("write", "allowed"), ("read", "permission_denied"), ("none", "unauthenticated")):
+            self.auth_requests.labels(role, outcome)
 
     def render(self) -> bytes:
         """The text exposition format."""

@@ -31,6 +31,7 @@ COVERED = {
     "kubernetes/service.yaml": "TestService",
     "kubernetes/hpa.yaml": "TestHPA",
     "kubernetes/secret.example.yaml": "TestSecret",
+    "kubernetes/tls-secret.example.yaml": "TestTlsSecret",
     "kubernetes/inferenceservice.yaml": "TestInferenceService",
 }
 
@@ -333,16 +334,31 @@ class TestDeployment:
         labels = spec["template"]["metadata"]["labels"]
         assert spec["selector"]["matchLabels"].items() <= labels.items()
 
-    def test_ports(self, container_ports):
-        assert container_ports == {"http": default("port"), "grpc": default("grpc_port")}
+    def test_ports(self, container, container_ports):
+        health = int(env_of(container)["LCD_HEALTH_PORT"]["value"])
+        assert container_ports == {"http": default("port"), "grpc": default("grpc_port"), "health": health}
 
     def test_probes(self, container, container_ports):
+        """With TLS on the API ports, every probe goes to the plain health port (a kubelet presents no client certificate)."""
+        health = int(env_of(container)["LCD_HEALTH_PORT"]["value"])
         ready = container["readinessProbe"]["httpGet"]
-        assert ready["path"] == "/readyz" and resolve_port(ready["port"], container_ports) == default("port")
+        assert ready["path"] == "/readyz" and resolve_port(ready["port"], container_ports) == health and ready.get("scheme", "HTTP") == "HTTP"
         live = container["livenessProbe"]["httpGet"]
-        assert live["path"] == "/healthz" and resolve_port(live["port"], container_ports) == default("port")
+        assert live["path"] == "/healthz" and resolve_port(live["port"], container_ports) == health
         start = container["startupProbe"]
         assert start["httpGet"]["path"] in ("/readyz", "/healthz") and start["failureThreshold"] * start["periodSeconds"] >= 60
+        assert resolve_port(start["httpGet"]["port"], container_ports) == health
+
+    def test_tls_from_the_mounted_secret(self, deployment, container, manifests):
+        env = env_of(container)
+        for name in ("tls_cert", "tls_key", "health_port"):
+            assert name in Settings.model_fields, name
+        mounts = {m["name"]: m for m in container["volumeMounts"]}
+        volumes = {v["name"]: v for v in deployment["spec"]["template"]["spec"]["volumes"]}
+        tls = mounts["tls"]
+        assert tls["readOnly"] is True and volumes["tls"]["secret"]["secretName"] == "lcd-tls"
+        for var, key in (("LCD_TLS_CERT", "tls.crt"), ("LCD_TLS_KEY", "tls.key")):
+            assert env[var]["value"] == f"{tls['mountPath']}/{key}"
 
     def test_grace_period_covers_the_drain(self, deployment, container):
         env = env_of(container)
@@ -364,7 +380,7 @@ class TestDeployment:
         assert "submap_store" in Settings.model_fields
 
     def test_secret_refs_exist_in_the_example(self, container, manifests):
-        secret = by_kind(manifests, "Secret")
+        secret = manifests["secret.example.yaml"][0]
         for e in container["env"]:
             ref = e.get("valueFrom", {}).get("secretKeyRef")
             if ref:
@@ -392,6 +408,13 @@ class TestDeployment:
         assert data_dir in mounts and "/tmp" in mounts
         volumes = {v["name"] for v in deployment["spec"]["template"]["spec"]["volumes"]}
         assert set(mounts.values()) <= volumes
+
+
+class TestTlsSecret:
+    def test_a_tls_secret_with_placeholders_only(self):
+        secret = yaml.safe_load((K8S / "tls-secret.example.yaml").read_text())
+        assert secret["kind"] == "Secret" and secret["type"] == "kubernetes.io/tls" and secret["metadata"]["name"] == "lcd-tls"
+        assert {"tls.crt", "tls.key"} <= set(secret["stringData"]) and all("CHANGE-ME" in v for v in secret["stringData"].values())
 
 
 class TestService:
@@ -430,7 +453,7 @@ class TestHPA:
 
 class TestSecret:
     def test_placeholders_only(self, manifests):
-        secret = by_kind(manifests, "Secret")
+        secret = manifests["secret.example.yaml"][0]
         assert secret["apiVersion"] == "v1" and secret["type"] == "Opaque"
         assert set(secret["stringData"]) == {"submap-store", "api-keys"}
         assert all("CHANGE-ME" in v for v in secret["stringData"].values())

@@ -230,3 +230,26 @@ class TestCompose:
         seconds = float(grace[:-1]) if grace.endswith("s") else float(grace)
         drain = float(service["environment"].get("LCD_DRAIN_TIMEOUT_S", default("drain_timeout_s")))
         assert seconds > drain
+
+
+class TestComposeTls:
+    """docker/compose.tls.yaml: the TLS override of compose.yaml."""
+
+    @pytest.fixture(scope="class")
+    def tls(self):
+        return yaml.safe_load((ROOT / "docker" / "compose.tls.yaml").read_text())["services"]["lcd"]
+
+    def test_overrides_the_same_service(self, tls, compose):
+        assert set(yaml.safe_load((ROOT / "docker" / "compose.tls.yaml").read_text())["services"]) <= set(compose["services"])
+
+    def test_tls_files_come_from_a_read_only_mount(self, tls):
+        env = tls["environment"]
+        for key in env:
+            assert key.startswith("LCD_") and key[4:].lower() in Settings.model_fields, key
+        mount = next(v for v in tls["volumes"] if v.endswith(":ro"))
+        target = mount.split(":")[1]
+        assert env["LCD_TLS_CERT"].startswith(target + "/") and env["LCD_TLS_KEY"].startswith(target + "/")
+
+    def test_healthcheck_on_the_plain_health_port(self, tls):
+        test = " ".join(tls["healthcheck"]["test"])
+        assert f"http://127.0.0.1:{tls['environment']['LCD_HEALTH_PORT']}/readyz" in test and "curl" not in test

@@ -1,6 +1,10 @@
 # kubectl apply -f deploy/kubernetes/deployment.yaml -f deploy/kubernetes/service.yaml -f deploy/kubernetes/hpa.yaml
-# after the Secret lcd-secrets exists (see secret.example.yaml; not `apply -f deploy/kubernetes/`,
-# which would apply the example's placeholders, and the InferenceService that needs KServe).
+# after the Secrets lcd-secrets and lcd-tls exist (see secret.example.yaml and tls-secret.example.yaml; not
+# `apply -f deploy/kubernetes/`, which would apply the examples' placeholders, and the InferenceService that needs KServe).
+#
+# TLS on REST and gRPC (LCD_TLS_CERT / LCD_TLS_KEY from the lcd-tls Secret, mounted read-only); the
+# probes use the plain-HTTP health port (LCD_HEALTH_PORT: /healthz and /readyz only), which needs no
+# certificate. Mutual TLS: add ca.crt to the Secret and uncomment LCD_TLS_CLIENT_CA below.
 #
 # `lcd serve` replicas on one shared PostgreSQL submap store (LCD_SUBMAP_STORE, from the
 # Secret). The image is docker/Dockerfile's: build it, push it to your registry and put
@@ -59,9 +63,20 @@ spec:
             - name: grpc
               containerPort: 50051
               protocol: TCP
+            - name: health
+              containerPort: 8080
+              protocol: TCP
           env:
             - name: LCD_HOST
               value: "0.0.0.0"
+            - name: LCD_TLS_CERT
+              value: /etc/lcd/tls/tls.crt
+            - name: LCD_TLS_KEY
+              value: /etc/lcd/tls/tls.key
+            # - name: LCD_TLS_CLIENT_CA       # mutual TLS: clients need a certificate this CA signed
+            #   value: /etc/lcd/tls/ca.crt
+            - name: LCD_HEALTH_PORT
+              value: "8080"
             - name: LCD_SUBMAP_STORE
               valueFrom:
                 secretKeyRef:
@@ -94,21 +109,21 @@ spec:
           startupProbe:
             httpGet:
               path: /readyz
-              port: http
+              port: health
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 36     # 3 minutes to load and warm up
           readinessProbe:
             httpGet:
               path: /readyz
-              port: http
+              port: health
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
             httpGet:
               path: /healthz
-              port: http
+              port: health
             periodSeconds: 10
             timeoutSeconds: 2
             failureThreshold: 3
@@ -127,8 +142,15 @@ spec:
               mountPath: /app/lcd-data
             - name: tmp
               mountPath: /tmp
+            - name: tls        # the server certificate and key (and ca.crt for mutual TLS)
+              mountPath: /etc/lcd/tls
+              readOnly: true
       volumes:
         - name: data
           emptyDir: {}
         - name: tmp
           emptyDir: {}
+        - name: tls
+          secret:
+            secretName: lcd-tls
+            defaultMode: 0440

@@ -27,7 +27,7 @@ from lcd.status import grpc_code_for_status
 
 from ..auth import RestAuth
 from ..service import Service
-from ..settings import Settings, keys_of
+from ..settings import Settings
 from ..oip.rest import REQUEST_MODELS as OIP_REQUEST_MODELS, router as oip_router
 import lcd
 
@@ -58,10 +58,11 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
     )  # fmt: skip
     app.state.service = service
     app.state.settings = settings
-    keys = keys_of(settings)
+    keys = service.keys
     app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics, service=service)
     # outermost: no body is read for a caller without a key; the API's description (docs, schema) stays open
-    app.add_middleware(RestAuth, keys=keys, open_paths=docs.PATHS if settings.docs else (), open_prefixes=(docs.STATIC + "/",) if settings.docs else ())
+    app.add_middleware(RestAuth, keys=keys, metrics=service.metrics, open_paths=docs.PATHS if settings.docs else (),
+                       open_prefixes=(docs.STATIC + "/",) if settings.docs else ())  # fmt: skip
     if settings.docs:
         docs.add_docs(app, title)
     for router in (*ROUTERS, oip_router):

@@ -165,6 +165,8 @@ class Submap(Reply):
     created: str | None = None
     keyframes: int | None = Field(None, description="keyframes the submap was built from (none for a cloud)")
     features: dict[str, Any] | None = Field(None, description="the stored lifted features: kind, count, dim")
+    written_by: str | None = Field(None, description="fingerprint (sha256:...) of the API key that wrote it last; none without keys")
+    axes: list[list[float]] | None = Field(None, description="the patch axes its descriptors were cut in (3x3), when not the cloud's own")
 
 
 class SubmapList(Reply):

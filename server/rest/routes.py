@@ -11,7 +11,7 @@ import json
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter
+from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
 from lcd import arrays
@@ -114,10 +114,13 @@ async def reconstruct(req: m.ReconstructRequest = body(m.ReconstructRequest), se
 
 # --------------------------------------------------------------------------- submaps
 @_post(submaps, "/submaps", m.AddSubmapRequest, m.Submap, response_model_exclude_none=True)
-async def add_submap(req: m.AddSubmapRequest = body(m.AddSubmapRequest), service=Service, deadline=Deadline):
+async def add_submap(request: Request, req: m.AddSubmapRequest = body(m.AddSubmapRequest), service=Service, deadline=Deadline):
     """Store a 3D submap, of a cloud or of RGB-D keyframes: voxel-grid point descriptors -> VLAD -> FAISS index
     (+ the keyframes' SIFT features lifted to 3D), persisted."""
-    return await service.add_submap(req.id, req.cloud, req.metadata, req.axes, deadline, keyframes=_keyframes(req))
+    request.state.audit_submap_id = req.id  # the audit line names it (lcd.server.auth)
+    principal = getattr(request.state, "principal", None)
+    return await service.add_submap(req.id, req.cloud, req.metadata, req.axes, deadline, keyframes=_keyframes(req),
+                                    writer=principal.key if principal is not None else None)  # fmt: skip
 
 
 def _keyframes(req: m.AddSubmapRequest) -> list[dict] | None:

@@ -28,7 +28,13 @@ class ServerProcess:
     def __init__(self, model: Path, data_dir: Path, log_path: Path, env: dict[str, str] | None = None):
         self.model, self.data_dir, self.log_path = model, data_dir, log_path
         self.port, self.grpc_port = free_port(), free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
+        env = dict(env or {})
+        tls = bool(env.get("LCD_TLS_CERT"))
+        self.url = f"{'https' if tls else 'http'}://127.0.0.1:{self.port}"
+        # with TLS the readiness probe goes to the plain health port (the tests give one, or get one here)
+        if tls and "LCD_HEALTH_PORT" not in env:
+            env["LCD_HEALTH_PORT"] = str(free_port())
+        self.health_url = f"http://127.0.0.1:{env['LCD_HEALTH_PORT']}" if env.get("LCD_HEALTH_PORT") else self.url
         full_env = {k: v for k, v in os.environ.items() if not k.startswith("LCD_")}
         full_env.update({"LCD_LOG_LEVEL": "warning", **(env or {})})
         cmd = [sys.executable, "-m", "lcd.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
@@ -42,7 +48,7 @@ class ServerProcess:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"lcd serve exited with {self.proc.returncode}:\n{self.log()}")
             try:
-                if httpx.get(self.url + "/readyz", timeout=1.0).status_code == 200:
+                if httpx.get(self.health_url + "/readyz", timeout=1.0).status_code == 200:
                     return self
             except httpx.TransportError:
                 pass

@@ -105,6 +105,21 @@ class TestOneStore:
         finally:
             b.close()
 
+    def test_who_wrote_a_submap_last_is_stored(self, pg_url, views):
+        """The service passes the writing key's fingerprint (lcd.server.auth) as written_by; the row's record keeps it."""
+        a = pg(pg_url)
+        try:
+            kp = np.zeros((len(views["room-0"]), 3), np.float32)
+            a.add("w", views["room-0"], kp, {}, num_points=1, extra={"written_by": "sha256:aaaaaaaaaaaa"})
+            a.add("w", views["room-0"], kp, {}, num_points=1, extra={"written_by": "sha256:bbbbbbbbbbbb"})
+        finally:
+            a.close()
+        b = pg(pg_url)
+        try:
+            assert b.get("w")["written_by"] == "sha256:bbbbbbbbbbbb"
+        finally:
+            b.close()
+
     def test_first_submap_needs_enough_descriptors_and_nothing_is_stored(self, pg_url):
         a = pg(pg_url)
         try:
