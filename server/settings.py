@@ -53,15 +53,15 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="LCD_", extra="forbid", validate_default=True)
 
     # transports
-    host: str = "127.0.0.1"
-    port: int = Field(8000, ge=0, le=65535)
-    grpc_port: int = Field(50051, ge=0, le=65535)
-    grpc_enabled: bool = True
+    host: str = Field("127.0.0.1", description="address REST and gRPC bind to (0.0.0.0: every interface; set keys and TLS first)")
+    port: int = Field(8000, ge=0, le=65535, description="REST port (0: a free one)")
+    grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port: lcd.v1.LCD, the Open Inference Protocol, health, reflection")
+    grpc_enabled: bool = Field(True, description="serve gRPC besides REST")
     max_request_bytes: int = Field(64 * 2**20, gt=0, description="REST body limit; larger bodies get 413")
-    grpc_max_receive_bytes: int = Field(64 * 2**20, gt=0)
+    grpc_max_receive_bytes: int = Field(64 * 2**20, gt=0, description="gRPC message limit; larger ones get RESOURCE_EXHAUSTED")
     docs: bool = Field(True, description="serve /docs, /redoc and /openapi.json (with their assets, no network needed; open with keys on)")
-    log_level: str = "info"
-    access_log: bool = False
+    log_level: str = Field("info", description="debug, info, warning or error (the audit lines of lcd.audit are written at any level)")
+    access_log: bool = Field(False, description="uvicorn's access log of every REST request")
     # API keys (lcd.server.auth): set them whenever the service binds to anything but loopback
     api_keys: SecretStr = Field(SecretStr(""), description="comma-separated API keys; empty = no authentication")
     api_keys_file: Path | None = Field(None, description="a file with one API key a line, 'key' or 'key:role' (read | write; bare: write); re-read on SIGHUP")
@@ -73,46 +73,46 @@ class Settings(BaseSettings):
 
     # model and data
     model: Path | None = Field(None, description="bundle folder; default models/lcd-d256")
-    data_dir: Path = Path("lcd-data")
+    data_dir: Path = Field(Path("lcd-data"), description="the folder store of submaps (when submap_store is unset)")
     # the submap store (lcd.server.submaps): unset = files in data_dir (one process); a
     # postgresql://user:password@host:5432/db URL = a database that many replicas share
     submap_store: SecretStr | None = Field(None, description="postgresql:// URL of a shared submap store; unset: the data_dir folder")
     submap_resync_s: float = Field(30.0, gt=0.0, description="seconds between a replica's full comparisons with the shared store")
-    providers: Literal["auto", "cpu", "cuda"] = "auto"
-    warmup: bool = True
+    providers: Literal["auto", "cpu", "cuda"] = Field("auto", description="onnxruntime execution providers: auto takes CUDA when onnxruntime-gpu has it")
+    warmup: bool = Field(True, description="run every graph once before /readyz turns ready")
 
     # thread budget (lcd.server.engine): inference_workers batches run at once, each on its own
     # sessions with intra_op_threads threads; FAISS runs on those same compute threads, never beside them
     threads: int = Field(default_factory=lambda: _cores(), ge=1, description="cores this process may use (default: its CPU affinity)")
     inference_workers: int = Field(1, ge=1, description="batches executed at once, each on its own ORT sessions")
     intra_op_threads: int | None = Field(None, ge=1, description="ORT threads per execution (default: threads / inference_workers)")
-    faiss_threads: int = Field(1, ge=1)
+    faiss_threads: int = Field(1, ge=1, description="FAISS threads of a submap search")
 
     # micro-batching (Triton dynamic-batcher semantics, counted in patches)
-    max_batch_size: int = Field(256, ge=1)
+    max_batch_size: int = Field(256, ge=1, description="patches a micro-batch coalesces, per graph")
     # per-graph overrides, e.g. LCD_MAX_BATCH_SIZES='{"point_encoder": 4}': on CPUs where a graph
     # gains nothing from batching (the benchmark shows it), smaller batches cut latency
-    max_batch_sizes: dict[str, int] = Field(default_factory=dict)
-    max_queue_delay_ms: float = Field(2.0, ge=0.0)
+    max_batch_sizes: dict[str, int] = Field(default_factory=dict, description="per-graph max_batch_size overrides, JSON")
+    max_queue_delay_ms: float = Field(2.0, ge=0.0, description="the longest a request waits for company while a batch of its graph runs")
     # work-conserving: while none of a graph's batches runs, its queued requests are cut at
     # once instead of waiting max_queue_delay for company; the delay applies to the batch
     # formed while one runs (see lcd.server.batcher). false = strict Triton behaviour,
     # every partial batch waits the full delay
-    dispatch_when_idle: bool = True
+    dispatch_when_idle: bool = Field(True, description="an idle graph runs what is queued at once (false: every partial batch waits the delay, as Triton)")
     # batches handed to the compute thread and not finished, per graph: 2 = the next batch
     # waits in the executor while one runs, so the compute thread never idles while the
     # event loop delivers results (see lcd.server.batcher)
-    max_batches_in_flight: int = Field(2, ge=1)
+    max_batches_in_flight: int = Field(2, ge=1, description="batches of one graph handed to the compute threads and not finished")
     max_queue_size: int = Field(8192, ge=1, description="patches waiting per model before 503")
     # engine chunking (see lcd.server.engine): rows per ONNX execution, per graph; graphs not
     # listed are tuned at warm-up by timing a few sizes within chunk_tune_s seconds in all
     # (0 = no tuning: run each batch whole)
-    chunk_sizes: dict[str, int] = Field(default_factory=dict)
-    chunk_tune_s: float = Field(1.0, ge=0.0)
+    chunk_sizes: dict[str, int] = Field(default_factory=dict, description="rows per ONNX execution per graph, JSON; unlisted graphs are tuned at warm-up")
+    chunk_tune_s: float = Field(1.0, ge=0.0, description="seconds of warm-up timing that pick the chunk sizes (0: no tuning, whole batches)")
     default_timeout_s: float = Field(30.0, gt=0.0, description="deadline of requests that bring none")
-    max_timeout_s: float = Field(600.0, gt=0.0)
-    drain_timeout_s: float = Field(10.0, ge=0.0)
-    retry_after_s: int = Field(1, ge=0)
+    max_timeout_s: float = Field(600.0, gt=0.0, description="the longest deadline a request may ask for")
+    drain_timeout_s: float = Field(10.0, ge=0.0, description="seconds in-flight requests get after SIGTERM")
+    retry_after_s: int = Field(1, ge=0, description="Retry-After of a 503")
 
     # bounded work: every request is checked against these before any work starts (413 / RESOURCE_EXHAUSTED)
     prep_threads: int = Field(default_factory=lambda: max(4, _cores()), ge=1, description="threads for decoding, patch extraction and matching")
@@ -128,19 +128,19 @@ class Settings(BaseSettings):
     grpc_max_concurrent_rpcs: int = Field(256, ge=1, description="gRPC calls in progress at once; more get RESOURCE_EXHAUSTED")
 
     # patch extraction / submaps (the cube radius is the model's own, from model.json)
-    seed: int = 0
+    seed: int = Field(0, description="seed of subsampling, k-means and RANSAC: the same request gives the same answer")
     submap_voxel_size: float = Field(lcd_maps.confs["default"]["voxel_size"], gt=0.0, description="keypoint grid of a stored submap (m)")
     submap_max_keypoints: int = Field(lcd_maps.confs["default"]["max_keypoints"], ge=1, description="voxel keypoints of a submap beyond this are subsampled (seeded)")
-    vlad_clusters: int = Field(64, ge=1)
+    vlad_clusters: int = Field(64, ge=1, description="VLAD words when the bundle ships no vocabulary")
     # submaps built from RGB-D keyframes (POST /submaps with keyframes, lcd map build): fused cloud, LCD descriptors, lifted SIFT
     submap_max_keyframes: int = Field(64, ge=1, description="keyframes of one submap upload")
     submap_max_keyframe_pixels: int = Field(40_000_000, ge=1, description="colour pixels of all keyframes of one submap upload")
     submap_features: bool = Field(True, description="store the keyframes' SIFT features lifted to 3D (feature localization)")
     submap_features_per_keyframe: int = Field(lcd_maps.confs["default"]["features_per_keyframe"], ge=1, description="SIFT keypoints detected per keyframe")
-    search_grid_step_px: int = Field(32, ge=1)
-    search_patch_px: int = Field(64, ge=4)
+    search_grid_step_px: int = Field(32, ge=1, description="pixels between a search image's grid patches")
+    search_patch_px: int = Field(64, ge=4, description="side in pixels of a search image's grid patches")
     search_k: int = Field(5, ge=1, description="hits of a submap search unless the request says")
-    max_search_k: int = Field(1000, ge=1)
+    max_search_k: int = Field(1000, ge=1, description="the most hits a search may ask for")
     # submap index (lcd.server.submaps): exact inner product below the threshold, PCA + IVF from it on
     submap_ivf_threshold: int = Field(100_000, ge=16, description="submaps from which search uses a PCA-reduced IVF index instead of exact")
     submap_pca_dim: int = Field(256, ge=1, description="VLAD size after PCA in the IVF index")
@@ -152,7 +152,7 @@ class Settings(BaseSettings):
     localize_patch_px: int = Field(64, ge=4, description="2D patch footprint (px) of a query image without depth")
     localize_ratio: float = Field(1.0, gt=0.0, le=1.0, description="Lowe's ratio of the 2D-3D matches (1.0: off, mutual nearest neighbours only)")
     localize_reprojection_px: float = Field(8.0, gt=0.0, description="RANSAC inlier threshold (px)")
-    localize_iterations: int = Field(2000, ge=1)
+    localize_iterations: int = Field(2000, ge=1, description="P3P RANSAC iterations per candidate")
     localize_min_inliers: int = Field(12, ge=4, description="fewer inliers: success=false")
     # a photo with neither submap_id nor cloud: the top localize_candidates submaps by VLAD, a pose in each, the most inliers wins
     localize_candidates: int = Field(3, ge=1, description="submaps retrieved and tried for a photo given no submap_id or cloud")
@@ -161,7 +161,7 @@ class Settings(BaseSettings):
     localize_feature_ratio: float = Field(0.9, gt=0.0, le=1.0, description="Lowe's ratio of the feature matches (1.0: off)")
     # depth completion (POST /depth/complete): sparse depth -> patches -> 2D encoder -> 3D decoder -> dense depth
     depth_grid: int = Field(50, ge=1, description="grid of depth patches unless the request says")
-    depth_max_grid: int = Field(100, ge=1)
+    depth_max_grid: int = Field(100, ge=1, description="the largest grid a request may ask for")
     depth_max_samples: int = Field(200_000, ge=1, description="sparse depth samples per request")
 
     @model_validator(mode="after")
