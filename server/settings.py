@@ -104,11 +104,15 @@ class Settings(BaseSettings):
     # event loop delivers results (see lcd.server.batcher)
     max_batches_in_flight: int = Field(2, ge=1, description="batches of one graph handed to the compute threads and not finished")
     max_queue_size: int = Field(8192, ge=1, description="patches waiting per model before 503")
-    # engine chunking (see lcd.server.engine): rows per ONNX execution, per graph; graphs not
-    # listed are tuned at warm-up by timing a few sizes within chunk_tune_s seconds in all
-    # (0 = no tuning: run each batch whole)
-    chunk_sizes: dict[str, int] = Field(default_factory=dict, description="rows per ONNX execution per graph, JSON; unlisted graphs are tuned at warm-up")
-    chunk_tune_s: float = Field(1.0, ge=0.0, description="seconds of warm-up timing that pick the chunk sizes (0: no tuning, whole batches)")
+    # engine chunking (see lcd.server.engine): rows per ONNX execution, per graph. The defaults are measured (the
+    # "Operate" guide: rows/s of each graph at batches 1-256 on the quiet machine, repeats, median): whole batches
+    # are within 10% of the fastest rate everywhere, so the 2D graphs run each batch whole and the 3D ones in chunks of
+    # 64 rows, which keeps PointNet's (64, 1024, 1024) activations at 256 MiB instead of 1 GiB for 8% of their speed.
+    # Fixed numbers, so the same load gives the same batches from one run to the next; chunk_tune_s > 0 times them
+    # at warm-up instead (the graphs not listed here), a choice that moves with whatever else the machine does.
+    chunk_sizes: dict[str, int] = Field(default_factory=lambda: {"point_encoder": 64, "point_decoder": 64},
+                                        description="rows per ONNX execution per graph, JSON (a graph not listed runs each batch whole)")
+    chunk_tune_s: float = Field(0.0, ge=0.0, description="seconds of warm-up timing that pick the chunk sizes of the graphs chunk_sizes does not list (0: none)")
     default_timeout_s: float = Field(30.0, gt=0.0, description="deadline of requests that bring none")
     max_timeout_s: float = Field(600.0, gt=0.0, description="the longest deadline a request may ask for")
     drain_timeout_s: float = Field(10.0, ge=0.0, description="seconds in-flight requests get after SIGTERM")

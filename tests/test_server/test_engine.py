@@ -57,8 +57,9 @@ class TestChunking:
         finally:
             e.close()
 
-    def test_untuned_engine_runs_whole_batches(self, engine):
-        assert set(engine.chunk_sizes.values()) == {0}
+    def test_default_chunks_are_the_measured_settings(self, engine):
+        """No timing at start-up: the 2D graphs run whole batches, the 3D ones chunks of 64 (the settings' measured defaults)."""
+        assert engine.chunk_sizes == {"patch_encoder": 0, "patch_decoder": 0, "point_encoder": 64, "point_decoder": 64}
 
 
 class TestThreadBudget:

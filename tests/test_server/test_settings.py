@@ -46,7 +46,8 @@ class TestSettings:
             Settings(max_batch_sizes={"pointnet": 4})
 
     def test_chunk_sizes_and_idle_dispatch(self, monkeypatch):
-        assert Settings().dispatch_when_idle is True and Settings().chunk_sizes == {}
+        assert Settings().dispatch_when_idle is True and Settings().chunk_sizes == {"point_encoder": 64, "point_decoder": 64}
+        assert Settings().chunk_tune_s == 0.0  # fixed, measured chunks: no timing at start-up
         monkeypatch.setenv("LCD_CHUNK_SIZES", '{"point_encoder": 1}')
         monkeypatch.setenv("LCD_DISPATCH_WHEN_IDLE", "false")
         s = Settings()

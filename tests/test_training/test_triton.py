@@ -90,7 +90,7 @@ class TestLayout:
     def test_readme(self, repo, bundle_path):
         text = (repo / "README.md").read_text()
         assert "tritonserver --model-repository=" in text and load_bundle(bundle_path).name in text
-        assert "not been served" in text and str(bundle_path) not in text  # no machine paths: deterministic
+        assert "served by a real Triton" in text and str(bundle_path) not in text  # no machine paths: deterministic
 
 
 class TestModelConfig:
