@@ -364,3 +364,47 @@ class TestGridKeypoints:
     def test_exception(self):
         with pytest.raises(ValueError, match="step_px"):
             grid_keypoints(10, 10, 0)
+
+
+class TestFusedPointPatch:
+    """3D patches fused over several frames (lcd.patches.fused_point_patch): the depth of every frame, thinned to one point per voxel."""
+
+    def test_more_frames_fill_the_cube_and_thinning_bounds_density(self, synthetic_scene):
+        from lcd.patches import fused_point_patch, point_patch_from_depth
+        from lcd.scans import Frame
+
+        s = synthetic_scene
+        frames = [Frame(i, str(i), s.colors[i], s.depths[i], s.poses[i], s.intrinsics) for i in (6, 4, 8)]
+        v, u = 120, 160
+        q = transform(s.poses[6], backproject_pixels(np.array([[u, v]]), np.array([s.depths[6][v, u]]), s.intrinsics))[0]
+        R = s.poses[6][:3, :3]
+        one, ok1 = point_patch_from_depth(frames[0], q, np.random.default_rng(0), axes=R)
+        fused, ok3 = fused_point_patch(frames, q, np.random.default_rng(0), axes=R, voxel=0.005)
+        assert ok1 and ok3 and fused.shape == one.shape == (1024, 6)
+        assert np.abs(fused[:, :3]).max() <= 1.0 + 1e-6  # inside the cube, in frame 6's axes
+        thin, _ = fused_point_patch(frames, q, np.random.default_rng(0), axes=R, voxel=0.05)
+        assert len(np.unique(thin[:, :3], axis=0)) < len(np.unique(fused[:, :3], axis=0))  # 5 cm voxels keep fewer points
+
+    def test_the_first_frame_must_see_the_whole_cube(self, synthetic_scene):
+        from lcd.patches import fused_point_patch
+        from lcd.scans import Frame
+
+        s = synthetic_scene
+        f = Frame(0, "0", s.colors[0], s.depths[0], s.poses[0], s.intrinsics)
+        v, u = 2, 2  # at the image corner the cube leaves the image
+        q = transform(s.poses[0], backproject_pixels(np.array([[u, v]]), np.array([s.depths[0][v, u]]), s.intrinsics))[0]
+        patch, ok = fused_point_patch([f], q, np.random.default_rng(0), axes=s.poses[0][:3, :3])
+        assert not ok and not patch.any()
+
+    def test_the_builder_fuses_neighbours(self, synthetic_scan):
+        from lcd.pairs import BuildConf, sample_pairs
+
+        conf = BuildConf(pairing="same-frame", axes="camera", fuse_frames=2, fuse_stride=2)
+        a = sample_pairs([synthetic_scan], 8, seed=0, conf=conf, workers=1)
+        b = sample_pairs([synthetic_scan], 8, seed=0, conf=conf, workers=1)
+        np.testing.assert_array_equal(a["points"], b["points"])  # deterministic for a seed
+        plain = sample_pairs([synthetic_scan], 8, seed=0, conf=BuildConf(pairing="same-frame", axes="camera"), workers=1)
+        np.testing.assert_array_equal(a["images"], plain["images"])  # the 2D side is unchanged
+        assert not np.array_equal(a["points"], plain["points"])
+        with pytest.raises(ValueError, match="fuse_frames"):
+            sample_pairs([synthetic_scan], 1, conf=BuildConf(fuse_frames=-1), workers=1)

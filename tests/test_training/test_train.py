@@ -173,3 +173,42 @@ class TestTorchrun:
         run = json.loads((out / "run.json").read_text())
         assert run["world_size"] == 2 and run["steps"] == 3
         load_official(out / "last.pth")
+
+
+class TestAugmentations:
+    """The 2D augmentations of the cross-view study (issue 24): perspective warps, roll, white balance and exposure."""
+
+    def test_warp_identity_and_bounds(self):
+        from lcd.training.train import warp_patches
+
+        x = torch.rand(3, 64, 64, 3, generator=torch.Generator().manual_seed(0))
+        assert torch.equal(warp_patches(x, 0.0, 0.0), x)  # no warp: the same pixels exactly
+        y = warp_patches(x, 0.3, 20.0, torch.Generator().manual_seed(1))
+        assert y.shape == x.shape and float(y.min()) >= 0.0 and float(y.max()) <= 1.0
+
+    def test_warp_keeps_the_centre_and_moves_the_rest(self):
+        from lcd.training.train import warp_patches
+
+        x = torch.zeros(1, 64, 64, 3)
+        x[0, 30:34, 30:34] = 1.0  # a blob at the centre
+        x[0, 2:6, 2:6, 1] = 1.0  # a corner mark
+        y = warp_patches(x, 0.3, 30.0, torch.Generator().manual_seed(3))
+        assert float(y[0, 31:33, 31:33, 0].mean()) > 0.9  # the keypoint stays the patch centre
+        assert not torch.allclose(y[0, :, :, 1], x[0, :, :, 1])
+
+    def test_roll_alone_turns_the_patch(self):
+        from lcd.training.train import warp_patches
+
+        x = torch.rand(1, 64, 64, 3, generator=torch.Generator().manual_seed(4))
+        # with amount 0 only the roll moves pixels; a rotation (reflected at the border) keeps the colours
+        y = warp_patches(x, 0.0, 45.0, torch.Generator().manual_seed(6))
+        assert abs(float(y.mean()) - float(x.mean())) < 0.02 and not torch.allclose(y, x)
+
+    def test_white_balance(self):
+        from lcd.training.train import balance_colors
+
+        x = torch.rand(4, 8, 8, 3, generator=torch.Generator().manual_seed(7))
+        assert torch.allclose(balance_colors(x, 0.0), x)
+        y = balance_colors(x, 0.2, torch.Generator().manual_seed(8))
+        ratio = (y / x.clamp_min(1e-3)).mean(dim=(1, 2))  # per-patch, per-channel change
+        assert float(y.min()) >= 0 and float(y.max()) <= 1 and float(ratio.std(dim=1).mean()) > 0.01  # channels change differently
