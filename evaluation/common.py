@@ -42,6 +42,15 @@ def load_encoders(model, batch: int = 64, threads: int | None = None):
         raise EvalError(str(exc)) from None
 
 
+def settings(defaults: dict[str, Any], conf: dict | None) -> dict[str, Any]:
+    """``defaults`` with the overrides of ``conf``; EvalError naming any key the defaults do not have."""
+    merged = {**defaults, **(conf or {})}
+    unknown = set(merged) - set(defaults)
+    if unknown:
+        raise EvalError(f"unknown settings {sorted(unknown)}; known: {sorted(defaults)}")
+    return merged
+
+
 def write_json(path: str | Path, data: dict[str, Any]) -> Path:
     """Write ``data`` as indented JSON (numpy scalars and arrays become numbers and lists)."""
 

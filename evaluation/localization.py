@@ -54,7 +54,7 @@ from lcd.describe import describe_cloud, describe_image
 from lcd.patches import CloudPatcher, cloud_from_frame, image_boxes, voxel_keypoints
 from lcd.scans import Frame, Scan, open_scan
 from lcd.scans import parse_frames
-from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, voxel_downsample, write_json
+from lcd.evaluation.common import EvalError, settings, load_encoders, format_table, frames_str, pyplot, save_figure, voxel_downsample, write_json
 
 confs = {
     "default": {
@@ -319,10 +319,7 @@ def evaluate_localization(
     summarize(...)}, "order", "models", "seconds"}``.
     """
     t0 = time.perf_counter()
-    conf = {**confs["default"], **(conf or {})}
-    unknown = set(conf) - set(confs["default"])
-    if unknown:
-        raise EvalError(f"unknown settings {sorted(unknown)}; known: {sorted(confs['default'])}")
+    conf = settings(confs["default"], conf)
     frames = parse_frames(frames) if isinstance(frames, str) else frames
     scan_obj = open_scan(scan)
     todo: dict[str, Method] = {}

@@ -35,7 +35,7 @@ from lcd.maps import Keyframe, build_submap, confs as map_confs
 from lcd.relocalize import METHODS, MapData, localize_in_map, retrieve
 from lcd.scans import open_scan, parse_frames, plan_submaps
 from lcd.vlad import fit_dictionary, vlad
-from lcd.evaluation.common import EvalError, format_table, frames_str, load_encoders
+from lcd.evaluation.common import EvalError, settings, format_table, frames_str, load_encoders
 from lcd.evaluation.localization import match_precision, query_frames, summarize
 from lcd.localize import pose_error
 
@@ -90,10 +90,7 @@ def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slic
     "methods": {name: summarize(...)}, "retrieval": {"recall@1", "recall@k"}, "order", "model", "seconds"}``.
     """
     t0 = time.perf_counter()
-    conf = {**confs["default"], **(conf or {})}
-    unknown = set(conf) - set(confs["default"])
-    if unknown:
-        raise EvalError(f"unknown settings {sorted(unknown)}; known: {sorted(confs['default'])}")
+    conf = settings(confs["default"], conf)
     frames = parse_frames(frames) if isinstance(frames, str) else frames
     s = open_scan(scan)
     enc = load_encoders(model, threads=threads)

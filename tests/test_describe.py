@@ -8,17 +8,13 @@ import numpy as np
 import pytest
 
 from lcd.bundle import ModelSpec
+from lcdtest.helpers import fake_encode
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
 from lcd.patches import CloudPatcher, grid_keypoints, image_patches
 
 SPEC = ModelSpec(descriptor_dim=4)
 
 
-def fake_encode(graph: str, rows: np.ndarray) -> np.ndarray:
-    """A deterministic 'model': the mean of each row's channels, one-hot-ish, unit norm."""
-    flat = rows.reshape(len(rows), -1, rows.shape[-1]).mean(axis=1)[:, :3]
-    z = np.concatenate([flat, np.ones((len(rows), 1), np.float32)], axis=1)
-    return (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)
 
 
 class Recorder:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from lcd.bundle import ModelSpec
+from lcdtest.helpers import fake_encode
 from lcd.geometry import project, rigid_inverse, transform
 from lcd.localize import sift_features
 from lcd.maps import Keyframe, LiftedFeatures, build_submap, check_keyframe, fuse, lift_features, map_axes
@@ -13,10 +14,6 @@ from lcd.maps import Keyframe, LiftedFeatures, build_submap, check_keyframe, fus
 SPEC = ModelSpec(descriptor_dim=4, point_axes="camera")
 
 
-def fake_encode(graph: str, rows: np.ndarray) -> np.ndarray:
-    flat = rows.reshape(len(rows), -1, rows.shape[-1]).mean(axis=1)[:, :3]
-    z = np.concatenate([flat, np.ones((len(rows), 1), np.float32)], axis=1)
-    return (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)
 
 
 @pytest.fixture(scope="module")

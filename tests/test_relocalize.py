@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from lcd.bundle import ModelSpec
+from lcdtest.helpers import fake_encode
 from lcd.errors import InvalidInput
 from lcd.localize import pose_error
 from lcd.maps import Keyframe, LiftedFeatures, lift_features
@@ -14,10 +15,6 @@ from lcd.relocalize import MapData, localize_in_map, retrieve
 SPEC = ModelSpec(descriptor_dim=4, point_axes="camera")
 
 
-def fake_encode(graph: str, rows: np.ndarray) -> np.ndarray:
-    flat = rows.reshape(len(rows), -1, rows.shape[-1]).mean(axis=1)[:, :3]
-    z = np.concatenate([flat, np.ones((len(rows), 1), np.float32)], axis=1)
-    return (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)
 
 
 @pytest.fixture(scope="module")

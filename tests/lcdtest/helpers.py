@@ -59,3 +59,10 @@ def crop(cloud: np.ndarray, radius: float) -> np.ndarray:
     """
     centre = cloud[len(cloud) // 2, :3]
     return np.ascontiguousarray(cloud[np.linalg.norm(cloud[:, :3] - centre, axis=1) < radius])
+
+
+def fake_encode(graph: str, rows: np.ndarray) -> np.ndarray:
+    """A deterministic stand-in 'model' for the pipeline tests: the mean of each row's channels, one-hot-ish, unit norm (N, 4)."""
+    flat = rows.reshape(len(rows), -1, rows.shape[-1]).mean(axis=1)[:, :3]
+    z = np.concatenate([flat, np.ones((len(rows), 1), np.float32)], axis=1)
+    return (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)

@@ -22,39 +22,32 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-class ServerProcess:
-    """A running ``lcd serve``: ``url``, ``grpc_port``, ``data_dir``, ``log()``; ``stop()`` sends SIGTERM."""
+class Process:
+    """A server subprocess the tests start: its log file, readiness polling, SIGTERM to stop (SIGKILL after ``timeout``)."""
 
-    def __init__(self, model: Path, data_dir: Path, log_path: Path, env: dict[str, str] | None = None):
-        self.model, self.data_dir, self.log_path = model, data_dir, log_path
-        self.port, self.grpc_port = free_port(), free_port()
-        env = dict(env or {})
-        tls = bool(env.get("LCD_TLS_CERT"))
-        self.url = f"{'https' if tls else 'http'}://127.0.0.1:{self.port}"
-        # with TLS the readiness probe goes to the plain health port (the tests give one, or get one here)
-        if tls and "LCD_HEALTH_PORT" not in env:
-            env["LCD_HEALTH_PORT"] = str(free_port())
-        self.health_url = f"http://127.0.0.1:{env['LCD_HEALTH_PORT']}" if env.get("LCD_HEALTH_PORT") else self.url
-        full_env = {k: v for k, v in os.environ.items() if not k.startswith("LCD_")}
-        full_env.update({"LCD_LOG_LEVEL": "warning", **(env or {})})
-        cmd = [sys.executable, "-m", "lcd.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
-               "--grpc-port", str(self.grpc_port), "--model", str(model), "--data-dir", str(data_dir)]
+    name = "server"
+
+    def _spawn(self, cmd: list[str], env: dict[str, str], log_path: Path, cwd: Path | None = None) -> None:
+        self.log_path = log_path
         self._log = open(log_path, "ab")
-        self.proc = subprocess.Popen(cmd, env=full_env, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO)
+        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT, cwd=cwd)
 
-    def wait_ready(self, timeout: float = 90.0) -> "ServerProcess":
+    def _ready_url(self) -> str:
+        raise NotImplementedError
+
+    def wait_ready(self, timeout: float = 90.0):
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"lcd serve exited with {self.proc.returncode}:\n{self.log()}")
+                raise RuntimeError(f"{self.name} exited with {self.proc.returncode}:\n{self.log()[-4000:]}")
             try:
-                if httpx.get(self.health_url + "/readyz", timeout=1.0).status_code == 200:
+                if httpx.get(self._ready_url(), timeout=1.0).status_code == 200:
                     return self
             except httpx.TransportError:
                 pass
             time.sleep(0.05)
         self.stop()
-        raise RuntimeError(f"lcd serve not ready after {timeout} s:\n{self.log()}")
+        raise RuntimeError(f"{self.name} not ready after {timeout} s:\n{self.log()[-4000:]}")
 
     def log(self) -> str:
         if not self._log.closed:
@@ -71,3 +64,28 @@ class ServerProcess:
                 self.proc.wait()
         self._log.close()
         return self.proc.returncode
+
+
+class ServerProcess(Process):
+    """A running ``lcd serve``: ``url``, ``grpc_port``, ``data_dir``, ``log()``; ``stop()`` sends SIGTERM."""
+
+    name = "lcd serve"
+
+    def __init__(self, model: Path, data_dir: Path, log_path: Path, env: dict[str, str] | None = None):
+        self.model, self.data_dir = model, data_dir
+        self.port, self.grpc_port = free_port(), free_port()
+        env = dict(env or {})
+        tls = bool(env.get("LCD_TLS_CERT"))
+        self.url = f"{'https' if tls else 'http'}://127.0.0.1:{self.port}"
+        # with TLS the readiness probe goes to the plain health port (the tests give one, or get one here)
+        if tls and "LCD_HEALTH_PORT" not in env:
+            env["LCD_HEALTH_PORT"] = str(free_port())
+        self.health_url = f"http://127.0.0.1:{env['LCD_HEALTH_PORT']}" if env.get("LCD_HEALTH_PORT") else self.url
+        full_env = {k: v for k, v in os.environ.items() if not k.startswith("LCD_")}
+        full_env.update({"LCD_LOG_LEVEL": "warning", **env})
+        cmd = [sys.executable, "-m", "lcd.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+               "--grpc-port", str(self.grpc_port), "--model", str(model), "--data-dir", str(data_dir)]
+        self._spawn(cmd, full_env, log_path, cwd=REPO)
+
+    def _ready_url(self) -> str:
+        return self.health_url + "/readyz"

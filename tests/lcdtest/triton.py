@@ -23,18 +23,14 @@ from __future__ import annotations
 import importlib.util
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
-import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import httpx
-
-from lcdtest.servers import free_port
+from lcdtest.servers import Process, free_port
 
 WHEEL = "nvidia-pytriton==0.7.0"
 VERSION = "2.51.0"
@@ -129,45 +125,24 @@ def find() -> Install:
     return install
 
 
-class TritonProcess:
+class TritonProcess(Process):
     """A running ``tritonserver`` on free loopback ports: ``http_url``, ``grpc_url``, ``log()``, ``stop()`` (SIGTERM)."""
+
+    name = "tritonserver"
 
     def __init__(self, install: Install, repository: Path, log_path: Path, extra: list[str] | None = None):
         self.http_port, self.grpc_port, self.metrics_port = free_port(), free_port(), free_port()
         self.http_url, self.grpc_url = f"127.0.0.1:{self.http_port}", f"127.0.0.1:{self.grpc_port}"
-        self.log_path = log_path
         cmd = [str(install.server), f"--model-repository={repository}", f"--backend-directory={install.backends}",
                f"--http-port={self.http_port}", f"--grpc-port={self.grpc_port}", f"--metrics-port={self.metrics_port}",
                "--http-address=127.0.0.1", "--grpc-address=127.0.0.1", "--exit-timeout-secs=10", *(extra or [])]  # fmt: skip
-        self._log = open(log_path, "ab")
-        self.proc = subprocess.Popen(cmd, env=install.env(), stdout=self._log, stderr=subprocess.STDOUT)
+        self._spawn(cmd, install.env(), log_path)
+
+    def _ready_url(self) -> str:
+        return f"http://{self.http_url}/v2/health/ready"
 
     def wait_ready(self, timeout: float = 180.0) -> "TritonProcess":
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"tritonserver exited with {self.proc.returncode}:\n{self.log()[-4000:]}")
-            try:
-                if httpx.get(f"http://{self.http_url}/v2/health/ready", timeout=1.0).status_code == 200:
-                    return self
-            except httpx.TransportError:
-                pass
-            time.sleep(0.2)
-        self.stop()
-        raise RuntimeError(f"tritonserver not ready after {timeout} s:\n{self.log()[-4000:]}")
-
-    def log(self) -> str:
-        if not self._log.closed:
-            self._log.flush()
-        return self.log_path.read_text(errors="replace")
+        return super().wait_ready(timeout)
 
     def stop(self, timeout: float = 60.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._log.close()
-        return self.proc.returncode
+        return super().stop(timeout)
