@@ -25,6 +25,8 @@ SCRIPT = textwrap.dedent(
     import lcd.client
     from lcd.client import AsyncLCDClient, AsyncLCDGrpcClient, LCDClient, LCDError, LCDGrpcClient
     from lcd.client import cli  # the client commands too
+    from lcd.client import maps  # the map builder reads scans without OpenCV
+    from lcd import scans
 
     # build requests of both transports without a server
     from lcd.client import calls, grpc_client, http
@@ -42,3 +44,22 @@ class TestImport:
         result = subprocess.run([sys.executable, "-c", SCRIPT, ",".join(BLOCKED)], capture_output=True, text=True, timeout=60)
         assert result.returncode == 0, result.stderr
         assert result.stdout.strip() == "[]"
+
+    def test_map_build_plans_a_scan_without_server_dependencies(self, tmp_path):
+        """``lcd map build``'s planning (scan reading, submaps, the upload calls) runs on the SDK's dependencies alone."""
+        from lcd.synthetic import make_scene, write_scene
+
+        scan = write_scene(make_scene(seed=2, width=64, height=48, num_frames=6), tmp_path / "scan", "tum")
+        plan = SCRIPT.split("# build requests of both transports")[0] + textwrap.dedent(
+            f"""
+            from lcd.client import calls, grpc_client, http, maps
+            p = maps.plan(r"{scan}", submap_frames=4, overlap=1, keyframe_stride=2)
+            call = calls.add_submap(p.submaps[0].id, None, p.submaps[0].metadata, None, p.submaps[0].keyframes())
+            http.encode(call, 5.0)
+            grpc_client.encode(call)
+            print(len(p.submaps), sorted(m for m in sys.modules if m.split(".")[0] in BLOCKED))
+            """
+        )
+        result = subprocess.run([sys.executable, "-c", plan, ",".join(BLOCKED)], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 0, result.stderr
+        assert result.stdout.strip() == "2 []"
