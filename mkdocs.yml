@@ -10,6 +10,8 @@ strict: true
 exclude_docs: |
   hooks.py
 use_directory_urls: false
+validation:
+  anchors: warn        # a link to a heading that does not exist fails the strict build
 hooks:
   - docs/hooks.py
 theme:
