@@ -51,7 +51,7 @@ from lcd.geometry import backproject_pixels, project, rigid_inverse, transform
 from lcd.localize import detect_keypoints, estimate_pose, pose_error
 from lcd.matching import match_descriptors
 from lcd.describe import describe_cloud, describe_image
-from lcd.patches import CloudPatcher, cloud_from_frame, image_boxes, voxel_keypoints
+from lcd.patches import CloudPatcher, cloud_from_frame, footprint_px, voxel_keypoints
 from lcd.scans import Frame, Scan, open_scan
 from lcd.scans import parse_frames
 from lcd.evaluation.common import EvalError, settings, load_encoders, format_table, frames_str, pyplot, save_figure, voxel_downsample, write_json
@@ -164,10 +164,8 @@ def map_axes(mp: Map, point_axes: str) -> np.ndarray | None:
 
 
 def fixed_patch_px(intrinsics, depth: float, radius: float = 0.15) -> int:
-    """Side in pixels of the training footprint (the cube of half side radius) of the image centre at depth."""
-    c = np.array([[intrinsics.cx, intrinsics.cy]])
-    boxes, _ = image_boxes(c, (intrinsics.height, intrinsics.width), np.array([depth]), intrinsics, radius=radius)
-    return int(max(boxes[0, 2] - boxes[0, 0], boxes[0, 3] - boxes[0, 1]) + 1)
+    """Side in pixels of the training footprint of the image centre at depth (:func:`lcd.patches.footprint_px`)."""
+    return footprint_px(intrinsics, depth, radius)
 
 
 def query_keypoints(query: Frame, patch_px: int, max_keypoints: int) -> np.ndarray:

@@ -50,7 +50,7 @@ confs = {
         "voxel_size": map_confs["default"]["voxel_size"],  # the service's submap_voxel_size
         "max_keypoints": map_confs["default"]["max_keypoints"],
         "query_keypoints": 1024,  # the service's localize_keypoints
-        "patch_size": 64,  # the service's localize_patch_px (LCD query footprint without depth)
+        "patch_size": None,  # the service's default: each submap's own footprint (its nominal depth); a number fixes it
         "grid_step": 32,  # the service's search_grid_step_px
         "search_patch": 64,  # the service's search_patch_px
         "feature_ratio": 0.9,  # the service's localize_feature_ratio
@@ -115,7 +115,7 @@ def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slic
         sid = f"{s.name}-{k:03d}"
         if centers is None:  # the store's rule: a dictionary fitted once on the first submap
             centers = fit_dictionary(sub.descriptors, conf["clusters"], seed)
-        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features)
+        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features, sub.nominal_depth)
         vlads.append(vlad(sub.descriptors, centers))
         info.append({"id": sid, "keyframes": keys, "points": len(sub.cloud), "descriptors": len(sub.descriptors), "features": len(sub.features)})
         _log(quiet, f"submap {k + 1}/{len(plans)}: frames {keys[0]}..{keys[-1]}, {len(sub.descriptors)} descriptors, {len(sub.features)} features")

@@ -83,6 +83,7 @@ class Submap:
     keypoints: np.ndarray = field(repr=False)
     axes: np.ndarray | None
     features: LiftedFeatures | None
+    nominal_depth: float | None = None  # metres: the median valid depth of the keyframes (a query's 2D footprint without depth)
 
 
 def check_keyframe(kf: Keyframe, index: int = 0) -> Keyframe:
@@ -161,7 +162,8 @@ def build_submap(
     seed: int = 0, max_patch_points: int | None = None, max_points: int | None = None, features: bool = True,
 ) -> Submap:  # fmt: skip
     """A submap from keyframes: the fused cloud, its LCD descriptors on a ``voxel_size`` grid (at most
-    ``max_keypoints``) in :func:`map_axes`, and (``features``) the lifted SIFT features.
+    ``max_keypoints``) in :func:`map_axes`, (``features``) the lifted SIFT features, and the keyframes' nominal depth
+    (:func:`nominal_depth`).
 
     max_points: a fused cloud larger than this is an error (ValueError naming the limit), so the
     work per submap is bounded. Raises ValueError when the keyframes give no usable depth.
@@ -176,4 +178,16 @@ def build_submap(
         raise ValueError(f"the keyframes fuse into {len(cloud)} points, over the limit of {max_points} (setting max_cloud_points)")
     axes = map_axes(keyframes, spec.point_axes)
     descriptors, keypoints = describe_map(encode, spec, cloud, voxel_size, max_keypoints, axes=axes, seed=seed, max_patch_points=max_patch_points)
-    return Submap(cloud, descriptors, keypoints, axes, lift_features(keyframes, conf) if features else None)
+    return Submap(cloud, descriptors, keypoints, axes, lift_features(keyframes, conf) if features else None, nominal_depth(keyframes, conf))
+
+
+def nominal_depth(keyframes: list[Keyframe], conf: dict | None = None) -> float | None:
+    """The median valid depth (0 < z <= ``max_depth``) of the keyframes, metres; None without any.
+
+    A photo localized against the submap has no depth; its LCD 2D patches take the training footprint of
+    this depth (:func:`lcd.patches.footprint_px`), the scale its 3D patches were seen at."""
+    conf = {**confs["default"], **(conf or {})}
+    s = int(conf["cloud_stride"])
+    values = [kf.depth[::s, ::s][(kf.depth[::s, ::s] > 0) & (kf.depth[::s, ::s] <= conf["max_depth"])] for kf in keyframes]
+    values = np.concatenate(values) if values else np.zeros(0)
+    return float(np.median(values)) if len(values) else None

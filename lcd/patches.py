@@ -371,6 +371,14 @@ def image_boxes(
     return boxes, valid
 
 
+def footprint_px(intrinsics: Intrinsics, depth: float, radius: float = RADIUS) -> int:
+    """Side in pixels of the training footprint (the cube of half side ``radius``) of the image centre at ``depth`` metres:
+    the 2D patch size that matches the scale of 3D patches seen from that far, for a query without depth."""
+    c = np.array([[intrinsics.cx, intrinsics.cy]])
+    boxes, _ = image_boxes(c, (intrinsics.height, intrinsics.width), np.array([float(depth)]), intrinsics, radius=radius)
+    return int(max(boxes[0, 2] - boxes[0, 0], boxes[0, 3] - boxes[0, 1]) + 1)
+
+
 def crop_resize(color: np.ndarray, box: np.ndarray, out_size: int = PATCH_SIZE) -> np.ndarray:
     """Crop an inclusive box [x0, y0, x1, y1] of an (H, W, 3) uint8 image -> (out_size, out_size, 3) float32 in [0, 1]."""
     x0, y0, x1, y1 = (int(b) for b in box)

@@ -33,8 +33,10 @@ from lcd.describe import Encode, describe_grid
 from lcd.geometry import Intrinsics
 from lcd.localize import ImageLocalization, detect_keypoints, localize, sift_features
 from lcd.maps import LiftedFeatures
+from lcd.patches import footprint_px
 
 METHODS = ("auto", "features", "lcd")
+DEFAULT_PATCH_PX = 64  # the LCD footprint of a query without depth against a map of unknown depth
 
 
 @dataclass
@@ -45,6 +47,7 @@ class MapData:
     descriptors: np.ndarray
     xyz: np.ndarray
     features: LiftedFeatures | None = None
+    nominal_depth: float | None = None  # metres (keyframe submaps): the LCD footprint of a query without depth
 
 
 @dataclass
@@ -87,13 +90,13 @@ def retrieve(encode: Encode, spec: ModelSpec, image: np.ndarray, search: Callabl
 
 
 class _Query:
-    """The photo's descriptors, computed on first use: SIFT (uv, desc) and LCD (uv, desc)."""
+    """The photo's descriptors, computed on first use: SIFT (uv, desc), and LCD (uv, desc) per 2D footprint."""
 
-    def __init__(self, encode, spec, image, intrinsics, max_keypoints, patch_size, depth):
+    def __init__(self, encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_px=DEFAULT_PATCH_PX):
         self.encode, self.spec, self.image, self.intrinsics = encode, spec, image, intrinsics
-        self.max_keypoints, self.patch_size, self.depth = max_keypoints, patch_size, depth
+        self.max_keypoints, self.patch_size, self.depth, self.fallback_px = max_keypoints, patch_size, depth, int(fallback_px)
         self._sift: tuple[np.ndarray, np.ndarray] | None = None
-        self._lcd: tuple[np.ndarray, np.ndarray] | None = None
+        self._lcd: dict[int | None, tuple[np.ndarray, np.ndarray]] = {}
 
     @property
     def sift(self) -> tuple[np.ndarray, np.ndarray]:
@@ -101,11 +104,21 @@ class _Query:
             self._sift = sift_features(self.image, self.max_keypoints)
         return self._sift
 
-    @property
-    def lcd(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._lcd is None:
-            self._lcd = lcd_query(self.encode, self.spec, self.image, self.intrinsics, self.max_keypoints, self.patch_size, self.depth)
-        return self._lcd
+    def footprint(self, data: "MapData") -> int | None:
+        """The 2D patch side for a candidate: the query's depth decides when given; else the request's fixed size; else
+        the training footprint at the candidate's nominal depth; else 64 px."""
+        if self.depth is not None:
+            return None
+        if self.patch_size is not None:
+            return int(self.patch_size)
+        if data.nominal_depth:
+            return max(8, min(footprint_px(self.intrinsics, data.nominal_depth, self.spec.radius), min(self.intrinsics.width, self.intrinsics.height) // 2))
+        return self.fallback_px
+
+    def lcd(self, patch_size: int | None) -> tuple[np.ndarray, np.ndarray]:
+        if patch_size not in self._lcd:
+            self._lcd[patch_size] = lcd_query(self.encode, self.spec, self.image, self.intrinsics, self.max_keypoints, patch_size, self.depth)
+        return self._lcd[patch_size]
 
 
 def lcd_query(encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, max_keypoints: int = 1024,
@@ -131,15 +144,18 @@ def _method_for(method: str, data: MapData) -> str:
 
 def localize_in_map(
     encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, candidates: list[tuple[str, float | None]],
-    load: Callable[[str], MapData], method: str = "auto", *, max_keypoints: int = 1024, patch_size: int | None = 64,
+    load: Callable[[str], MapData], method: str = "auto", *, max_keypoints: int = 1024, patch_size: int | None = None,
     depth: np.ndarray | None = None, ratio: float | None = None, feature_ratio: float | None = 0.9, reprojection_px: float = 8.0,
     iterations: int = 2000, min_inliers: int = 12, seed: int = 0, check: Callable[[str], None] | None = None,
+    fallback_patch_px: int = DEFAULT_PATCH_PX,
 ) -> MapLocalization:  # fmt: skip
     """The pose of a photo against each candidate submap; the one with the most inliers wins.
 
     image (H, W, 3) uint8 with its intrinsics; candidates: ``[(submap_id, score or None)]`` in
     retrieval order; load(submap_id) -> :class:`MapData` (run once per candidate); method: one of
-    :data:`METHODS`; ratio: Lowe's ratio of LCD matches (None: mutual nearest neighbours only);
+    :data:`METHODS`; patch_size: a fixed LCD 2D footprint in pixels, or None: the training footprint at the
+    candidate's nominal depth (``fallback_patch_px`` for one without), unless ``depth`` gives each keypoint its own;
+    ratio: Lowe's ratio of LCD matches (None: mutual nearest neighbours only);
     feature_ratio: that of feature matches; check(what): called before each candidate (default:
     ``encode.check`` when it has one: the service's deadline and cancellation). A photo that no candidate localizes is
     ``success=False`` with every candidate's reason, not an error.
@@ -147,7 +163,7 @@ def localize_in_map(
     if method not in METHODS:
         raise checks.InvalidInput(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     check = check if check is not None else getattr(encode, "check", None)  # the service's encode bridge has one
-    query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth)
+    query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_patch_px)
     pnp = {"reprojection_px": reprojection_px, "iterations": iterations, "min_inliers": min_inliers, "seed": seed}
     outcomes: list[tuple[Candidate, ImageLocalization | None]] = []
     for submap_id, score in candidates:
@@ -163,7 +179,7 @@ def localize_in_map(
             uv, desc2d = query.sift
             desc3d, xyz, r = data.features.descriptors, data.features.xyz, feature_ratio
         else:
-            uv, desc2d = query.lcd
+            uv, desc2d = query.lcd(query.footprint(data))
             desc3d, xyz, r = data.descriptors, data.xyz, ratio
         loc = _pose(uv, desc2d, desc3d, xyz, intrinsics, r, used, pnp)
         outcomes.append((Candidate(submap_id, score, used, loc.success, loc.reason, loc.num_matches, loc.num_inliers, loc.pose), loc))

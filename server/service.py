@@ -521,6 +521,8 @@ class Service:
                                          seed=s.seed, max_patch_points=s.max_patch_points, max_points=s.max_cloud_points, features=s.submap_features)  # fmt: skip
             descriptors, keypoints, num_points, axes, features = built.descriptors, built.keypoints, len(built.cloud), built.axes, built.features
             extra["keyframes"] = len(frames)
+            if built.nominal_depth is not None:
+                extra["nominal_depth"] = round(built.nominal_depth, 4)
         else:
             cloud = await self._cloud(cloud)
             descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
@@ -631,8 +633,8 @@ class Service:
         method = checks.one_of(s.localize_method if method is None else method, "method", METHODS)
         if depth is not None and patch_size is not None:
             raise InvalidInput("give depth or patch_size for the 2D patch footprint, not both")
-        if depth is None:
-            patch_size = checks.integer(s.localize_patch_px if patch_size is None else patch_size, "patch_size", 1, s.max_patch_px)
+        if patch_size is not None:  # a fixed footprint; without one each candidate's own (its nominal depth), or localize_patch_px
+            patch_size = checks.integer(patch_size, "patch_size", 1, s.max_patch_px)
         if submap_id is not None and cloud is not None:
             raise InvalidInput("give at most one of submap_id or cloud (neither: the best submaps of the store are retrieved)")
         if candidates is not None and (submap_id is not None or cloud is not None):
@@ -673,6 +675,7 @@ class Service:
             d, localize_in_map, image, intr, maps, load, "lcd" if cloud is not None else method, max_keypoints=max_keypoints, patch_size=patch_size,
             depth=depth, ratio=None if ratio >= 1.0 else ratio, feature_ratio=None if s.localize_feature_ratio >= 1.0 else s.localize_feature_ratio,
             reprojection_px=reprojection_px, iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed,
+            fallback_patch_px=s.localize_patch_px,
         )  # fmt: skip
         if cloud is not None:  # not a stored submap: nothing to name
             loc.submap_id, loc.candidates = None, []

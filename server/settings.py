@@ -153,7 +153,7 @@ class Settings(BaseSettings):
     # localization (POST /localize): SIFT keypoints of the query image, 2D descriptors, matches, PnP + RANSAC
     localize_keypoints: int = Field(1024, ge=1, description="SIFT keypoints of a query image unless the request says")
     localize_max_keypoints: int = Field(4096, ge=1, description="the most a request may ask for")
-    localize_patch_px: int = Field(64, ge=4, description="2D patch footprint (px) of a query image without depth")
+    localize_patch_px: int = Field(64, ge=4, description="LCD 2D patch footprint (px) of a query without depth against a map of unknown depth (a keyframe submap gives the training footprint at its nominal depth)")
     localize_ratio: float = Field(1.0, gt=0.0, le=1.0, description="Lowe's ratio of the 2D-3D matches (1.0: off, mutual nearest neighbours only)")
     localize_reprojection_px: float = Field(8.0, gt=0.0, description="RANSAC inlier threshold (px)")
     localize_iterations: int = Field(2000, ge=1, description="P3P RANSAC iterations per candidate")

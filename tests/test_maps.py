@@ -98,6 +98,8 @@ class TestBuildSubmap:
         assert sub.cloud.shape[1] == 6 and 0 < len(sub.descriptors) == len(sub.keypoints) <= 50
         np.testing.assert_array_equal(sub.axes, keyframes[1].pose[:3, :3])
         assert len(sub.features) > 100
+        depths = np.concatenate([kf.depth[::2, ::2].ravel() for kf in keyframes])
+        assert sub.nominal_depth == pytest.approx(float(np.median(depths[(depths > 0) & (depths <= 4.0)])))
         assert build_submap(fake_encode, SPEC, keyframes, 0.3, features=False).features is None
 
     def test_exception(self, keyframes):

@@ -92,3 +92,19 @@ class TestRetrieve:
 
 def test_lifted_features_len():
     assert len(LiftedFeatures("sift", np.zeros((3, 3), np.float32), np.zeros((3, 128), np.float32))) == 3
+
+
+class TestFootprint:
+    """A query without depth gets, per candidate, the training footprint at the candidate's nominal depth."""
+
+    def test_choice(self, synthetic_scene):
+        from lcd.patches import footprint_px
+        from lcd.relocalize import _Query
+
+        s = synthetic_scene
+        data = MapData(np.zeros((1, 4), np.float32), np.zeros((1, 3), np.float32), None, nominal_depth=2.0)
+        auto = _Query(fake_encode, SPEC, s.colors[0], s.intrinsics, 100, None, None, fallback_px=48)
+        assert auto.footprint(data) == footprint_px(s.intrinsics, 2.0, SPEC.radius) and auto.footprint(MapData(data.descriptors, data.xyz)) == 48
+        assert footprint_px(s.intrinsics, 1.0) > footprint_px(s.intrinsics, 2.0)  # nearer maps, larger patches
+        assert _Query(fake_encode, SPEC, s.colors[0], s.intrinsics, 100, 32, None).footprint(data) == 32  # a fixed size wins
+        assert _Query(fake_encode, SPEC, s.colors[0], s.intrinsics, 100, None, s.depths[0]).footprint(data) is None  # depth: per keypoint

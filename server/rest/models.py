@@ -164,6 +164,7 @@ class Submap(Reply):
     voxel_size: float | None = None
     created: str | None = None
     keyframes: int | None = Field(None, description="keyframes the submap was built from (none for a cloud)")
+    nominal_depth: float | None = Field(None, description="metres: the median depth of its keyframes (a query's LCD footprint)")
     features: dict[str, Any] | None = Field(None, description="the stored lifted features: kind, count, dim")
     written_by: str | None = Field(None, description="fingerprint (sha256:...) of the API key that wrote it last; none without keys")
     axes: list[list[float]] | None = Field(None, description="the patch axes its descriptors were cut in (3x3), when not the cloud's own")
@@ -208,7 +209,7 @@ class LocalizeRequest(Request):
     depth: ArrayOrFile | None = Field(None, description="(H, W) float32 metres or uint16 raw units, or a 16-bit PNG: the 2D footprint from depth")
     depth_scale: float | None = Field(None, description="raw depth units per metre (default 1000)")
     max_keypoints: int | None = Field(None, description="SIFT keypoints of the image (default 1024)")
-    patch_size: int | None = Field(None, description="2D patch footprint in pixels (default 64)")
+    patch_size: int | None = Field(None, description="LCD 2D patch footprint in pixels (default: each submap's training footprint at its nominal depth, else 64)")
     ratio: float | None = Field(None, description="Lowe's ratio of the LCD 2D-3D matches, (0, 1] (default 1.0: off)")
     reprojection_px: float | None = Field(None, description="RANSAC inlier threshold in pixels (default 8)")
 

@@ -373,7 +373,7 @@ class PostgresStore(SubmapStore):
         features = None
         if row[2] is not None:
             features = LiftedFeatures(record.get("features", {}).get("kind", "sift"), _array(row[2], 3), _array(row[3], int(row[4])))
-        return MapData(_array(row[0], self.dim), _array(row[1], 3), features)
+        return MapData(_array(row[0], self.dim), _array(row[1], 3), features, record.get("nominal_depth"))
 
     def features(self, submap_id: str) -> LiftedFeatures | None:
         record = self.get(submap_id)

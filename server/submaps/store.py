@@ -212,7 +212,8 @@ class SubmapStore:
     def map_data(self, submap_id: str) -> MapData:
         """What localization needs of a submap (:class:`lcd.relocalize.MapData`), read from the stored copy. Raises NotFound."""
         descriptors, keypoints = self.arrays(submap_id)
-        return MapData(descriptors, keypoints, self.features(submap_id) if self.get(submap_id).get("features") else None)
+        record = self.get(submap_id)
+        return MapData(descriptors, keypoints, self.features(submap_id) if record.get("features") else None, record.get("nominal_depth"))
 
     def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
         raise NotImplementedError
