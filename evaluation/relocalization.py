@@ -49,6 +49,7 @@ confs = {
         "candidates": 3,  # the service's LCD_LOCALIZE_CANDIDATES
         "voxel_size": map_confs["default"]["voxel_size"],  # the service's submap_voxel_size
         "max_keypoints": map_confs["default"]["max_keypoints"],
+        "max_patch_points": map_confs["default"]["max_patch_points"],  # the service's
         "query_keypoints": 1024,  # the service's localize_keypoints
         "patch_size": None,  # the service's default: each submap's own footprint (its nominal depth); a number fixes it
         "grid_step": 32,  # the service's search_grid_step_px
@@ -111,7 +112,7 @@ def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slic
     t = time.perf_counter()
     for k, keys in enumerate(plans):
         kfs = [Keyframe(s.color(i), s.depth(i), s.poses[i], s.intrinsics) for i in keys]
-        sub = build_submap(enc, spec, kfs, conf["voxel_size"], conf["max_keypoints"], seed=seed)
+        sub = build_submap(enc, spec, kfs, conf["voxel_size"], conf["max_keypoints"], seed=seed, max_patch_points=conf["max_patch_points"])
         sid = f"{s.name}-{k:03d}"
         if centers is None:  # the store's rule: a dictionary fitted once on the first submap
             centers = fit_dictionary(sub.descriptors, conf["clusters"], seed)

@@ -45,6 +45,7 @@ confs = {
         "feature_voxel": 0.02,  # metres; one lifted feature per voxel
         "voxel_size": RADIUS,  # metres; the LCD keypoint grid of a submap (the service's submap_voxel_size)
         "max_keypoints": 2048,  # LCD keypoints of a submap beyond this are subsampled, seeded (submap_max_keypoints)
+        "max_patch_points": 16384,  # points gathered per cube; a denser cube is subsampled first (the service's max_patch_points)
     },
 }
 

@@ -126,7 +126,7 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(25_000_000, ge=1, description="pixels of one image, read from its header before decoding")
     max_match_pairs: int = Field(50_000_000, ge=1, description="rows(a) x rows(b) of one match")
     max_radius_factor: float = Field(4.0, ge=1.0, description="a request's cube radius is at most this many model radii")
-    max_patch_points: int = Field(16384, ge=1024, description="points gathered per cube; a denser cube is subsampled first")
+    max_patch_points: int = Field(lcd_maps.confs["default"]["max_patch_points"], ge=1024, description="points gathered per cube; a denser cube is subsampled first")
     max_patch_px: int = Field(4096, ge=1, description="largest patch footprint or grid step in pixels")
     max_submaps: int = Field(100_000, ge=1, description="submaps one store holds")
     grpc_max_concurrent_rpcs: int = Field(256, ge=1, description="gRPC calls in progress at once; more get RESOURCE_EXHAUSTED")
