@@ -226,8 +226,8 @@ def model_card() -> str:
 def home() -> str:
     """index.md: the repository's README, its links made site links."""
     text = (ROOT / "README.md").read_text()
-    text = text.replace("](docs/", "](").replace("](models/lcd-d256/README.md)", "](model/card.md)")
-    return text
+    text = text.replace("](docs/", "](")
+    return re.sub(r"\]\(models/lcd-d256/README\.md(#[\w-]+)?\)", r"](model/card.md\1)", text)
 
 
 # --------------------------------------------------------------------------- hooks
