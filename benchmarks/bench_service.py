@@ -36,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from pathlib import Path
 
 import httpx
@@ -127,28 +128,29 @@ class Server:
 async def closed_loop(make_client, call, concurrency: int, duration: float) -> tuple[int, list[float], int, float]:
     """``concurrency`` workers each repeating ``call(client)`` for ``duration`` s: (calls, latencies s, errors, elapsed s)."""
     latencies: list[float] = []
-    errors = 0
+    errors: Counter[str] = Counter()  # "Type: message" -> count, printed so a failed call says what it was
     clients = [make_client() for _ in range(concurrency)]
     for c in clients:  # connect and warm every client
         await call(c)
     t_end = time.perf_counter() + duration
 
     async def worker(client):
-        nonlocal errors
         while time.perf_counter() < t_end:
             t0 = time.perf_counter()
             try:
                 await call(client)
                 latencies.append(time.perf_counter() - t0)
-            except Exception:  # counted, not hidden
-                errors += 1
+            except Exception as exc:  # counted and named, not hidden
+                errors[f"{type(exc).__name__}: {str(exc)[:120]}"] += 1
 
     t0 = time.perf_counter()
     await asyncio.gather(*(worker(c) for c in clients))
     elapsed = time.perf_counter() - t0
     for c in clients:
         await c.close()
-    return len(latencies), latencies, errors, elapsed
+    for what, n in errors.items():
+        print(f"  {n} failed call(s): {what}")
+    return len(latencies), latencies, sum(errors.values()), elapsed
 
 
 def transports(server: Server) -> dict:
