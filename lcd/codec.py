@@ -250,6 +250,14 @@ def intrinsics(value: Any, width: int, height: int) -> Intrinsics:
     raise InvalidInput("intrinsics must be {fx, fy, cx, cy}, [fx, fy, cx, cy] or a 3x3 matrix")
 
 
+def image_intrinsics(value: Any, width: int, height: int) -> Intrinsics:
+    """:func:`intrinsics` that must describe a ``width`` x ``height`` image. Raises InvalidInput."""
+    intr = intrinsics(value, width, height)
+    if (intr.width, intr.height) != (width, height):
+        raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {width}x{height}")
+    return intr
+
+
 def intrinsics_dict(value: Any) -> dict[str, float]:
     """``{"fx", "fy", "cx", "cy"[, "width", "height"]}`` from a dict, an object with those
     attributes (e.g. :class:`lcd.geometry.Intrinsics`) or a sequence in that order.

@@ -562,10 +562,8 @@ class Service:
             if scale is not None:
                 scale = checks.positive(scale, f"{name}.depth_scale")
             depth = await self._depth(kf["depth"], h, w, scale)
-            intr = codec.intrinsics(kf["intrinsics"], w, h)
-            if (intr.width, intr.height) != (w, h):
-                raise InvalidInput(f"{name}: intrinsics are for a {intr.width}x{intr.height} image, the colour image is {w}x{h}")
-            out.append(Keyframe(color, depth, checks.pose(kf["pose"], f"{name}.pose"), intr))
+            # the size of the intrinsics is checked with the rest of the keyframe (lcd.maps.check_keyframe)
+            out.append(Keyframe(color, depth, checks.pose(kf["pose"], f"{name}.pose"), codec.intrinsics(kf["intrinsics"], w, h)))
         return out
 
     def list_submaps(self) -> list[dict]:
@@ -605,6 +603,10 @@ class Service:
         image = await self._image(image)
         n = grid_size(image.shape[0], image.shape[1], grid_step, patch_size)
         self.limit(n, s.max_keypoints, f"{n} grid keypoints (grid_step {grid_step} px)", "max_keypoints")
+        return await self._retrieve(d, image, k, grid_step, patch_size)
+
+    async def _retrieve(self, d: float, image: np.ndarray, k: int, grid_step: int, patch_size: int) -> list[dict]:
+        """The ``k`` stored submaps most like ``image`` (H, W, 3): grid descriptors -> VLAD -> the store's index."""
         descriptors = await self._pipeline(d, describe_grid, image, grid_step, patch_size)
         # the index is thread-safe: a search does not wait for a write in progress
         return await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, descriptors, k)
@@ -654,9 +656,7 @@ class Service:
         axes = check_axes(axes)
         image = await self._image(image)
         h, w = image.shape[:2]
-        intr = codec.intrinsics(intrinsics, w, h)
-        if (intr.width, intr.height) != (w, h):
-            raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {w}x{h}")
+        intr = codec.image_intrinsics(intrinsics, w, h)
         if depth is not None:
             depth = await self._depth(depth, h, w, depth_scale)
         if cloud is not None:
@@ -667,8 +667,7 @@ class Service:
             if submap_id is not None:
                 maps = [(submap_id, None)]
             else:
-                grid = await self._pipeline(d, describe_grid, image, s.search_grid_step_px, s.search_patch_px)
-                hits = await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, grid, k)
+                hits = await self._retrieve(d, image, k, s.search_grid_step_px, s.search_patch_px)
                 maps = [(str(h["id"]), float(h["score"])) for h in hits]
             load = self.store.map_data
         loc = await self._pipeline(
@@ -708,9 +707,7 @@ class Service:
                 R_cw = T[:3, :3].T.copy()
         image = await self._image(image)
         h, w = image.shape[:2]
-        intr = codec.intrinsics(intrinsics, w, h)
-        if (intr.width, intr.height) != (w, h):
-            raise InvalidInput(f"intrinsics are for a {intr.width}x{intr.height} image, the image is {w}x{h}")
+        intr = codec.image_intrinsics(intrinsics, w, h)
         outside = (sparse_uv[:, 0] < -0.5) | (sparse_uv[:, 0] >= w - 0.5) | (sparse_uv[:, 1] < -0.5) | (sparse_uv[:, 1] >= h - 0.5)
         if outside.any():
             i = int(np.flatnonzero(outside)[0])
