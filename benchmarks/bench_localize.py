@@ -115,7 +115,11 @@ def main() -> None:
     p.add_argument("--sizes", type=int, nargs="+", default=[20, 200], help="stored submaps the store is padded to")
     p.add_argument("--lcd", action="store_true", help="also localize each query with method=lcd (LCD 2D-3D descriptors only)")
     p.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    p.add_argument("--env", nargs="*", default=[], metavar="LCD_NAME=VALUE", help="settings of the server, e.g. LCD_LOCALIZE_SCALES=[1.0]")
     args = p.parse_args()
+    env = dict(kv.split("=", 1) for kv in args.env)
+    if any(not k.startswith("LCD_") for k in env):
+        p.error(f"--env takes LCD_NAME=VALUE pairs, got {args.env}")
 
     from lcd.client import LCDClient
     from lcd.scans import open_scan
@@ -133,9 +137,9 @@ def main() -> None:
     exclude = ",".join(f"{max(q - args.exclude, 0)}:{q + args.exclude + 1}" for q in queries)
     print(f"machine: {platform.processor() or platform.machine()}, {len(__import__('os').sched_getaffinity(0))} cores; scan {scan.name} "
           f"({scan.layout}, {scan.intrinsics.width}x{scan.intrinsics.height}), frames 0:{n}, queries {queries}")  # fmt: skip
-    result: dict = {"scan": str(args.scan), "frames": n, "queries": queries, "exclude": args.exclude, "model": str(args.model)}
+    result: dict = {"scan": str(args.scan), "frames": n, "queries": queries, "exclude": args.exclude, "model": str(args.model), "env": env}
     data = tmp / "data"
-    srv = ServerProcess(args.model, data, tmp / "serve.log").wait_ready()
+    srv = ServerProcess(args.model, data, tmp / "serve.log", env=env).wait_ready()
     try:
         with LCDClient(srv.url, timeout=300.0) as c:
             t = time.perf_counter()
@@ -155,7 +159,7 @@ def main() -> None:
         srv.stop()
     for size in args.sizes:
         stored = pad_store(data, args.model, size)
-        srv = ServerProcess(args.model, data, tmp / "serve.log").wait_ready()
+        srv = ServerProcess(args.model, data, tmp / "serve.log", env=env).wait_ready()
         try:
             result[str(stored)] = localize_all(srv.url, scan, queries, args.repeats)
             print(f"localize, {stored} submaps: {json.dumps(result[str(stored)])}")

@@ -230,7 +230,8 @@ class API:
             method: "auto" (server default: keyframe features where a submap has them, LCD elsewhere),
                 "features" or "lcd".
             depth: optional (H, W) depth of the image (float metres / uint16 raw, or 16-bit PNG):
-                the 2D patch footprint from depth instead of a fixed patch_size.
+                the 2D patch footprint from depth instead of a fixed patch_size (without depth the server
+                describes each keypoint at its ``LCD_LOCALIZE_SCALES`` multiples of the footprint).
             max_keypoints, patch_size, ratio, reprojection_px, candidates: server defaults when None.
         Returns:
             :class:`~lcd.client.results.Localization` (``success=False`` with a ``reason`` when no pose is found;

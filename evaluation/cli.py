@@ -128,6 +128,8 @@ def _eval_localization(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--keypoint-voxel", type=float, default=0.05, help="spacing of the map's 3D keypoints (m)")
     p.add_argument("--max-keypoints", type=int, default=1024, help="query SIFT keypoints (strongest)")
     p.add_argument("--ratio", type=float, default=0.0, help="Lowe's ratio test of the matches (default 0: off, mutual nearest neighbours only)")
+    p.add_argument("--scales", default=None, help="LCD: multiples of the query footprint each keypoint is described at, e.g. 0.7,1,1.4 "
+                                                  "(default: the service's, lcd.relocalize.DEFAULT_SCALES; 1: one footprint)")
     p.add_argument("--reprojection", type=float, default=8.0, help="RANSAC inlier threshold (px)")
     p.add_argument("--no-baselines", action="store_true", help="skip the sift-map and oracle baselines")
     p.add_argument("--protocol", choices=["window", "retrieval"], default="window",

@@ -13,9 +13,10 @@ Per query frame q (``queries`` frames evenly spaced over the range, finite poses
    (:func:`map_axes`: the map's world axes for a world model; for a camera model, the
    axes of the map's middle frame's camera, as a client passes that pose as ``axes``).
 2. **Query**: the colour image only. OpenCV SIFT locations (:func:`lcd.localize.detect_keypoints`);
-   the query has no depth, so every 2D patch has one footprint: the training footprint
-   of the cube at the map's nominal depth (the median depth of the map frames, a
-   property of the map, not of the query), ``patch_px`` pixels.
+   the query has no depth, so its 2D patches take the training footprint of the cube at
+   the map's nominal depth (the median depth of the map frames, a property of the map,
+   not of the query), ``patch_px`` pixels, times each of ``scales`` (the service's
+   default, :data:`lcd.relocalize.DEFAULT_SCALES`; ``--scales 1`` for one footprint).
 3. **Pose**: mutual nearest-neighbour matches (no ratio test by default) -> P3P RANSAC +
    SQPnP/LM refinement (:func:`lcd.localize.estimate_pose`), 8 px inliers.
 
@@ -50,7 +51,8 @@ import numpy as np
 from lcd.geometry import backproject_pixels, project, rigid_inverse, transform
 from lcd.localize import detect_keypoints, estimate_pose, pose_error
 from lcd.matching import match_descriptors
-from lcd.describe import describe_cloud, describe_image
+from lcd.describe import describe_cloud
+from lcd.relocalize import DEFAULT_SCALES, check_scales, describe_at_scales
 from lcd.patches import CloudPatcher, cloud_from_frame, footprint_px, voxel_keypoints
 from lcd.scans import Frame, Scan, open_scan
 from lcd.scans import parse_frames
@@ -67,6 +69,7 @@ confs = {
         "map_voxel": 0.005,  # metres; about the pixel spacing of single-view training patches at 1.5-2 m
         "keypoint_voxel": 0.05,  # metres between 3D keypoints (a 2D keypoint is at most ~3.5 cm from one)
         "max_keypoints": 1024,  # query SIFT keypoints
+        "scales": DEFAULT_SCALES,  # LCD: each query keypoint described at these multiples of the footprint (the service's default)
         "ratio": None,  # mutual NN only: with maps of ~5,000 keypoints a ratio of 0.9 leaves ~7 matches (0 of 10 localized), none leaves ~150 (10 of 10)
         "mutual": True,
         "reprojection_px": 8.0,
@@ -176,6 +179,7 @@ def query_keypoints(query: Frame, patch_px: int, max_keypoints: int) -> np.ndarr
 def lcd_method(model: str | Path, conf: dict | None = None, batch: int = 64, threads: int | None = None) -> Method:
     """The model: 2D patch descriptors of the query's SIFT keypoints vs 3D point descriptors of the map keypoints."""
     conf = {**confs["default"], **(conf or {})}
+    scales = check_scales(conf["scales"])
     enc = load_encoders(model, batch=batch, threads=threads)
 
     def method(query: Frame, mp: Map) -> Described:
@@ -183,9 +187,9 @@ def lcd_method(model: str | Path, conf: dict | None = None, batch: int = 64, thr
         spec = enc.spec
         px = fixed_patch_px(query.intrinsics, mp.nominal_depth, spec.radius)
         uv = query_keypoints(query, px, conf["max_keypoints"])
-        desc2d, ok = describe_image(enc, spec, query.color, uv, patch_size=px)
+        uv, desc2d = describe_at_scales(enc, spec, query.color, uv, px, scales)
         desc3d, xyz, valid = describe_cloud(enc, spec, mp.cloud, mp.keypoints, axes=map_axes(mp, spec.point_axes), patcher=mp.patcher)
-        return Described(uv[ok], desc2d[ok], xyz[valid], desc3d[valid])
+        return Described(uv.astype(np.float64), desc2d, xyz[valid], desc3d[valid])
 
     method.bundle = enc.bundle
     return method
@@ -400,6 +404,14 @@ def plot_cdf(result: dict, path: str | Path) -> Path:
     return save_figure(fig, path)
 
 
+def parse_scales(text: str) -> tuple[float, ...]:
+    """``--scales 0.7,1,1.4`` -> (0.7, 1.0, 1.4), checked (:func:`lcd.relocalize.check_scales`)."""
+    try:
+        return check_scales([float(x) for x in str(text).split(",") if x.strip()])
+    except ValueError as exc:
+        raise EvalError(f"--scales: {exc}") from None
+
+
 def main(args: argparse.Namespace) -> dict:
     """``lcd eval localization``: evaluate, print the table, write localization.json and localization_cdf.png."""
     if getattr(args, "protocol", "window") == "retrieval":
@@ -407,6 +419,8 @@ def main(args: argparse.Namespace) -> dict:
     conf = {"queries": args.queries, "map_frames": args.map_frames, "exclude": args.exclude, "map_stride": args.map_stride,
             "keypoint_voxel": args.keypoint_voxel, "max_keypoints": args.max_keypoints, "reprojection_px": args.reprojection,
             "ratio": args.ratio if args.ratio > 0 else None}  # fmt: skip
+    if args.scales is not None:
+        conf["scales"] = parse_scales(args.scales)
     result = evaluate_localization(args.scan, args.model, frames=args.frames, conf=conf, baselines=not args.no_baselines, seed=args.seed)
     out = Path(args.out)
     result["files"] = {"json": str(out / "localization.json"), "plot": str(out / "localization_cdf.png")}
@@ -424,6 +438,8 @@ def _main_retrieval(args: argparse.Namespace) -> dict:
     conf = {"queries": args.queries, "exclude": args.exclude, "submap_frames": args.submap_frames, "overlap": args.overlap,
             "keyframe_stride": args.keyframe_stride, "candidates": args.candidates, "query_keypoints": args.max_keypoints,
             "reprojection_px": args.reprojection, "ratio": args.ratio if args.ratio > 0 else None}  # fmt: skip
+    if args.scales is not None:
+        conf["scales"] = parse_scales(args.scales)
     if args.submap_voxel is not None:
         conf["voxel_size"] = args.submap_voxel
     result = relocalization.evaluate_relocalization(args.scan, args.model, frames=args.frames, conf=conf, seed=args.seed, quiet=args.quiet)

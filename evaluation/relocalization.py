@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from lcd.maps import Keyframe, build_submap, confs as map_confs
-from lcd.relocalize import METHODS, MapData, localize_in_map, retrieve
+from lcd.relocalize import DEFAULT_SCALES, METHODS, MapData, localize_in_map, retrieve
 from lcd.scans import open_scan, parse_frames, plan_submaps
 from lcd.vlad import fit_dictionary, vlad
 from lcd.evaluation.common import EvalError, settings, format_table, frames_str, load_encoders
@@ -52,6 +52,7 @@ confs = {
         "max_patch_points": map_confs["default"]["max_patch_points"],  # the service's
         "query_keypoints": 1024,  # the service's localize_keypoints
         "patch_size": None,  # the service's default: each submap's own footprint (its nominal depth); a number fixes it
+        "scales": DEFAULT_SCALES,  # the service's localize_scales: the footprint's multiples each query keypoint is described at
         "grid_step": 32,  # the service's search_grid_step_px
         "search_patch": 64,  # the service's search_patch_px
         "feature_ratio": 0.9,  # the service's localize_feature_ratio
@@ -145,7 +146,7 @@ def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slic
             tried = [(oracle, None)] if "oracle" in name else cands
             tq = time.perf_counter()
             loc = localize_in_map(enc, spec, frame.color, frame.intrinsics, tried, maps.__getitem__, method, max_keypoints=conf["query_keypoints"],
-                                  patch_size=conf["patch_size"], ratio=conf["ratio"], feature_ratio=conf["feature_ratio"], **pnp)  # fmt: skip
+                                  patch_size=conf["patch_size"], scales=conf["scales"], ratio=conf["ratio"], feature_ratio=conf["feature_ratio"], **pnp)  # fmt: skip
             rot, trans = pose_error(loc.pose, frame.pose) if loc.success else (None, None)
             res[name] = {
                 "success": bool(loc.success), "rotation_deg": rot, "translation_m": trans, "matches": loc.num_matches, "inliers": loc.num_inliers,

@@ -66,7 +66,7 @@ class ImageLocalization:
 
     success / reason: a pose was found, or why not ("ok" on success); pose: (4, 4) float64
     camera-to-world in the map's frame, None without success; num_keypoints: 2D
-    descriptors of the image; num_points: 3D descriptors of the map; uv (M, 2) float32
+    descriptors of the image (LCD: one per keypoint and footprint scale); num_points: 3D descriptors of the map; uv (M, 2) float32
     pixels and xyz (M, 3) float32 map points of the M matches; inliers (M,) bool.
     """
 

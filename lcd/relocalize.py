@@ -37,6 +37,10 @@ from lcd.patches import footprint_px
 
 METHODS = ("auto", "features", "lcd")
 DEFAULT_PATCH_PX = 64  # the LCD footprint of a query without depth against a map of unknown depth
+# A query without depth is described at these multiples of its footprint, all matched at once (mutual nearest
+# neighbours pick the scale per map point): the real depth of a keypoint is not the map's nominal one.
+DEFAULT_SCALES = (0.7, 1.0, 1.4)
+MAX_SCALES = 5
 
 
 @dataclass
@@ -92,9 +96,10 @@ def retrieve(encode: Encode, spec: ModelSpec, image: np.ndarray, search: Callabl
 class _Query:
     """The photo's descriptors, computed on first use: SIFT (uv, desc), and LCD (uv, desc) per 2D footprint."""
 
-    def __init__(self, encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_px=DEFAULT_PATCH_PX):
+    def __init__(self, encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_px=DEFAULT_PATCH_PX, scales=DEFAULT_SCALES):
         self.encode, self.spec, self.image, self.intrinsics = encode, spec, image, intrinsics
         self.max_keypoints, self.patch_size, self.depth, self.fallback_px = max_keypoints, patch_size, depth, int(fallback_px)
+        self.scales = tuple(scales)
         self._sift: tuple[np.ndarray, np.ndarray] | None = None
         self._lcd: dict[int | None, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -117,22 +122,56 @@ class _Query:
 
     def lcd(self, patch_size: int | None) -> tuple[np.ndarray, np.ndarray]:
         if patch_size not in self._lcd:
-            self._lcd[patch_size] = lcd_query(self.encode, self.spec, self.image, self.intrinsics, self.max_keypoints, patch_size, self.depth)
+            self._lcd[patch_size] = lcd_query(self.encode, self.spec, self.image, self.intrinsics, self.max_keypoints, patch_size, self.depth, self.scales)
         return self._lcd[patch_size]
 
 
+def check_scales(scales) -> tuple[float, ...]:
+    """Footprint scales of a query without depth: 1 to :data:`MAX_SCALES` distinct numbers in [0.25, 4]."""
+    try:
+        out = tuple(float(x) for x in scales)
+    except (TypeError, ValueError):
+        raise checks.InvalidInput(f"scales must be a list of numbers, got {scales!r}") from None
+    if not 1 <= len(out) <= MAX_SCALES or len(set(out)) != len(out) or not all(0.25 <= x <= 4.0 for x in out):
+        raise checks.InvalidInput(f"scales must be 1 to {MAX_SCALES} distinct numbers in [0.25, 4], got {list(out)}")
+    return out
+
+
+def describe_at_scales(encode: Encode, spec: ModelSpec, image: np.ndarray, uv: np.ndarray, patch_size: int,
+                       scales: tuple[float, ...] = DEFAULT_SCALES) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """2D descriptors of keypoints uv (K, 2) at footprints ``patch_size`` x each scale (at least 8 px), stacked.
+
+    Returns uv (M, 2) float32 and descriptors (M, D) float32, M <= K x len(scales): one row per keypoint and scale
+    whose patch fits the image, scale by scale. Matched at once against a map, the mutual nearest neighbours choose
+    each map point's scale (:func:`lcd.localize.match_2d3d`)."""
+    from lcd.describe import describe_image
+
+    uv = np.asarray(uv, np.float32).reshape(-1, 2)
+    sizes = list(dict.fromkeys(max(8, int(round(patch_size * s))) for s in scales))
+    rows, descs = [], []
+    for px in sizes:
+        desc, valid = describe_image(encode, spec, image, uv, patch_size=px)
+        rows.append(uv[valid])
+        descs.append(desc[valid])
+    return np.concatenate(rows), np.concatenate(descs)
+
+
 def lcd_query(encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, max_keypoints: int = 1024,
-              patch_size: int | None = 64, depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+              patch_size: int | None = 64, depth: np.ndarray | None = None,
+              scales: tuple[float, ...] = DEFAULT_SCALES) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The LCD side of a query photo: SIFT locations (half a patch from the border without depth) and their 2D
-    descriptors (a ``patch_size`` px footprint, or the cube at each keypoint's ``depth``).
-    Returns uv (K, 2) float32 and descriptors (K, D) float32 of the patches that could be cut."""
+    descriptors: at a ``patch_size`` px footprint times each of ``scales`` (:func:`describe_at_scales`), or the
+    cube at each keypoint's ``depth`` (scales unused).
+    Returns uv (M, 2) float32 and descriptors (M, D) float32 of the patches that could be cut (M <= keypoints x scales)."""
     from lcd.describe import describe_image
 
     margin = int(patch_size) // 2 if depth is None else 0
     uv = np.asarray(detect_keypoints(image, max_keypoints=max_keypoints, margin_px=margin), np.float32).reshape(-1, 2)
     if not len(uv):
         return uv, np.zeros((0, spec.descriptor_dim), np.float32)
-    desc, valid = describe_image(encode, spec, image, uv, depth=depth, intrinsics=intrinsics, patch_size=None if depth is not None else patch_size)
+    if depth is None:
+        return describe_at_scales(encode, spec, image, uv, int(patch_size), scales)
+    desc, valid = describe_image(encode, spec, image, uv, depth=depth, intrinsics=intrinsics)
     return uv[valid], desc[valid]
 
 
@@ -147,7 +186,7 @@ def localize_in_map(
     load: Callable[[str], MapData], method: str = "auto", *, max_keypoints: int = 1024, patch_size: int | None = None,
     depth: np.ndarray | None = None, ratio: float | None = None, feature_ratio: float | None = 0.9, reprojection_px: float = 8.0,
     iterations: int = 2000, min_inliers: int = 12, seed: int = 0, check: Callable[[str], None] | None = None,
-    fallback_patch_px: int = DEFAULT_PATCH_PX,
+    fallback_patch_px: int = DEFAULT_PATCH_PX, scales: tuple[float, ...] = DEFAULT_SCALES,
 ) -> MapLocalization:  # fmt: skip
     """The pose of a photo against each candidate submap; the one with the most inliers wins.
 
@@ -155,6 +194,7 @@ def localize_in_map(
     retrieval order; load(submap_id) -> :class:`MapData` (run once per candidate); method: one of
     :data:`METHODS`; patch_size: a fixed LCD 2D footprint in pixels, or None: the training footprint at the
     candidate's nominal depth (``fallback_patch_px`` for one without), unless ``depth`` gives each keypoint its own;
+    scales: without depth, the footprint's multiples each keypoint is described at (:func:`describe_at_scales`);
     ratio: Lowe's ratio of LCD matches (None: mutual nearest neighbours only);
     feature_ratio: that of feature matches; check(what): called before each candidate (default:
     ``encode.check`` when it has one: the service's deadline and cancellation). A photo that no candidate localizes is
@@ -163,7 +203,7 @@ def localize_in_map(
     if method not in METHODS:
         raise checks.InvalidInput(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     check = check if check is not None else getattr(encode, "check", None)  # the service's encode bridge has one
-    query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_patch_px)
+    query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_patch_px, check_scales(scales))
     pnp = {"reprojection_px": reprojection_px, "iterations": iterations, "min_inliers": min_inliers, "seed": seed}
     outcomes: list[tuple[Candidate, ImageLocalization | None]] = []
     for submap_id, score in candidates:

@@ -674,7 +674,7 @@ class Service:
             d, localize_in_map, image, intr, maps, load, "lcd" if cloud is not None else method, max_keypoints=max_keypoints, patch_size=patch_size,
             depth=depth, ratio=None if ratio >= 1.0 else ratio, feature_ratio=None if s.localize_feature_ratio >= 1.0 else s.localize_feature_ratio,
             reprojection_px=reprojection_px, iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed,
-            fallback_patch_px=s.localize_patch_px,
+            fallback_patch_px=s.localize_patch_px, scales=tuple(s.localize_scales),
         )  # fmt: skip
         if cloud is not None:  # not a stored submap: nothing to name
             loc.submap_id, loc.candidates = None, []

@@ -108,3 +108,31 @@ class TestFootprint:
         assert footprint_px(s.intrinsics, 1.0) > footprint_px(s.intrinsics, 2.0)  # nearer maps, larger patches
         assert _Query(fake_encode, SPEC, s.colors[0], s.intrinsics, 100, 32, None).footprint(data) == 32  # a fixed size wins
         assert _Query(fake_encode, SPEC, s.colors[0], s.intrinsics, 100, None, s.depths[0]).footprint(data) is None  # depth: per keypoint
+
+
+class TestScales:
+    """A query without depth is described at several multiples of its footprint, all matched at once."""
+
+    def test_rows_per_scale(self, synthetic_scene):
+        from lcd.relocalize import describe_at_scales, lcd_query
+
+        s = synthetic_scene
+        uv = np.array([[80.0, 60.0], [100.0, 70.0], [3.0, 3.0]], np.float32)  # the last one's patches leave the image
+        rows, desc = describe_at_scales(fake_encode, SPEC, s.colors[0], uv, 32, (0.5, 1.0, 2.0))
+        one, d1 = describe_at_scales(fake_encode, SPEC, s.colors[0], uv, 32, (1.0,))
+        assert one.shape == (2, 2) and rows.shape == (6, 2) and desc.shape == (6, 4)
+        assert np.array_equal(rows[2:4], one) and np.array_equal(desc[2:4], d1)  # scale by scale, the 1.0 rows are the single-scale ones
+        assert not np.array_equal(desc[0:2], d1)  # another footprint, another patch
+        # with depth each keypoint has its own footprint: scales do not multiply the rows
+        u_d, d_d = lcd_query(fake_encode, SPEC, s.colors[0], s.intrinsics, 50, None, s.depths[0], (0.7, 1.0, 1.4))
+        assert len(u_d) == len(d_d) <= 50
+
+    def test_localize_matches_every_scale(self, synthetic_scene, maps):
+        one, _ = run(synthetic_scene, maps, [("bare", None)], scales=(1.0,))
+        three, _ = run(synthetic_scene, maps, [("bare", None)], scales=(0.7, 1.0, 1.4))
+        assert one.num_keypoints < three.num_keypoints <= 3 * one.num_keypoints
+
+    @pytest.mark.parametrize("bad", [(), (1.0, 1.0), (0.1,), (1, 2, 3, 4, 5, 6), ("x",)])
+    def test_bad_scales(self, synthetic_scene, maps, bad):
+        with pytest.raises(InvalidInput, match="scales must be"):
+            run(synthetic_scene, maps, [("bare", None)], scales=bad)

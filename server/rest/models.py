@@ -209,7 +209,8 @@ class LocalizeRequest(Request):
     depth: ArrayOrFile | None = Field(None, description="(H, W) float32 metres or uint16 raw units, or a 16-bit PNG: the 2D footprint from depth")
     depth_scale: float | None = Field(None, description="raw depth units per metre (default 1000)")
     max_keypoints: int | None = Field(None, description="SIFT keypoints of the image (default 1024)")
-    patch_size: int | None = Field(None, description="LCD 2D patch footprint in pixels (default: each submap's training footprint at its nominal depth, else 64)")
+    patch_size: int | None = Field(None, description="LCD 2D patch footprint in pixels (default: each submap's training footprint at its nominal depth, else 64); "
+                                                         "each keypoint is described at LCD_LOCALIZE_SCALES times it")
     ratio: float | None = Field(None, description="Lowe's ratio of the LCD 2D-3D matches, (0, 1] (default 1.0: off)")
     reprojection_px: float | None = Field(None, description="RANSAC inlier threshold in pixels (default 8)")
 

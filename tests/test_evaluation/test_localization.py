@@ -172,6 +172,15 @@ class TestCli:
         assert lcd["keypoints_2d"] > 0 and lcd["keypoints_3d"] > 0
         assert 0.0 <= r["methods"]["lcd-d256-untrained"]["localized"]["0.25m_10deg"] <= 1.0
         assert (out / "localization_cdf.png").read_bytes()[:8] == PNG
+        assert r["conf"]["scales"] == [0.7, 1.0, 1.4]  # the service's footprints
+        # one footprint: a third of the 2D rows at most
+        cli_main(["eval", "localization", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE), "--out", str(out / "one"), "--frames", "0:20",
+                  "--queries", "1", "--map-frames", "8", "--exclude", "1", "--map-stride", "2", "--keypoint-voxel", "0.4",
+                  "--max-keypoints", "200", "--scales", "1", "--no-baselines"])  # fmt: skip
+        one = json.loads((out / "one" / "localization.json").read_text())
+        assert one["conf"]["scales"] == [1.0] and 3 * one["queries"][0]["methods"]["lcd-d256-untrained"]["keypoints_2d"] >= lcd["keypoints_2d"]
+        with pytest.raises(SystemExit, match="--scales: scales must be"):
+            cli_main(["eval", "localization", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE), "--out", str(out), "--scales", "1,1"])
 
     def test_bad_scan(self, tmp_path):
         with pytest.raises(SystemExit, match="lcd eval localization: "):

@@ -19,6 +19,7 @@ import pytest
 from lcd import arrays
 from lcd.client import LCDError, Localization
 from lcd.localize import detect_keypoints
+from lcd.patches import image_boxes
 from lcd.codec import from_tensor, to_tensor
 from lcd.v1 import lcd_pb2
 
@@ -124,9 +125,11 @@ class TestLocalize:
 
     def test_matches_are_query_keypoints_and_map_points(self, rest_reply, scene, map_keypoints):
         r = _from_rest(rest_reply)
-        # the server's default footprint is 64 px, so keypoints stay 32 px from the border
+        # the server's default footprint is 64 px, so keypoints stay 32 px from the border; each is described
+        # at 0.7, 1 and 1.4 times it (LCD_LOCALIZE_SCALES), where that patch fits the image
         sift = detect_keypoints(scene.colors[1], max_keypoints=1024, margin_px=32)
-        assert r["num_keypoints"] == len(sift)
+        fits = [image_boxes(sift, scene.colors[1].shape[:2], None, None, round(64 * k))[1].sum() for k in (0.7, 1.0, 1.4)]
+        assert fits[1] == len(sift) and fits[0] == len(sift) and r["num_keypoints"] == sum(fits) > 2 * len(sift)
         for uv in r["uv"]:
             assert np.abs(sift - uv).max(axis=1).min() == 0
         for xyz in r["xyz"]:
@@ -169,7 +172,9 @@ class TestLocalize:
     def test_options_are_applied(self, client, scene, intr, submap):
         r = client.post("/localize", json={"image": enc(scene.colors[1]), "intrinsics": intr, "submap_id": SUBMAP, "max_keypoints": 5, "patch_size": 16, **OPTS})
         assert r.status_code == 200, r.text
-        assert r.json()["num_keypoints"] == len(detect_keypoints(scene.colors[1], 5, margin_px=8)) == 5
+        sift = detect_keypoints(scene.colors[1], 5, margin_px=8)
+        fits = [image_boxes(sift, scene.colors[1].shape[:2], None, None, round(16 * k))[1].sum() for k in (0.7, 1.0, 1.4)]
+        assert len(sift) == 5 and fits[1] == 5 and r.json()["num_keypoints"] == sum(fits)  # a fixed footprint is scaled too
 
     def test_no_pose_is_200_with_a_reason(self, client, sdk_http, scene, intr, submap):
         flat = np.full_like(scene.colors[1], 128)

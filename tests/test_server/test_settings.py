@@ -55,6 +55,15 @@ class TestSettings:
         with pytest.raises(ValidationError, match="chunk_sizes"):
             Settings(chunk_sizes={"point_encoder": 0})
 
+    def test_localize_scales(self, monkeypatch):
+        assert Settings().localize_scales == [0.7, 1.0, 1.4]
+        monkeypatch.setenv("LCD_LOCALIZE_SCALES", "[1.0]")
+        assert Settings().localize_scales == [1.0]
+        for bad in ("[]", "[1.0, 1.0]", "[0.1]", "[1, 1.1, 1.2, 1.3, 1.4, 1.5]"):
+            monkeypatch.setenv("LCD_LOCALIZE_SCALES", bad)
+            with pytest.raises(ValidationError, match="localize_scales"):
+                Settings()
+
     def test_unknown_setting_is_refused(self):
         with pytest.raises(ValidationError):
             Settings(max_batch=3)
