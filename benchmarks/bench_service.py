@@ -17,8 +17,8 @@ One run, one machine, in this order:
 
     python benchmarks/bench_service.py [--model PATH] [--duration 5] [--configs 1x2 2x1 1x1]
 
-Goals (speed issue): served point-patch throughput at concurrency 32 >= 0.85 of the reference
-for REST and gRPC; the big-fragment request >= 0.85 of in-process extraction + encoding;
+Goals (speed issues): served point-patch throughput at concurrency 32 >= 0.85 of the reference
+for REST and gRPC, >= 0.9 with 16 patches a request; the big-fragment request >= 0.85 of in-process extraction + encoding;
 a single small request's p50 within 5 ms of the reference's batch-1 latency; extraction
 >= 5000 patches/s.
 """
@@ -308,7 +308,7 @@ def main() -> None:
                 top = max(args.concurrency)
                 for n in args.request_patches:
                     tput = served[f"{t} {n} {top}"][0]
-                    print(f"{config} {t}: concurrency {top}, {n} patch(es)/request: {tput:.1f} patches/s = {tput / best:.2f} of the reference {best:.1f} (goal >= 0.85)")
+                    print(f"{config} {t}: concurrency {top}, {n} patch(es)/request: {tput:.1f} patches/s = {tput / best:.2f} of the reference {best:.1f} (goal >= {0.9 if n >= 16 else 0.85})")
                 if 1 in args.concurrency and 1 in args.request_patches:
                     p50 = served[f"{t} 1 1"][1]
                     print(f"{config} {t}: single-request p50 {p50:.2f} ms vs reference batch-1 {b1:.2f} ms: +{p50 - b1:.2f} ms (goal <= 5 ms)")

@@ -291,9 +291,9 @@ def _wants_binary(entry: core.ModelEntry, doc: dict, params: dict) -> bool:
 
 
 def _deadline(request: Request, params: dict) -> float | None:
-    from ..rest.body import get_deadline  # the X-Request-Timeout header, as every LCD route
+    from ..rest.body import deadline_of  # the X-Request-Timeout header, as every LCD route
 
-    deadline = get_deadline(request)
+    deadline = deadline_of(request)
     timeout = core.timeout_s(params.get(core.TIMEOUT_PARAMETER))
     if timeout is not None:
         by_parameter = request.scope.get("state", {}).get("t0", time.monotonic()) + timeout

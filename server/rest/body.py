@@ -141,11 +141,18 @@ def json_schema_defs(*models: type[BaseModel]) -> dict:
     return out
 
 
-def get_service(request: Request):
+# The dependencies are coroutines: FastAPI runs a plain ``def`` dependency in its thread pool, a thread hand-off
+# per dependency and request, where these only read the request.
+async def get_service(request: Request):
     return request.app.state.service
 
 
-def get_deadline(request: Request) -> float | None:
+async def get_deadline(request: Request) -> float | None:
+    """The ``Deadline`` dependency: :func:`deadline_of` the request."""
+    return deadline_of(request)
+
+
+def deadline_of(request: Request) -> float | None:
     """Absolute monotonic deadline from ``X-Request-Timeout`` (seconds), counted from arrival."""
     value = request.headers.get(TIMEOUT_HEADER)
     if value is None:

@@ -150,6 +150,33 @@ class TestStartup:
         assert call.headers["retry-after"] == "1"
 
 
+class TestHotPath:
+    def test_every_route_and_dependency_runs_on_the_event_loop(self, tmp_path):
+        """FastAPI runs a plain ``def`` endpoint or dependency in its thread pool: a thread hand-off per request each."""
+        import inspect
+
+        from fastapi.routing import APIRoute
+
+        from lcd.server.rest import ROUTERS, create_app, oip_router
+        from lcd.server.service import Service
+        from lcd.server.settings import Settings
+
+        settings = Settings(data_dir=tmp_path)
+        app = create_app(Service(settings), settings)
+
+        def sync_calls(dependant, where):
+            for dep in dependant.dependencies:
+                yield from sync_calls(dep, where)
+            if dependant.call is not None and not inspect.iscoroutinefunction(dependant.call):
+                yield f"{where}: {dependant.call.__name__}"
+
+        included = [r for router in (*ROUTERS, oip_router) for r in router.routes]
+        routes = [r for r in (*app.routes, *included) if isinstance(r, APIRoute)]
+        assert len(routes) > 20 and {"/describe/points", "/v2/models/{name}/infer", "/docs"} <= {r.path for r in routes}
+        found = [c for r in routes for c in sync_calls(r.dependant, f"{sorted(r.methods)[0]} {r.path}")]
+        assert found == []
+
+
 class TestImports:
     def test_server_never_imports_torch_or_training(self):
         import subprocess
