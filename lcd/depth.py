@@ -60,12 +60,19 @@ class DepthPlan:
         return len(self.centers)
 
 
-def _sparse(sparse_uv: np.ndarray, sparse_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The sparse samples (S, 2) pixels and (S,) metres > 0 as float64 (S >= 1)."""
+def check_samples(sparse_uv: np.ndarray, sparse_z: np.ndarray, size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The sparse samples (S, 2) pixels and (S,) metres > 0 as float64 (S >= 1); with ``size`` (width, height),
+    every sample's nearest pixel must lie inside the image. Raises :class:`lcd.errors.InvalidInput` saying which."""
     uv = checks.array(np.asarray(sparse_uv), "sparse_uv", ("S", 2), dtype="float64")
     z = checks.array(np.asarray(sparse_z), "sparse_z", (len(uv),), dtype="float64")
     if z.min() <= 0:
         raise checks.InvalidInput(f"sparse_z must be depths in metres > 0, got a minimum of {z.min():.4g}")
+    if size is not None:
+        w, h = size
+        outside = (uv[:, 0] < -0.5) | (uv[:, 0] >= w - 0.5) | (uv[:, 1] < -0.5) | (uv[:, 1] >= h - 0.5)
+        if outside.any():
+            i = int(np.flatnonzero(outside)[0])
+            raise checks.InvalidInput(f"sparse_uv must lie inside the {w}x{h} image; {int(outside.sum())} do not, e.g. #{i} at {uv[i].tolist()}")
     return uv, z
 
 
@@ -108,7 +115,7 @@ def plan_depth_patches(
     image = checks.image(np.asarray(image))
     if image.shape[:2] != (intrinsics.height, intrinsics.width):
         raise ValueError(f"image is {image.shape[1]}x{image.shape[0]} but the intrinsics say {intrinsics.width}x{intrinsics.height}")
-    uv, z = _sparse(sparse_uv, sparse_z)
+    uv, z = check_samples(sparse_uv, sparse_z)
     if k < 1:
         raise ValueError(f"k must be >= 1, got {k}")
     if not radius > 0:
@@ -205,7 +212,7 @@ def assemble_depth(
     if sparse_uv is not None or sparse_z is not None:
         if sparse_uv is None or sparse_z is None:
             raise ValueError("give both sparse_uv and sparse_z, or neither")
-        suv, sz = _sparse(sparse_uv, sparse_z)
+        suv, sz = check_samples(sparse_uv, sparse_z)
         r = np.floor(suv + 0.5).astype(np.int64)
         ok = (r[:, 0] >= 0) & (r[:, 0] < width) & (r[:, 1] >= 0) & (r[:, 1] < height)
         depth[r[ok, 1], r[ok, 0]] = sz[ok]
@@ -256,7 +263,7 @@ def interpolate_depth(sparse_uv: np.ndarray, sparse_z: np.ndarray, height: int, 
         raise ValueError(f"method must be 'nearest' or 'linear', got {method!r}")
     if height < 1 or width < 1:
         raise ValueError(f"height and width must be >= 1, got {height}x{width}")
-    uv, z = _sparse(sparse_uv, sparse_z)
+    uv, z = check_samples(sparse_uv, sparse_z)
     _, first = np.unique(uv, axis=0, return_index=True)
     first = np.sort(first)
     uv, z = uv[first], z[first]

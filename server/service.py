@@ -46,7 +46,7 @@ import numpy as np
 from lcd import DEPTH_SCALE, checks, codec
 from lcd.bundle import Bundle, ModelSpec, load_bundle
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
-from lcd.depth import complete_depth
+from lcd.depth import check_samples, complete_depth
 from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, TooLarge, Unavailable
 from lcd.maps import Keyframe, build_submap
 from lcd.matching import match_descriptors
@@ -697,9 +697,7 @@ class Service:
         self.limit(grid * grid, s.max_keypoints, f"grid {grid} x {grid} depth patches", "max_keypoints")
         sparse_uv = checks.array(sparse_uv, "sparse_uv", ("S", 2))
         self.limit(len(sparse_uv), s.depth_max_samples, f"{len(sparse_uv)} depth samples", "depth_max_samples")
-        sparse_z = checks.array(sparse_z, "sparse_z", (len(sparse_uv),))
-        if float(sparse_z.min()) <= 0:
-            raise InvalidInput(f"sparse_z must be depths in metres > 0, got a minimum of {float(sparse_z.min()):.4g}")
+        sparse_uv, sparse_z = check_samples(sparse_uv, sparse_z)
         R_cw = None
         if pose is not None:
             T = checks.pose(pose, "pose")
@@ -708,8 +706,5 @@ class Service:
         image = await self._image(image)
         h, w = image.shape[:2]
         intr = codec.image_intrinsics(intrinsics, w, h)
-        outside = (sparse_uv[:, 0] < -0.5) | (sparse_uv[:, 0] >= w - 0.5) | (sparse_uv[:, 1] < -0.5) | (sparse_uv[:, 1] >= h - 0.5)
-        if outside.any():
-            i = int(np.flatnonzero(outside)[0])
-            raise InvalidInput(f"sparse_uv must lie inside the {w}x{h} image; {int(outside.sum())} do not, e.g. #{i} at {sparse_uv[i].tolist()}")
+        check_samples(sparse_uv, sparse_z, (w, h))
         return await self._pipeline(d, complete_depth, image, sparse_uv, sparse_z, intr, grid=grid, R_cw=R_cw)

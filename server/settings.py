@@ -18,7 +18,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from lcd import maps as lcd_maps
 from lcd.bundle import GRAPHS
-from lcd.relocalize import DEFAULT_SCALES, MAX_SCALES, check_scales
+from lcd.relocalize import DEFAULT_SCALES, check_scales
 
 DEFAULT_MODEL = Path("models") / "lcd-d256"
 # server/ is mapped to lcd.server, so the repository root is one level above this file's folder.
@@ -155,7 +155,7 @@ class Settings(BaseSettings):
     localize_keypoints: int = Field(1024, ge=1, description="SIFT keypoints of a query image unless the request says")
     localize_max_keypoints: int = Field(4096, ge=1, description="the most a request may ask for")
     localize_patch_px: int = Field(64, ge=4, description="LCD 2D patch footprint (px) of a query without depth against a map of unknown depth (a keyframe submap gives the training footprint at its nominal depth)")
-    localize_scales: list[float] = Field(default_factory=lambda: list(DEFAULT_SCALES), min_length=1, max_length=MAX_SCALES,
+    localize_scales: list[float] = Field(default_factory=lambda: list(DEFAULT_SCALES),
                                          description="LCD 2D footprints of a query without depth, as multiples of its footprint (all matched at once; "
                                                      "JSON list, e.g. [1.0] for one); 1-5 distinct values in [0.25, 4]")
     localize_ratio: float = Field(1.0, gt=0.0, le=1.0, description="Lowe's ratio of the 2D-3D matches (1.0: off, mutual nearest neighbours only)")
@@ -180,7 +180,7 @@ class Settings(BaseSettings):
                 raise ValueError(f"{field}: {bad} — keys must be {', '.join(GRAPHS)} and sizes >= 1")
         try:
             check_scales(self.localize_scales)
-        except Exception as exc:  # lcd.errors.InvalidInput
+        except ValueError as exc:  # lcd.errors.InvalidInput
             raise ValueError(f"localize_scales: {exc}") from None
         if self.max_timeout_s < self.default_timeout_s:
             raise ValueError(f"max_timeout_s ({self.max_timeout_s}) must be >= default_timeout_s ({self.default_timeout_s})")
