@@ -56,6 +56,7 @@ nav:
       - Localize photos in a scanned room: guides/localize.md
       - Build training data from your scans: guides/datasets.md
       - Train and export: guides/training.md
+      - Fit the model to your room: guides/adapt.md
       - Register two scans: guides/registration.md
       - Place recognition: guides/place-recognition.md
       - Depth completion: guides/depth.md

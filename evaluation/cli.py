@@ -121,6 +121,7 @@ def _eval_localization(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True, type=Path, help="model bundle folder")
     p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for localization.json and localization_cdf.png")
     p.add_argument("--frames", default=None, help="frame range of queries and maps, e.g. 500:600 (python slice)")
+    p.add_argument("--query-frames", default=None, help="draw the queries from this range instead (maps still from --frames), e.g. 40:50: frames lcd adapt never used")
     p.add_argument("--queries", type=int, default=10, help="query frames, evenly spaced over the range")
     p.add_argument("--map-frames", type=int, default=50, help="window of consecutive frames around a query that its map comes from")
     p.add_argument("--exclude", type=int, default=10, help="the query's neighbours within this many frames stay out of its map")

@@ -310,12 +310,14 @@ def evaluate_localization(
     conf: dict | None = None,
     baselines: bool = True,
     seed: int = 0,
+    query_range: slice | str | None = None,
 ) -> dict:
     """Localize query frames against maps of other frames, for each method.
 
     scan: a scan folder; model: a bundle folder for the ``lcd`` method; baselines: also
     run ``sift-map`` and ``oracle`` (only with a model); methods: extra or replacing
-    methods (name -> method(query, map)); conf: overrides of ``confs["default"]``.
+    methods (name -> method(query, map)); conf: overrides of ``confs["default"]``;
+    query_range: the frames queries are drawn from (default ``frames``, which the maps come from).
     Returns ``{"scan", "frames", "conf", "queries": [{"frame", "map_frames", "map_points",
     "map_keypoints", "nominal_depth", "methods": {name: row}}], "methods": {name:
     summarize(...)}, "order", "models", "seconds"}``.
@@ -336,7 +338,8 @@ def evaluate_localization(
     idx = np.arange(len(scan_obj))
     allowed = (idx[frames] if frames is not None else idx)
     allowed = allowed[scan_obj.valid[allowed]]
-    queries = query_frames(scan_obj.valid, frames, conf["queries"])
+    query_range = parse_frames(query_range) if isinstance(query_range, str) else query_range
+    queries = query_frames(scan_obj.valid, frames if query_range is None else query_range, conf["queries"])
     per_query, rows = [], {name: [] for name in todo}
     t_map = 0.0
     for q in queries:
@@ -415,13 +418,16 @@ def parse_scales(text: str) -> tuple[float, ...]:
 def main(args: argparse.Namespace) -> dict:
     """``lcd eval localization``: evaluate, print the table, write localization.json and localization_cdf.png."""
     if getattr(args, "protocol", "window") == "retrieval":
+        if getattr(args, "query_frames", None):
+            raise EvalError("--query-frames belongs to the window protocol; --protocol retrieval draws its queries from --frames")
         return _main_retrieval(args)
     conf = {"queries": args.queries, "map_frames": args.map_frames, "exclude": args.exclude, "map_stride": args.map_stride,
             "keypoint_voxel": args.keypoint_voxel, "max_keypoints": args.max_keypoints, "reprojection_px": args.reprojection,
             "ratio": args.ratio if args.ratio > 0 else None}  # fmt: skip
     if args.scales is not None:
         conf["scales"] = parse_scales(args.scales)
-    result = evaluate_localization(args.scan, args.model, frames=args.frames, conf=conf, baselines=not args.no_baselines, seed=args.seed)
+    result = evaluate_localization(args.scan, args.model, frames=args.frames, conf=conf, baselines=not args.no_baselines, seed=args.seed,
+                                   query_range=getattr(args, "query_frames", None))  # fmt: skip
     out = Path(args.out)
     result["files"] = {"json": str(out / "localization.json"), "plot": str(out / "localization_cdf.png")}
     write_json(out / "localization.json", result)

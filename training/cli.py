@@ -83,6 +83,52 @@ def _run_train(args: argparse.Namespace) -> None:
     train.main(args)
 
 
+def _adapt(commands) -> None:
+    p = commands.add(
+        "adapt",
+        help="fine-tune a bundle on the RGB-D scan of one room; keeps the better of before and after on held-out frames",
+        description="Splits the scan's frames (the last --holdout fraction held out), builds pairs, scores the base bundle on the held-out "
+        "frames, fine-tunes it within the time budget, scores the result, and writes the better of the two as a complete bundle "
+        "(graphs, vocabulary, model.json, README.md card). Needs the train extra.",
+    )
+    p.add_argument("--scan", required=True, type=Path, help="scan folder with depth and poses (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", required=True, type=Path, help="base bundle folder, e.g. models/lcd-d256")
+    p.add_argument("--out", required=True, type=Path, help="bundle folder to write")
+    p.add_argument("--minutes", type=float, default=15.0, help="wall-clock budget of the whole run (default 15)")
+    p.add_argument("--max-steps", type=int, default=None, help="also stop fine-tuning after this many steps")
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N or auto")
+    p.add_argument("--frames", default=None, help="frames of the scan to use at all, e.g. 0:400 (the rest stay untouched for a later test)")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of the usable frames held out, the last ones (default 0.2)")
+    p.add_argument("--pairs", type=int, default=6000, help="training pairs (default 6000)")
+    p.add_argument("--val-pairs", type=int, default=1000, help="held-out pairs of each pairing (default 1000)")
+    p.add_argument("--min-distance", type=float, default=0.2, help="metres between the cameras of a held-out cross-view pair (default 0.2)")
+    p.add_argument("--queries", type=int, default=5, help="held-out frames localized before and after (default 3; 0 skips; about a minute each on 2 cores)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="training settings over the recipe (lr=1e-4 color_jitter=0.2 white_balance=0.1)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=None, help="pair-building processes (default: all cores)")
+    p.add_argument("--name", default=None, help="model name (default: the --out folder name)")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.set_defaults(func=_run_adapt)
+
+
+def _run_adapt(args: argparse.Namespace) -> None:
+    try:
+        from lcd.training import adapt
+        from lcd.training.train import parse_overrides
+    except ImportError as exc:  # torch: the train extra
+        raise SystemExit(f"lcd adapt: needs the train extra (pip install 'lcd-service[train]'): {exc}") from None
+    try:
+        conf = adapt.AdaptConf(minutes=args.minutes, max_steps=args.max_steps, frames=args.frames, holdout=args.holdout, pairs=args.pairs,
+                               val_pairs=args.val_pairs, min_distance=args.min_distance, queries=args.queries, overrides=parse_overrides(args.set),
+                               seed=args.seed, device=args.device, workers=args.workers, name=args.name)  # fmt: skip
+        record = adapt.adapt(args.scan, args.model, args.out, conf, overwrite=args.overwrite)
+    except (adapt.AdaptError, ValueError) as exc:
+        raise SystemExit(f"lcd adapt: {exc}") from None
+    judged = record["judged"]
+    print(f"wrote {args.out}: kept the {'fine-tuned' if record['kept'] == 'adapted' else 'base'} graphs; held-out {judged} top-1 "
+          f"{record['before'][judged]['top1']:.3f} before, {record['after'][judged]['top1']:.3f} after {record['steps']} steps")  # fmt: skip
+
+
 def _export(commands) -> None:
     p = commands.add(
         "export",
@@ -229,6 +275,6 @@ def _run_bench_train_step(args: argparse.Namespace) -> None:
 
 
 def register(commands) -> None:
-    """The training subsystem's commands: dataset, train, export (and export triton), quantize, bench train-step."""
-    for add in (_dataset, _train, _export, _quantize, _bench):
+    """The training subsystem's commands: dataset, train, adapt, export (and export triton), quantize, bench train-step."""
+    for add in (_dataset, _train, _adapt, _export, _quantize, _bench):
         add(commands)

@@ -51,6 +51,11 @@ def _initializers(path: Path) -> tuple[dict[str, np.ndarray], list[tuple[str, st
 
     graph = onnx.load(str(path)).graph
     arrays = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    # the exporter stores equal tensors once and names the others by Identity nodes (an untrained model's
+    # BatchNorm statistics equal its weights and biases: ones and zeros)
+    for n in graph.node:
+        if n.op_type == "Identity" and n.input[0] in arrays:
+            arrays.setdefault(n.output[0], arrays[n.input[0]])
     convs = [(n.input[1], n.input[2] if len(n.input) > 2 else None) for n in graph.node if n.op_type == "Conv"]
     return arrays, convs
 

@@ -415,6 +415,7 @@ def train(
     epochs: int | None = None,
     overrides: dict[str, Any] | None = None,
     device: str | None = "cpu",
+    max_seconds: float | None = None,
 ) -> Path:
     """Train, checkpointing into ``out``; returns ``out``.
 
@@ -424,14 +425,19 @@ def train(
     validating and saving); ``resume`` continues from ``out/last.state.pth``.
     ``device``: ``cpu`` (default), ``cuda`` or ``auto``; checkpoints are always written
     with CPU tensors, so a run can move between machines with ``--resume``.
+    ``max_seconds``: a wall-clock budget from the first step (validation included): the run
+    stops after the first step past it, then validates and saves as at ``max_steps``.
     """
     name, conf = resolve_conf(conf, overrides)
     if epochs is not None:
         conf["epochs"] = int(epochs)
     out = Path(out)
     ddp = _Distributed()
+    if max_seconds is not None and ddp.enabled:  # each rank's clock would stop it at another step
+        ddp.close()
+        raise ValueError("max_seconds needs a single process; under torchrun give max_steps")
     try:
-        return _train(name, conf, [Path(d) for d in data], out, max_steps, resume, seed, workers, val_data, ddp, resolve_device(device))
+        return _train(name, conf, [Path(d) for d in data], out, max_steps, resume, seed, workers, val_data, ddp, resolve_device(device), max_seconds)
     finally:
         ddp.close()
 
@@ -457,7 +463,8 @@ def _calibration_batches(dataset, batch: int, seed: int):
         yield torch.stack([it[0] for it in items]), torch.stack([it[1] for it in items])
 
 
-def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, ddp: _Distributed, device: torch.device) -> Path:
+def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, ddp: _Distributed, device: torch.device,
+           max_seconds: float | None = None) -> Path:  # fmt: skip
     configure_cpu(max(1, len(os.sched_getaffinity(0)) // ddp.world))
     if device.type == "cuda" and ddp.enabled:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
@@ -607,10 +614,16 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
                 writer.add_scalar(f"val_{key}/top1_2d3d", m["top1_2d3d"], step)
                 writer.add_scalar(f"val_{key}/fpr95", m["fpr95"], step)
                 log(f"step {step} epoch {epoch}: val {key} top1_2d3d@{m['pool']} {m['top1_2d3d']:.3f} fpr95 {m['fpr95']:.3f} loss {m['loss']:.4f}")
+            shown["val"] = f"{metrics['top1_2d3d']:.3f}"
+            bar.set_postfix(shown)
         save(metrics, batch_in_epoch)
         ddp.barrier()
 
-    bar = tqdm(total=total, initial=min(step, total), disable=not ddp.main, desc=name, unit="step", dynamic_ncols=True)
+    # under a time budget alone the step count is open: the bar counts steps and shows their rate
+    bar_total = None if max_seconds is not None and max_steps is None else total
+    bar = tqdm(total=bar_total, initial=min(step, total), disable=not ddp.main, desc=name, unit="step", dynamic_ncols=True)
+    shown: dict[str, str] = {}  # the bar's postfix: the last step's loss and the last validation top-1
+    deadline = None if max_seconds is None else time.perf_counter() + float(max_seconds)
     done = step >= total
     while not done and epoch < conf["epochs"]:
         sampler.set_epoch(epoch, skip * batch)
@@ -644,7 +657,8 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
             if ddp.main:
                 window.append(losses["loss"].item())
                 bar.update(1)
-                bar.set_postfix(loss=f"{window[-1]:.4f}", refresh=False)
+                shown["loss"] = f"{window[-1]:.4f}"
+                bar.set_postfix(shown, refresh=False)
                 if step % conf["log_every"] == 0:
                     curve.append({"step": step, "loss": sum(window) / len(window)})
                     window = []
@@ -652,7 +666,7 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
                         writer.add_scalar(f"train/{k}", v.item(), step)
                     writer.add_scalar("train/samples_per_s", batch * ddp.world / max(now - t0, 1e-9), step)
                     writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
-            if step >= total:
+            if step >= total or (deadline is not None and now >= deadline):
                 done = True
                 break
             if step % conf["checkpoint_every"] == 0:

@@ -151,6 +151,12 @@ class TestEvaluateLocalization:
         assert all(q["frame"] not in q["map_frames"] for q in r["queries"])
         assert "oracle" in table(r)
 
+    def test_query_range(self, synthetic_scan):
+        """Queries from one range (frames lcd adapt never used), maps from all the frames around them."""
+        r = evaluate_localization(synthetic_scan, methods={"random": random_method}, conf=SMALL, query_range="16:20")
+        assert [q["frame"] for q in r["queries"]] == [16, 19]
+        assert all(q["map_frames"] and min(q["map_frames"]) < 16 for q in r["queries"])
+
     def test_exception(self, synthetic_scan):
         with pytest.raises(EvalError, match="nothing to evaluate"):
             evaluate_localization(synthetic_scan, conf=SMALL)

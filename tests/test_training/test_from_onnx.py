@@ -89,6 +89,20 @@ class TestLoadBundle:
             raw = p2.encode(patches), q2.encode(points)
         assert min((e * t).sum(1).mean() for e, t in zip(ev, tr)) > max((e * r).sum(1).mean() for e, r in zip(ev, raw))
 
+    def test_an_untrained_bundle_whose_tensors_the_exporter_shared(self, tmp_path):
+        """A fresh model's BatchNorm statistics equal its weights and biases (ones, zeros): the exporter stores them
+        once and names the copies by Identity nodes, which the loader follows."""
+        from lcd.training.export import export_untrained
+
+        export_untrained(tmp_path / "u", descriptor_dim=DIM, seed=0)
+        torch.manual_seed(0)  # export_untrained's networks, again
+        patchnet, pointnet = build(DIM)
+        p, q, dim = load_bundle(tmp_path / "u")
+        assert dim == DIM
+        want, got = _outputs(patchnet.eval(), pointnet.eval()), _outputs(p, q)
+        for name in want:
+            torch.testing.assert_close(got[name], want[name], atol=2e-5, rtol=1e-4, msg=name)
+
     def test_exception(self, exported, tmp_path):
         _, _, bundle = exported
         with pytest.raises(FileNotFoundError, match="not a model bundle"):

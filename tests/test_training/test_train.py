@@ -130,6 +130,12 @@ class TestResolveConf:
         state = torch.load(tmp_path / "d" / "last.state.pth", weights_only=False)
         assert state["optimizer"]["param_groups"][0]["lr"] == 1e-4 and state["step"] == 2
 
+    def test_max_seconds_stops_then_validates_and_saves(self, pairs, tmp_path):
+        """A wall-clock budget: the run stops at the first step past it, validated and saved as at max_steps."""
+        out = train("tiny", [pairs], tmp_path / "timed", max_steps=10_000, seed=0, max_seconds=0.0)
+        run = json.loads((out / "run.json").read_text())
+        assert run["steps"] == 1 and run["history"][-1]["step"] == 1 and (out / "best.pth").is_file()
+
     def test_init_starts_from_another_runs_weights(self, tiny_run, pairs, tmp_path):
         """--init: the first step's weights are the other run's (not a fresh seed's); the step count starts at 0."""
         out = train("tiny", [pairs], tmp_path / "warm", max_steps=1, overrides={"init": str(tiny_run / "last.pth"), "lr": 0.0, "weight_decay": 0.0, "momentum": 0.0})
