@@ -147,6 +147,8 @@ def describe_at_scales(encode: Encode, spec: ModelSpec, image: np.ndarray, uv: n
     from lcd.describe import describe_image
 
     uv = np.asarray(uv, np.float32).reshape(-1, 2)
+    if not len(uv):  # no keypoint at all (a footprint wider than the image leaves none inside it)
+        return uv, np.zeros((0, spec.descriptor_dim), np.float32)
     sizes = list(dict.fromkeys(max(8, int(round(patch_size * s))) for s in scales))
     rows, descs = [], []
     for px in sizes:

@@ -126,6 +126,9 @@ class TestScales:
         # with depth each keypoint has its own footprint: scales do not multiply the rows
         u_d, d_d = lcd_query(fake_encode, SPEC, s.colors[0], s.intrinsics, 50, None, s.depths[0], (0.7, 1.0, 1.4))
         assert len(u_d) == len(d_d) <= 50
+        # no keypoint at all (a close-range footprint wider than the image keeps none inside it): no rows, no error
+        none, d0 = describe_at_scales(fake_encode, SPEC, s.colors[0], np.zeros((0, 2), np.float32), 32)
+        assert none.shape == (0, 2) and d0.shape == (0, 4)
 
     def test_localize_matches_every_scale(self, synthetic_scene, maps):
         one, _ = run(synthetic_scene, maps, [("bare", None)], scales=(1.0,))

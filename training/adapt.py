@@ -249,7 +249,7 @@ def adapt(scan: str | Path, model: str | Path, out: str | Path, conf: AdaptConf 
     return record
 
 
-def _pairs(scan_path: Path, split: Split, base, conf: AdaptConf, work: Path) -> tuple[Path, dict[str, dict], dict[str, str]]:
+def _pairs(scan_path: Path, scan_obj: Scan, split: Split, base, conf: AdaptConf, work: Path) -> tuple[Path, dict[str, dict], dict[str, str]]:
     """The training h5, the held-out correspondences by pairing, and why a pairing is missing."""
     same = BuildConf(pairing="same-frame", axes=base.point_axes)
     try:
@@ -263,7 +263,11 @@ def _pairs(scan_path: Path, split: Split, base, conf: AdaptConf, work: Path) -> 
                                workers=conf.workers)  # fmt: skip
         except (BuildError, ValueError) as exc:
             missing[pairing] = str(exc)
-            _say(f"no held-out {pairing} pairs ({exc})")
+            if pairing == "cross-view":
+                cams = scan_obj.poses[split.held_out_frames, :3, 3]
+                spread = float(np.linalg.norm(cams[:, None] - cams[None], axis=-1).max())
+                missing[pairing] += f" (the held-out cameras are at most {spread:.2f} m apart: a larger --holdout or a smaller --min-distance gives some)"
+            _say(f"no held-out {pairing} pairs: {missing[pairing]}")
             continue
         held[pairing] = {"h5": h5, "rows": load_correspondences(h5)}
     if not held:
@@ -272,7 +276,7 @@ def _pairs(scan_path: Path, split: Split, base, conf: AdaptConf, work: Path) -> 
 
 
 def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Split, conf: AdaptConf, t0: float, budget: float, overwrite: bool) -> dict:
-    train_h5, held, missing = _pairs(scan_path, split, base, conf, work)
+    train_h5, held, missing = _pairs(scan_path, scan_obj, split, base, conf, work)
     judged = "cross-view" if "cross-view" in held else "same-frame"
     rows = {p: h["rows"] for p, h in held.items()}
     counts = ", ".join(f"{len(r['images'])} {p}" for p, r in rows.items())
@@ -364,10 +368,17 @@ def _cell(figures: dict[str, Any], pairing: str) -> str:
     return "—" if f is None else f"{f['top1']:.3f} / {f['fpr95']:.3f}"
 
 
+def _localized(f: dict[str, Any]) -> str:
+    text = f"{f['localized']} / {f['queries']}"
+    if f.get("median_rotation_deg") is not None:
+        text += f" (median {f['median_rotation_deg']:.2f}° / {f['median_translation_m']:.3f} m)"
+    return text
+
+
 def model_card(card: dict[str, Any]) -> str:
     """The README.md of an adapted bundle, from its model.json (``adaptation`` record)."""
     a = card["adaptation"]
-    loc = lambda f: "—" if "localization" not in f else f"{f['localization']['localized']} / {f['localization']['queries']}"  # noqa: E731
+    loc = lambda f: "—" if "localization" not in f else _localized(f["localization"])  # noqa: E731
     hist = {p: f"{a['before'][p]['histogram_top1']:.3f}" for p in ("same-frame", "cross-view") if p in a["before"]}
     rows = [
         f"| before ({a['base']['name']}) | {_cell(a['before'], 'same-frame')} | {_cell(a['before'], 'cross-view')} | {loc(a['before'])} |",
@@ -375,7 +386,10 @@ def model_card(card: dict[str, Any]) -> str:
         f"| colour histogram | {hist.get('same-frame', '—')} | {hist.get('cross-view', '—')} | |",
     ]
     kept = "the fine-tuned graphs" if a["kept"] == "adapted" else f"the base graphs: fine-tuning did not raise the held-out {a['judged']} top-1"
-    missing = "".join(f"\n- No held-out {p} pairs: {why}" for p, why in a["pairs"]["missing"].items())
+    missing = "\n" + "".join(f"\n- No held-out {p} pairs: {why}" for p, why in a["pairs"]["missing"].items()) if a["pairs"]["missing"] else ""
+    held = ", ".join(f"{n} {p}" for p, n in a["pairs"]["held_out"].items())
+    if "cross-view" in a["pairs"]["held_out"]:
+        held += f" (cross-view: cameras ≥ {a['pairs']['min_distance']:g} m apart)"
     return f"""# Model card: {card['name']} (an adapted bundle)
 
 Written by `lcd adapt`. **Kept: {kept}.**
@@ -385,7 +399,7 @@ Written by `lcd adapt`. **Kept: {kept}.**
 | **Base model** | `{a['base']['name']}` at `{a['base']['path']}`, model.json sha256 `{a['base']['sha256']}` |
 | **Scan** | `{a['scan']['path']}` ({a['scan']['layout']} layout, {a['scan']['frames']} frames{', frames ' + a['scan']['used'] if a['scan']['used'] else ''}) |
 | **Frames** | training {a['split']['train']} ({a['split']['train_frames']} frames), {a['split']['unused']} unused, held out {a['split']['held_out']} ({a['split']['held_out_frames']} frames) |
-| **Pairs** | {a['pairs']['train']} same-frame training pairs; held out: {', '.join(f'{n} {p}' for p, n in a['pairs']['held_out'].items())} (cross-view: cameras ≥ {a['pairs']['min_distance']:g} m apart) |
+| **Pairs** | {a['pairs']['train']} same-frame training pairs; held out: {held} |
 | **Training** | {a['steps']} steps from the base ({a['train_seconds'] / 60:.1f} min on {a['device']}; best held-out checkpoint at step {a['best_step']}), preset `{a['recipe']['config']}`, {', '.join(f'{k}={v}' for k, v in a['recipe'].items() if k != 'config')} |
 | **Judged by** | held-out {a['judged']} 2D→3D top-1 at a pool of {a['before'][a['judged']]['pool']} (the better of before and after is kept) |
 

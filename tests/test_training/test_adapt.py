@@ -133,10 +133,18 @@ def test_every_scan_layout(layout, base, synthetic_scene, tmp_path):
     from lcd.synthetic import write_scene
 
     scan = write_scene(synthetic_scene, tmp_path / f"{layout}-room", layout=layout)
-    conf = AdaptConf(max_steps=1, pairs=16, val_pairs=8, queries=0, workers=1, overrides={"batch_size": 8})
+    # TUM: held-out cameras closer than the cross-view baseline asked for, so same-frame judges
+    far = 5.0 if layout == "tum" else 0.2
+    conf = AdaptConf(max_steps=1, pairs=16, val_pairs=8, queries=0, workers=1, overrides={"batch_size": 8}, min_distance=far)
     record = adapt(scan, base, tmp_path / "out", conf)
     assert record["scan"]["layout"] == layout and record["steps"] == 1 and record["split"]["held_out_frames"] == 4
     assert load_bundle(tmp_path / "out").name == "out"
+    if layout == "tum":
+        assert record["judged"] == "same-frame" and list(record["after"]) == ["same-frame"]
+        assert "held-out cameras are at most" in record["pairs"]["missing"]["cross-view"]
+        assert "No held-out cross-view pairs" in (tmp_path / "out" / "README.md").read_text()
+    else:
+        assert record["judged"] == "cross-view"
 
 
 class TestSplit:
