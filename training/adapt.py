@@ -50,7 +50,7 @@ from lcd.pairs import BuildConf, BuildError, allowed_frames
 from lcd.scans import Scan, ScanError, frames_str, open_scan, parse_frames
 from lcd.training.build import build_dataset
 from lcd.training.export import export
-from lcd.training.train import CHECKPOINT_BEST, RUN, resolve_conf, train
+from lcd.training.train import CHECKPOINT_BEST, RUN, resolve_conf, resolve_device, train
 
 RECIPE = {"lr": 1e-4, "color_jitter": 0.2, "white_balance": 0.1}  # over the preset; lr: 1e-4 beat 3e-5 in the study (docs/guides/adapt.md), white balance: u7
 CARD, RECORD = "README.md", "adaptation.json"
@@ -99,6 +99,7 @@ class AdaptConf:
         try:
             parse_frames(self.frames)
             resolve_conf(self.config, {**RECIPE, **self.overrides})
+            resolve_device(self.device)  # --device cuda on a machine without one: now, not after the pairs
         except ValueError as exc:
             raise AdaptError(str(exc)) from None
         return self
@@ -290,7 +291,7 @@ def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Sp
     t_eval = time.monotonic() - t
     _say(f"before: {_line(before)} ({t_eval:.0f} s)")
 
-    reserve = t_eval + 30.0  # the after stage: the same evaluation, plus export and vocabulary
+    reserve = t_eval + 60.0  # the after stage: the same evaluation, plus export and vocabulary (~40 s for D=256 here)
     seconds = budget - (time.monotonic() - t0) - reserve
     if seconds < 1:
         raise AdaptError(f"the budget of {conf.minutes:g} min is spent before training ({time.monotonic() - t0:.0f} s on pairs and evaluation, "

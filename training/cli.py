@@ -102,7 +102,7 @@ def _adapt(commands) -> None:
     p.add_argument("--pairs", type=int, default=6000, help="training pairs (default 6000)")
     p.add_argument("--val-pairs", type=int, default=1000, help="held-out pairs of each pairing (default 1000)")
     p.add_argument("--min-distance", type=float, default=0.2, help="metres between the cameras of a held-out cross-view pair (default 0.2)")
-    p.add_argument("--queries", type=int, default=5, help="held-out frames localized before and after (default 3; 0 skips; about a minute each on 2 cores)")
+    p.add_argument("--queries", type=int, default=3, help="held-out frames localized before and after (default 3; 0 skips; about a minute each on 2 cores)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="training settings over the recipe (lr=1e-4 color_jitter=0.2 white_balance=0.1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=None, help="pair-building processes (default: all cores)")

@@ -147,6 +147,20 @@ def test_every_scan_layout(layout, base, synthetic_scene, tmp_path):
         assert record["judged"] == "cross-view"
 
 
+def test_the_commands_defaults_are_the_confs():
+    """``lcd adapt``'s flags (parsed without importing torch) default to AdaptConf's values."""
+    import dataclasses
+
+    from lcd.cli import build_parser
+
+    args = build_parser().parse_args(["adapt", "--scan", "s", "--model", "m", "--out", "o"])
+    conf = AdaptConf()
+    shared = [f.name for f in dataclasses.fields(AdaptConf) if hasattr(args, f.name)]
+    assert len(shared) >= 10, shared
+    for name in shared:
+        assert getattr(args, name) == getattr(conf, name), name
+
+
 class TestSplit:
     def test_holds_out_the_last_frames_past_a_gap(self, synthetic_scan):
         scan = open_scan(synthetic_scan)
@@ -218,6 +232,14 @@ class TestBadInput:
     def test_bad_settings(self, base, synthetic_scan, tmp_path, change, message):
         with pytest.raises(AdaptError, match=message):
             adapt(synthetic_scan, base, tmp_path / "out", AdaptConf(**change))
+
+    def test_a_device_this_machine_lacks(self, base, synthetic_scan, tmp_path):
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("this machine has CUDA")
+        with pytest.raises(AdaptError, match="CUDA is not available"):
+            adapt(synthetic_scan, base, tmp_path / "out", AdaptConf(device="cuda"))
 
     def test_cli_says_what_is_wrong(self, base, synthetic_scan, tmp_path):
         cmd = [sys.executable, "-m", "lcd.cli", "adapt", "--scan", str(synthetic_scan), "--model", str(base), "--out", str(tmp_path / "o"), "--frames", "0:5"]
