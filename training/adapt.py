@@ -50,6 +50,7 @@ from lcd.pairs import BuildConf, BuildError, allowed_frames
 from lcd.scans import Scan, ScanError, frames_str, open_scan, parse_frames
 from lcd.training.build import build_dataset
 from lcd.training.export import export
+from lcd.training.from_onnx import load_bundle as load_networks
 from lcd.training.train import CHECKPOINT_BEST, RUN, resolve_conf, resolve_device, train
 
 RECIPE = {"lr": 1e-4, "color_jitter": 0.2, "white_balance": 0.1}  # over the preset; lr: 1e-4 beat 3e-5 in the study (docs/guides/adapt.md), white balance: u7
@@ -221,10 +222,8 @@ def adapt(scan: str | Path, model: str | Path, out: str | Path, conf: AdaptConf 
         base = load_bundle(model)
     except BundleError as exc:
         raise AdaptError(f"--model {model}: {exc}") from None
-    try:  # the trainer's start: its torch networks load back from the graphs (int8 and some untrained bundles do not)
-        from lcd.training.from_onnx import load_bundle as networks
-
-        networks(base)
+    try:  # the trainer's start: its torch networks load back from the graphs (an int8 bundle's do not)
+        load_networks(base)
     except ValueError as exc:
         raise AdaptError(f"--model {model}: cannot be fine-tuned: {exc}") from None
     if out.resolve() == base.root:
@@ -243,11 +242,9 @@ def adapt(scan: str | Path, model: str | Path, out: str | Path, conf: AdaptConf 
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.adapt-", dir=out.parent))
     try:
-        record = _run(scan_path, scan_obj, base, out, work, split, conf, t0, budget, overwrite)
+        return _run(scan_path, scan_obj, base, out, work, split, conf, t0, budget, overwrite, depth_fraction)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    record["depth_fraction"] = depth_fraction
-    return record
 
 
 def _pairs(scan_path: Path, scan_obj: Scan, split: Split, base, conf: AdaptConf, work: Path) -> tuple[Path, dict[str, dict], dict[str, str]]:
@@ -276,7 +273,8 @@ def _pairs(scan_path: Path, scan_obj: Scan, split: Split, base, conf: AdaptConf,
     return train_h5, held, missing
 
 
-def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Split, conf: AdaptConf, t0: float, budget: float, overwrite: bool) -> dict:
+def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Split, conf: AdaptConf, t0: float, budget: float, overwrite: bool,
+         depth_fraction: float) -> dict:  # fmt: skip
     train_h5, held, missing = _pairs(scan_path, scan_obj, split, base, conf, work)
     judged = "cross-view" if "cross-view" in held else "same-frame"
     rows = {p: h["rows"] for p, h in held.items()}
@@ -321,7 +319,8 @@ def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Sp
     record = {
         "base": {"name": base.name, "path": str(base.root), "sha256": sha256_file(base.root / "model.json"),
                  "graphs_sha256": {n: g.sha256 for n, g in base.graphs.items()}},  # fmt: skip
-        "scan": {"path": str(scan_path), "name": scan_obj.name, "layout": scan_obj.layout, "frames": len(scan_obj), "used": conf.frames},
+        "scan": {"path": str(scan_path), "name": scan_obj.name, "layout": scan_obj.layout, "frames": len(scan_obj), "used": conf.frames,
+                 "depth_fraction": round(depth_fraction, 3)},  # fmt: skip
         "split": split.record(),
         "pairs": {"train": conf.pairs, "held_out": {p: len(r["images"]) for p, r in rows.items()}, "missing": missing,
                   "min_distance": conf.min_distance},  # fmt: skip
