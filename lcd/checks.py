@@ -12,6 +12,7 @@ wherever it enters, saying what was expected and what came::
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any, Sequence
 
@@ -162,3 +163,27 @@ def image(x: Any, name: str = "image") -> np.ndarray:
     if x.dtype != np.uint8:
         raise InvalidInput(f"{name} must be uint8 RGB, got dtype {x.dtype}")
     return x
+
+
+def json_object(x: Any, name: str, max_bytes: int) -> dict:
+    """A plain-JSON object (None: {}) of at most ``max_bytes`` bytes serialised; InvalidInput otherwise."""
+    x = {} if x is None else x
+    if not isinstance(x, dict):
+        raise InvalidInput(f"{name} must be a JSON object, got {type(x).__name__}")
+    try:
+        size = len(json.dumps(x, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(f"{name} must be plain JSON: {exc}") from None
+    if size > max_bytes:
+        raise InvalidInput(f"{name} is {size} bytes of JSON; the limit is {max_bytes}")
+    return x
+
+
+def unit_patches(x: Any, name: str, size: int) -> np.ndarray:
+    """Image patches (N, size, size, 3) as float32 in [0, 1]: uint8 scaled by 1/255, floats checked in range."""
+    x = array(x, name, ("N", size, size, 3), dtype=None)
+    if x.dtype == np.uint8:
+        return x.astype(np.float32) * np.float32(1.0 / 255.0)
+    if x.dtype.kind != "f":
+        raise InvalidInput(f"{name} must be uint8, or float32 in [0, 1]; got dtype {x.dtype}")
+    return array(x, name, lo=0.0, hi=1.0)

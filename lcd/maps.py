@@ -24,11 +24,13 @@ OpenCV only; the service and the evaluation call the same functions.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from lcd import RADIUS, checks
 from lcd.bundle import ModelSpec
+from lcd.errors import InvalidInput
 from lcd.describe import Encode, describe_map
 from lcd.geometry import Intrinsics, backproject, backproject_pixels, transform
 
@@ -85,6 +87,16 @@ class Submap:
     axes: np.ndarray | None
     features: LiftedFeatures | None
     nominal_depth: float | None = None  # metres: the median valid depth of the keyframes (a query's 2D footprint without depth)
+
+
+def check_keyframe_fields(kf: Any, name: str) -> None:
+    """A keyframe upload's fields, before decoding: an object with color, depth, pose and intrinsics (+ depth_scale)."""
+    if not isinstance(kf, dict):
+        raise InvalidInput(f"{name} must be an object with color, depth, pose and intrinsics")
+    unknown = set(kf) - {"color", "depth", "pose", "intrinsics", "depth_scale"}
+    missing = [k for k in ("color", "depth", "pose", "intrinsics") if kf.get(k) is None]
+    if unknown or missing:
+        raise InvalidInput(f"{name}: " + "; ".join(x for x in (f"missing {missing}" if missing else "", f"unknown fields {sorted(unknown)}" if unknown else "") if x))
 
 
 def check_keyframe(kf: Keyframe, index: int = 0) -> Keyframe:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import json
 import logging
 import threading
 import time
@@ -48,7 +47,7 @@ from lcd.bundle import Bundle, ModelSpec, load_bundle
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
 from lcd.depth import check_samples, complete_depth
 from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, TooLarge, Unavailable
-from lcd.maps import Keyframe, build_submap
+from lcd.maps import Keyframe, build_submap, check_keyframe_fields
 from lcd.matching import match_descriptors
 from lcd.relocalize import METHODS, MapData, MapLocalization, localize_in_map
 
@@ -373,14 +372,7 @@ class Service:
     async def describe_image_patches(self, patches: np.ndarray, deadline: float | None = None) -> np.ndarray:
         """Descriptors of image patches: (N, P, P, 3) uint8, or float32 in [0, 1] -> (N, D) float32."""
         d = self._begin(deadline)
-        p = self.spec.patch_size
-        patches = checks.array(patches, "patches", ("N", p, p, 3), dtype=None)
-        if patches.dtype == np.uint8:
-            patches = patches.astype(np.float32) * np.float32(1.0 / 255.0)
-        else:
-            if patches.dtype.kind != "f":
-                raise InvalidInput(f"patches must be uint8, or float32 in [0, 1]; got dtype {patches.dtype}")
-            patches = checks.array(patches, "patches", lo=0.0, hi=1.0)
+        patches = checks.unit_patches(patches, "patches", self.spec.patch_size)
         self.limit(len(patches), self.settings.max_keypoints, f"{len(patches)} patches", "max_keypoints")
         return await self._encode("patch_encoder", patches, d)
 
@@ -474,18 +466,6 @@ class Service:
         return await self._encode(graph, descriptors, d)
 
     # -- submaps -----------------------------------------------------------------------
-    def _metadata(self, metadata: dict | None) -> dict:
-        metadata = {} if metadata is None else metadata
-        if not isinstance(metadata, dict):
-            raise InvalidInput(f"metadata must be a JSON object, got {type(metadata).__name__}")
-        try:
-            size = len(json.dumps(metadata, allow_nan=False))
-        except (TypeError, ValueError) as exc:
-            raise InvalidInput(f"metadata must be plain JSON: {exc}") from None
-        if size > MAX_METADATA_BYTES:
-            raise InvalidInput(f"metadata is {size} bytes of JSON; the limit is {MAX_METADATA_BYTES}")
-        return metadata
-
     async def add_submap(
         self, id: str, cloud: np.ndarray | bytes | None = None, metadata: dict | None = None, axes: Any = None, deadline: float | None = None,
         keyframes: list[dict] | None = None, writer: str | None = None,
@@ -503,7 +483,7 @@ class Service:
         """
         d = self._begin(deadline)
         check_id(id)
-        metadata = self._metadata(metadata)
+        metadata = checks.json_object(metadata, "metadata", MAX_METADATA_BYTES)
         checks.exactly_one(cloud=cloud, keyframes=keyframes)
         axes = check_axes(axes)
         if keyframes is not None and axes is not None:
@@ -548,12 +528,7 @@ class Service:
         out, pixels = [], 0
         for i, kf in enumerate(keyframes):
             name = f"keyframes[{i}]"
-            if not isinstance(kf, dict):
-                raise InvalidInput(f"{name} must be an object with color, depth, pose and intrinsics")
-            unknown = set(kf) - {"color", "depth", "pose", "intrinsics", "depth_scale"}
-            missing = [k for k in ("color", "depth", "pose", "intrinsics") if kf.get(k) is None]
-            if unknown or missing:
-                raise InvalidInput(f"{name}: " + "; ".join(x for x in (f"missing {missing}" if missing else "", f"unknown fields {sorted(unknown)}" if unknown else "") if x))
+            check_keyframe_fields(kf, name)
             color = await self._image(kf["color"], f"{name}.color")
             h, w = color.shape[:2]
             pixels += h * w
