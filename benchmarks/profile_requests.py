@@ -8,7 +8,11 @@ Protocol on REST (tritonclient). Meanwhile ``py-spy record --format raw`` sample
 innermost frame first (:data:`STAGES`: inference, batcher, transports, (de)serialization, the event loop,
 thread hand-offs); the table gives each stage's share of the busy samples and the throughput of the run.
 
-    python benchmarks/profile_requests.py [--model models/lcd-d256] [--clients 32] [--seconds 8]
+    python benchmarks/profile_requests.py [--model models/lcd-d256] [--clients 32] [--seconds 8] [--rows 1]
+                                          [--loads rest grpc] [--top 15]
+
+``--rows`` sets the point patches of each request; ``--loads`` picks transports (oip-grpc, grpc, rest, oip-rest);
+``--top`` also prints the busiest frames outside inference (self time) of each load.
 
 Needs py-spy (``pip install py-spy``) and permission to attach (root, or ptrace allowed).
 """
@@ -55,24 +59,35 @@ def stage_of(frames: list[str]) -> str:
 
 
 def breakdown(raw: Path) -> tuple[dict[str, float], int]:
+    shares, total, _ = breakdown_with_leaves(raw)
+    return shares, total
+
+
+def breakdown_with_leaves(raw: Path) -> tuple[dict[str, float], int, collections.Counter]:
+    """Stage shares, busy samples, and the innermost frame's samples of every stage but inference."""
     counts: collections.Counter = collections.Counter()
+    leaves: collections.Counter = collections.Counter()
     for line in raw.read_text().splitlines():
         stack, _, n = line.rpartition(" ")
         if not stack or not n.isdigit():
             continue
         frames = stack.split(";")
-        counts[stage_of(frames[1:] if frames and frames[0].startswith(("process", "thread")) else frames)] += int(n)
+        frames = frames[1:] if frames and frames[0].startswith(("process", "thread")) else frames
+        stage = stage_of(frames)
+        counts[stage] += int(n)
+        if frames and not stage.startswith("inference"):
+            leaves[frames[-1]] += int(n)
     total = sum(counts.values()) or 1
-    return {k: v / total for k, v in counts.most_common()}, total
+    return {k: v / total for k, v in counts.most_common()}, total, leaves
 
 
-async def oip_grpc(url: str, clients: int, seconds: float) -> int:
+async def oip_grpc(url: str, clients: int, seconds: float, rows: int = 1) -> int:
     import tritonclient.grpc.aio as aio
     from tritonclient.grpc import InferInput
 
-    x = np.random.default_rng(0).random((1, 1024, 6), dtype=np.float32)
+    x = np.random.default_rng(0).random((rows, 1024, 6), dtype=np.float32)
     c = aio.InferenceServerClient(url)
-    inp = InferInput("points", [1, 1024, 6], "FP32")
+    inp = InferInput("points", [rows, 1024, 6], "FP32")
     inp.set_data_from_numpy(x)
     n, end = 0, time.perf_counter() + seconds
 
@@ -87,8 +102,8 @@ async def oip_grpc(url: str, clients: int, seconds: float) -> int:
     return n
 
 
-async def sdk(make, clients: int, seconds: float) -> int:
-    x = np.random.default_rng(0).random((1, 1024, 6), dtype=np.float32)
+async def sdk(make, clients: int, seconds: float, rows: int = 1) -> int:
+    x = np.random.default_rng(0).random((rows, 1024, 6), dtype=np.float32)
     c = make()
     n, end = 0, time.perf_counter() + seconds
 
@@ -103,13 +118,13 @@ async def sdk(make, clients: int, seconds: float) -> int:
     return n
 
 
-async def oip_rest(url: str, clients: int, seconds: float) -> int:
+async def oip_rest(url: str, clients: int, seconds: float, rows: int = 1) -> int:
     import httpx
 
     from lcd import arrays
 
-    x = np.random.default_rng(0).random((1, 1024, 6), dtype=np.float32)
-    body = {"inputs": [{"name": "points", "shape": [1, 1024, 6], "datatype": "FP32", "data": x.ravel().tolist()}]}
+    x = np.random.default_rng(0).random((rows, 1024, 6), dtype=np.float32)
+    body = {"inputs": [{"name": "points", "shape": [rows, 1024, 6], "datatype": "FP32", "data": x.ravel().tolist()}]}
     n, end = 0, time.perf_counter() + seconds
     async with httpx.AsyncClient(base_url=url, timeout=60, limits=httpx.Limits(max_connections=clients)) as c:
 
@@ -130,6 +145,9 @@ def main() -> None:
     p.add_argument("--clients", type=int, default=32)
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--rate", type=int, default=200, help="py-spy samples per second")
+    p.add_argument("--rows", type=int, default=1, help="point patches a request")
+    p.add_argument("--loads", nargs="+", choices=["oip-grpc", "grpc", "rest", "oip-rest"], default=["oip-grpc", "grpc", "rest", "oip-rest"])
+    p.add_argument("--top", type=int, default=0, help="also print this many busiest frames outside inference")
     p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="extra LCD_* settings of lcd serve")
     args = p.parse_args()
 
@@ -139,12 +157,14 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="profile-"))
     srv = ServerProcess(args.model, tmp / "data", tmp / "serve.log", dict(kv.split("=", 1) for kv in args.env)).wait_ready()
     grpc_url = f"127.0.0.1:{srv.grpc_port}"
-    loads = {
-        "OIP gRPC (tritonclient)": lambda: oip_grpc(grpc_url, args.clients, args.seconds),
-        "lcd.v1 gRPC (SDK)": lambda: sdk(lambda: AsyncLCDGrpcClient(grpc_url, retries=0), args.clients, args.seconds),
-        "REST /describe/points (SDK)": lambda: sdk(lambda: AsyncLCDClient(srv.url, retries=0), args.clients, args.seconds),
-        "OIP REST (JSON)": lambda: oip_rest(srv.url, args.clients, args.seconds),
+    r = args.rows
+    every = {
+        "oip-grpc": ("OIP gRPC (tritonclient)", lambda: oip_grpc(grpc_url, args.clients, args.seconds, r)),
+        "grpc": ("lcd.v1 gRPC (SDK)", lambda: sdk(lambda: AsyncLCDGrpcClient(grpc_url, retries=0), args.clients, args.seconds, r)),
+        "rest": ("REST /describe/points (SDK)", lambda: sdk(lambda: AsyncLCDClient(srv.url, retries=0), args.clients, args.seconds, r)),
+        "oip-rest": ("OIP REST (JSON)", lambda: oip_rest(srv.url, args.clients, args.seconds, r)),
     }
+    loads = dict(every[k] for k in args.loads)
     results = {}
     try:
         for name, load in loads.items():
@@ -156,15 +176,17 @@ def main() -> None:
             n = asyncio.run(load())
             wall = time.perf_counter() - t0
             spy.wait(60)
-            shares, samples = breakdown(raw) if raw.exists() else ({}, 0)
+            shares, samples, leaves = breakdown_with_leaves(raw) if raw.exists() else ({}, 0, collections.Counter())
             results[name] = (n / wall, shares, samples)
-            print(f"{name}: {n / wall:.0f} requests/s, {samples} busy samples", flush=True)
+            print(f"{name}: {n / wall:.0f} requests/s ({n * r / wall:.0f} patches/s), {samples} busy samples", flush=True)
+            for frame, k in leaves.most_common(args.top):
+                print(f"    {k / max(samples, 1):6.1%}  {frame}")
     finally:
         srv.stop()
     stages = [s for s, _ in STAGES] + ["other"]
     print("\n| stage (share of the server's busy samples) | " + " | ".join(results) + " |")
     print("|---|" + "---|" * len(results))
-    print("| requests / s (1 point patch each) | " + " | ".join(f"{r[0]:.0f}" for r in results.values()) + " |")
+    print(f"| requests / s ({r} point patches each) | " + " | ".join(f"{r[0]:.0f}" for r in results.values()) + " |")
     for stage in stages:
         print(f"| {stage} | " + " | ".join(f"{r[1].get(stage, 0.0):.0%}" for r in results.values()) + " |")
 

@@ -83,7 +83,7 @@ def encode(call: Call, timeout: float | None) -> dict[str, Any]:
             out["files"] = {k: (k, v, "application/octet-stream") for k, v in args.items() if isinstance(v, bytes)}
             out["data"] = {k: _text_value(v) for k, v in args.items() if not isinstance(v, bytes)}
         else:
-            out["content"] = json.dumps({k: _json_value(v) for k, v in args.items()}).encode()
+            out["content"] = arrays.dumps(args)
             headers["Content-Type"] = "application/json"
     return out
 

@@ -3,11 +3,28 @@
 from __future__ import annotations
 
 import base64
+import json
 
 import numpy as np
 import pytest
 
-from lcd.arrays import DTYPES, ArrayFormatError, decode, encode, from_bytes
+from lcd.arrays import DTYPES, ArrayFormatError, decode, dumps, encode, from_bytes
+
+
+class TestDumps:
+    """dumps: the JSON body with each array's base64 spliced in, the same document as json.dumps of encode()."""
+
+    @pytest.mark.parametrize("dtype", DTYPES)
+    def test_same_document_as_json_dumps(self, dtype):
+        x = np.array([[1, 2], [3, 4]], dtype=">u2").T.astype(dtype)  # a non-contiguous view
+        body = {"patches": x, "empty": np.zeros((0, 3), np.float32), "text": 'a "quoted" \\ name', "n": 3, "none": None, "list": [0.5, 1]}
+        expected = {k: encode(v) if isinstance(v, np.ndarray) else v for k, v in body.items()}
+        assert json.loads(dumps(body)) == expected
+        assert np.array_equal(decode(json.loads(dumps(body))["patches"]), x)
+
+    def test_unsupported_dtype(self):
+        with pytest.raises(ArrayFormatError, match="complex64"):
+            dumps({"a": np.zeros(2, np.complex64)})
 
 
 class TestEncode:

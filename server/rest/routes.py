@@ -7,10 +7,8 @@ calls one service method and wraps the reply. Errors are raised as
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
@@ -35,8 +33,7 @@ def _post(router: APIRouter, path: str, request_model: type[m.Request], response
 def _reply(body: dict[str, Any], keep_none: tuple[str, ...] = ()) -> Response:
     """The JSON reply, encoded here: arrays become NDArrays, None values are left out unless in
     ``keep_none`` (the same JSON as the response model, without walking it on the hot path)."""
-    out = {k: (arrays.encode(v) if isinstance(v, np.ndarray) else v) for k, v in body.items() if v is not None or k in keep_none}
-    return Response(json.dumps(out, separators=(",", ":")).encode(), media_type="application/json")
+    return Response(arrays.dumps({k: v for k, v in body.items() if v is not None or k in keep_none}), media_type="application/json")
 
 
 # --------------------------------------------------------------------------- health and introspection
