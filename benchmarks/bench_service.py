@@ -4,7 +4,10 @@ One run, one machine, in this order:
 
 1. Reference: in-process onnxruntime with every core (``lcd.runtime.Model``, intra-op
    threads = cores, no spinning), each graph at batches 1, 16 and 256: patches/s and ms per
-   batch; the best point-encoder rate is the reference of the served figures.
+   batch; the best point-encoder rate is the reference of the served figures. The point
+   encoder is measured again after the served rows and the better of the two is kept, so
+   a slow phase of the machine during one measurement cannot flatter the ratios (the
+   ``x ref`` column printed with the served rows uses the first; the goals use the best).
 2. Served: a real ``lcd serve`` subprocess per thread-budget configuration (``--configs``:
    inference workers x intra-op threads), closed-loop clients (the async SDK, retries off)
    at concurrency 1, 8 and 32 over REST and gRPC, each request carrying 1 or 16 point
@@ -75,7 +78,7 @@ def cores() -> int:
     return len(os.sched_getaffinity(0))
 
 
-def bench_reference(model_dir: Path, batches: list[int], min_seconds: float) -> dict:
+def bench_reference(model_dir: Path, batches: list[int], min_seconds: float, graphs: tuple[str, ...] = GRAPHS) -> dict:
     """{graph: {batch: (patches/s, ms per batch)}} of in-process onnxruntime with every core."""
     from lcd.runtime import Model
 
@@ -84,7 +87,7 @@ def bench_reference(model_dir: Path, batches: list[int], min_seconds: float) -> 
     out = {}
     print(f"\n== reference: in-process onnxruntime, {cores()} intra-op threads (every core), whole batches")
     print(f"{'graph':<15}{'batch':>6}{'patches/s':>12}{'ms/batch':>11}")
-    for name in GRAPHS:
+    for name in graphs:
         out[name] = {}
         for b in batches:
             x = inputs_for(name, b, model.spec, rng)
@@ -298,6 +301,14 @@ def main() -> None:
         for config in args.configs:
             served = bench_served(model, config, args.concurrency, args.request_patches, args.duration, spec, best, dict(kv.split("=", 1) for kv in args.server_env))
             figures["served"][config] = {f"{t} {n} {c}": v for (t, n, c), v in served.items()}
+        # the reference again after the served rows, the best of the two kept: a slow phase of the machine during
+        # the first measurement must not flatter the served ratios
+        again = bench_reference(model, args.batches, args.engine_seconds, graphs=("point_encoder",))["point_encoder"]
+        ref["point_encoder"] = {b: max(v, again[b]) for b, v in ref["point_encoder"].items()}
+        figures["reference_after"] = {str(b): v for b, v in again.items()}
+        best_after = max(v[0] for v in ref["point_encoder"].values())
+        print(f"reference point_encoder: {best:.1f} before the served rows, {max(v[0] for v in again.values()):.1f} after; the goals use the best, {best_after:.1f}")
+        best = best_after
         fastest = max(ref["point_encoder"], key=lambda b: ref["point_encoder"][b][0])
         frag = bench_fragment(model, args.configs[0], args.fragment_points, args.fragment_keypoints, args.fragment_scan, args.fragment_repeats, fastest)
         figures["fragment"] = frag
