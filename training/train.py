@@ -73,6 +73,7 @@ _official = {
     "warp_2d": 0.0,  # 2D patches: a random perspective warp about the centre (a change of viewpoint), up to this much (warp_patches)
     "roll_2d": 0.0,  # degrees: the warp also turns the 2D patch in its plane by up to this much
     "white_balance": 0.0,  # 2D patches: per-channel gains 1 +- this and a gamma exp(+-this) (exposure and white balance between frames)
+    "occlude_3d": 0.0,  # 3D patches: up to this fraction of the points, those beyond a random plane, replaced by copies of the rest (occlude_points)
     "mining_after": None,  # switch triplet mining to this ...
     "mining_switch_step": 0,  # ... from this step on (a curriculum: batch-all first, then hardest)
     "bf16": False,  # bf16 autocast of the forward pass (CPU or CUDA)
@@ -307,6 +308,26 @@ def rotate_points(points: torch.Tensor, max_deg: float, generator: torch.Generat
     out = points.clone()
     out[..., :3] = points[..., :3] @ R.transpose(1, 2).to(points.dtype).to(points.device)
     return out
+
+
+def occlude_points(points: torch.Tensor, amount: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Each 3D patch loses the points on one side of a random plane: the part of a surface another view would not see.
+
+    Per patch a direction d uniform on the sphere and a fraction f uniform in [0, amount]: the f P points
+    with the largest x . d are replaced by copies of points drawn from the rest, so P stays (PointNet's max
+    pool and the Chamfer term do not see duplicates); rgb travels with its point.
+
+    points: (B, P, 6) -> (B, P, 6).
+    """
+    B, P, C = points.shape
+    d = torch.randn(B, 3, generator=generator)
+    d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    dropped = (torch.rand(B, generator=generator) * amount * P).long().clamp(0, P - 1)  # (B,)
+    order = torch.argsort((points[..., :3].cpu().float() @ d[:, :, None]).squeeze(-1), dim=1, descending=True)  # (B, P)
+    pick = dropped[:, None] + (torch.rand(B, P, generator=generator) * (P - dropped)[:, None]).long().clamp_max(P - 1 - dropped[:, None])
+    rank = torch.argsort(order, dim=1)  # each point's place in the order, largest x . d first
+    src = torch.where(rank < dropped[:, None], torch.gather(order, 1, pick), torch.arange(P)[None, :])  # kept points stay in place
+    return torch.gather(points, 1, src.to(points.device)[..., None].expand(B, P, C))
 
 
 def jitter_colors(images: torch.Tensor, amount: float, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -634,6 +655,8 @@ def _train(name, conf, data, out, max_steps, resume, seed, workers, val_data, dd
             t0 = time.perf_counter()
             if conf.get("rotate_3d"):
                 points = rotate_points(points, float(conf["rotate_3d"]), aug)
+            if conf.get("occlude_3d"):
+                points = occlude_points(points, float(conf["occlude_3d"]), aug)
             if conf.get("color_jitter"):
                 images = jitter_colors(images, float(conf["color_jitter"]), aug)
             if conf.get("white_balance"):

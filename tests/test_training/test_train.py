@@ -210,6 +210,28 @@ class TestAugmentations:
         y = warp_patches(x, 0.0, 45.0, torch.Generator().manual_seed(6))
         assert abs(float(y.mean()) - float(x.mean())) < 0.02 and not torch.allclose(y, x)
 
+    def test_occlusion_drops_one_side(self):
+        from lcd.training.train import occlude_points
+
+        x = torch.rand(3, 256, 6, generator=torch.Generator().manual_seed(9)) * 2 - 1
+        assert torch.equal(occlude_points(x, 0.0, torch.Generator().manual_seed(1)), x)
+        y = occlude_points(x, 0.5, torch.Generator().manual_seed(2))
+        assert y.shape == x.shape
+        for b in range(3):
+            rows = {tuple(r) for r in x[b].tolist()}
+            assert all(tuple(r) in rows for r in y[b].tolist())  # only the patch's own points (xyz with their rgb)
+            kept = len({tuple(r) for r in y[b].tolist()})
+            assert 128 <= kept <= 256  # at most half of them gone
+        # the lost points lie on one side: the kept set is a half-space cut of the patch
+        g = torch.Generator().manual_seed(3)
+        y = occlude_points(x[:1], 0.5, g)
+        lost = torch.tensor([r for r in x[0].tolist() if tuple(r) not in {tuple(q) for q in y[0].tolist()}])
+        if len(lost):
+            g = torch.Generator().manual_seed(3)
+            d = torch.randn(1, 3, generator=g)[0]
+            s_kept, s_lost = y[0, :, :3] @ d, lost[:, :3] @ d
+            assert float(s_lost.min()) >= float(s_kept.max())
+
     def test_white_balance(self):
         from lcd.training.train import balance_colors
 
