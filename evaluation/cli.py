@@ -21,7 +21,7 @@ def _eval(commands) -> None:
     m.add_argument("--pairing", choices=["cross-view", "same-frame"], default=None,
                    help="2D patch from another frame (cross-view, the default) or the 3D patch's own frame (as the release model's training pairs)")
     m.add_argument("--min-distance", type=float, default=None, help="cross-view: camera baseline of the pairs (m; default 0.5)")
-    m.add_argument("--fuse-frames", type=int, default=None, help="3D patches fused from frame i and up to this many frames on each side, as a map holds them (default 0)")
+    m.add_argument("--fuse-frames", type=int, default=None, help="3D patches fused from frame i and up to this many frames on each side, as a map holds them; a cross-view pair fuses only frames at least --min-distance from its 2D patch's camera (default 0)")
     m.set_defaults(func=_run_eval)
     im = esub.add_parser("image-matching", help="LCD 2D vs SIFT vs ORB descriptors on SIFT keypoints of frame pairs")
     im.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")

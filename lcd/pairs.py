@@ -14,7 +14,8 @@ into h5 files) and ``lcd eval matching`` (which scores them in memory). Per pair
 3. the 3D patch of q from frame i (:func:`lcd.patches.point_patch_from_depth`), cut and
    expressed in the ``axes`` of the conf ("world", "camera": frame i's camera, "gravity":
    that camera without roll and pitch); with ``fuse_frames`` the depth of neighbouring
-   frames joins frame i's (:func:`lcd.patches.fused_point_patch`); and the 2D patch of q from frame j
+   frames joins frame i's (:func:`lcd.patches.fused_point_patch`; for a cross-view pair only frames whose
+   camera is at least ``min_distance`` from camera j, so the 3D side never sees from the 2D patch's viewpoint); and the 2D patch of q from frame j
    (:func:`lcd.patches.image_patches`) form row k.
 
 A failed attempt starts over from step 1. Pair k draws everything from
@@ -136,11 +137,19 @@ class Sampler:
         scan = self.scans[s]
         return Frame(i, scan.frame_names[i], self._cached("color", s, i), self._cached("depth", s, i), scan.poses[i], scan.intrinsics)
 
-    def _neighbours(self, s: int, i: int) -> list[int]:
-        """The allowed frames fused into frame i's 3D patches: i +- k * fuse_stride, k = 1 .. fuse_frames."""
+    def _neighbours(self, s: int, i: int, j: int) -> list[int]:
+        """The allowed frames fused into frame i's 3D patch of a pair whose 2D patch is frame j's:
+        i +- k * fuse_stride, k = 1 .. fuse_frames; for a cross-view pair only those whose camera is at least
+        ``min_distance`` from camera j, so the 3D side never holds the query view's own depth and colour (or a
+        near copy of them), as a map does not hold the photo being localized."""
         ok = self.allowed_set[s]
         step = self.conf.fuse_stride
-        return [n for k in range(1, self.conf.fuse_frames + 1) for n in (i - k * step, i + k * step) if n in ok]
+        out = [n for k in range(1, self.conf.fuse_frames + 1) for n in (i - k * step, i + k * step) if n in ok]
+        if self.conf.pairing == "same-frame" or not out:
+            return out
+        poses = self.scans[s].poses
+        far = np.linalg.norm(poses[out, :3, 3] - poses[j, :3, 3], axis=1) >= self.conf.min_distance
+        return [n for n, keep in zip(out, far) if keep]
 
     def sample(self, seed: int, k: int) -> dict:
         """Pair k: a dict of the h5 row fields plus 'tries'."""
@@ -193,7 +202,7 @@ class Sampler:
             frame_i = Frame(i, scan.frame_names[i], self._cached("color", s, i), depth_i, scan.poses[i], intr)
             if conf.fuse_frames:
                 points, ok = fused_point_patch(
-                    [frame_i, *(self._frame(s, n) for n in self._neighbours(s, i))], q, rng, radius=conf.radius,
+                    [frame_i, *(self._frame(s, n) for n in self._neighbours(s, i, j))], q, rng, radius=conf.radius,
                     num_points=conf.num_points, min_points=conf.min_points, axes=axes, voxel=conf.fuse_voxel,
                 )  # fmt: skip
             else:

@@ -408,3 +408,25 @@ class TestFusedPointPatch:
         assert not np.array_equal(a["points"], plain["points"])
         with pytest.raises(ValueError, match="fuse_frames"):
             sample_pairs([synthetic_scan], 1, conf=BuildConf(fuse_frames=-1), workers=1)
+
+    def test_cross_view_fusion_leaves_out_the_query_view(self, synthetic_scan):
+        """A cross-view pair's fused 3D patch holds no depth from within min_distance of the 2D patch's camera
+        (a map does not hold the photo being localized); same-frame fusion keeps every neighbour."""
+        from lcd.pairs import BuildConf, Sampler
+
+        conf = BuildConf(pairing="cross-view", axes="camera", fuse_frames=3, fuse_stride=1, min_distance=0.05)
+        sampler = Sampler([str(synthetic_scan)], None, conf)
+        poses = sampler.scans[0].poses
+        n = len(poses)
+        checked = 0
+        for i in range(n):
+            for j in range(n):
+                if np.linalg.norm(poses[i, :3, 3] - poses[j, :3, 3]) < conf.min_distance:
+                    continue
+                fused = sampler._neighbours(0, i, j)
+                assert j not in fused
+                assert all(np.linalg.norm(poses[f, :3, 3] - poses[j, :3, 3]) >= conf.min_distance for f in fused)
+                checked += 1
+        assert checked
+        same = Sampler([str(synthetic_scan)], None, BuildConf(pairing="same-frame", axes="camera", fuse_frames=3, fuse_stride=1))
+        assert same._neighbours(0, 3, 3) == [m for k in (1, 2, 3) for m in (3 - k, 3 + k) if 0 <= m < n]

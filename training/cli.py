@@ -22,7 +22,7 @@ def _dataset(commands) -> None:
     b.add_argument("--pairing", default=None, choices=["cross-view", "same-frame"], help="2D patch from another frame (cross-view) or the 3D patch's own frame")
     b.add_argument("--axes", default=None, choices=AXES, help="axes the 3D patches are cut and expressed in")
     b.add_argument("--frames", default=None, help="frame range to sample from, e.g. 0:450 (python slice, applies to every scan)")
-    b.add_argument("--fuse-frames", type=int, default=None, help="3D patches fused from frame i and up to this many frames on each side (default 0: frame i's depth only)")
+    b.add_argument("--fuse-frames", type=int, default=None, help="3D patches fused from frame i and up to this many frames on each side (default 0: frame i's depth only); a cross-view pair fuses only frames at least --min-distance from its 2D patch's camera")
     b.add_argument("--fuse-stride", type=int, default=None, help="frame step between the fused frames (default 3)")
     b.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     b.set_defaults(func=_run_dataset_build)
