@@ -126,6 +126,33 @@ class _Query:
         return self._lcd[patch_size]
 
 
+def check_map_source(submap_id: str | None, cloud: object | None, axes: object | None, candidates: int | None,
+                     method: str, depth: object | None, patch_size: int | None) -> str:
+    """Which map a localization request names, checked: "submap" (a stored id), "cloud" (a given cloud) or
+    "retrieve" (neither: the best submaps of the store by VLAD).
+
+    Raises InvalidInput, naming the inputs, for combinations that do not go together: depth with patch_size,
+    submap_id with cloud, candidates without retrieval, axes without a cloud, method "features" with a cloud.
+    """
+    if depth is not None and patch_size is not None:
+        raise checks.InvalidInput("give depth or patch_size for the 2D patch footprint, not both")
+    if submap_id is not None and cloud is not None:
+        raise checks.InvalidInput("give at most one of submap_id or cloud (neither: the best submaps of the store are retrieved)")
+    if candidates is not None and (submap_id is not None or cloud is not None):
+        raise checks.InvalidInput("candidates go with retrieval: not with submap_id or cloud")
+    if submap_id is not None:
+        if axes is not None:
+            raise checks.InvalidInput("axes go with a cloud; a stored submap keeps the axes it was added with")
+        return "submap"
+    if cloud is None:
+        if axes is not None:
+            raise checks.InvalidInput("axes go with a cloud")
+        return "retrieve"
+    if method == "features":
+        raise checks.InvalidInput("a cloud has no keyframe features: use method lcd or auto with a cloud, or store keyframes (lcd map build)")
+    return "cloud"
+
+
 def check_scales(scales) -> tuple[float, ...]:
     """Footprint scales of a query without depth: 1 to :data:`MAX_SCALES` distinct numbers in [0.25, 4]."""
     try:

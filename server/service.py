@@ -49,7 +49,7 @@ from lcd.depth import check_samples, complete_depth
 from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, TooLarge, Unavailable
 from lcd.maps import Keyframe, build_submap, check_keyframe_fields
 from lcd.matching import match_descriptors
-from lcd.relocalize import METHODS, MapData, MapLocalization, localize_in_map
+from lcd.relocalize import METHODS, MapData, MapLocalization, check_map_source, localize_in_map
 
 from .batcher import Batcher
 from .engine import Engine
@@ -608,26 +608,14 @@ class Service:
         ratio = checks.number(s.localize_ratio if ratio is None else ratio, "ratio", 0.0, 1.0, lo_open=True)
         reprojection_px = checks.positive(s.localize_reprojection_px if reprojection_px is None else reprojection_px, "reprojection_px")
         method = checks.one_of(s.localize_method if method is None else method, "method", METHODS)
-        if depth is not None and patch_size is not None:
-            raise InvalidInput("give depth or patch_size for the 2D patch footprint, not both")
+        source = check_map_source(submap_id, cloud, axes, candidates, method, depth, patch_size)
         if patch_size is not None:  # a fixed footprint; without one each candidate's own (its nominal depth), or localize_patch_px
             patch_size = checks.integer(patch_size, "patch_size", 1, s.max_patch_px)
-        if submap_id is not None and cloud is not None:
-            raise InvalidInput("give at most one of submap_id or cloud (neither: the best submaps of the store are retrieved)")
-        if candidates is not None and (submap_id is not None or cloud is not None):
-            raise InvalidInput("candidates go with retrieval: not with submap_id or cloud")
         k = checks.integer(s.localize_candidates if candidates is None else candidates, "candidates", 1, s.localize_max_candidates)
-        if submap_id is not None:
-            if axes is not None:
-                raise InvalidInput("axes go with a cloud; a stored submap keeps the axes it was added with")
+        if source == "submap":
             self.store.get(check_id(submap_id))  # an unknown id is 404 before the image is described
-        elif cloud is None:
-            if axes is not None:
-                raise InvalidInput("axes go with a cloud")
-            if len(self.store) == 0:
-                raise NotFound("no submaps are stored to localize in: add some (POST /submaps, lcd map build), or give submap_id or cloud")
-        elif method == "features":
-            raise InvalidInput("a cloud has no keyframe features: use method lcd or auto with a cloud, or store keyframes (lcd map build)")
+        elif source == "retrieve" and len(self.store) == 0:
+            raise NotFound("no submaps are stored to localize in: add some (POST /submaps, lcd map build), or give submap_id or cloud")
         axes = check_axes(axes)
         image = await self._image(image)
         h, w = image.shape[:2]

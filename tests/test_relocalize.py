@@ -139,3 +139,27 @@ class TestScales:
     def test_bad_scales(self, synthetic_scene, maps, bad):
         with pytest.raises(InvalidInput, match="scales must be"):
             run(synthetic_scene, maps, [("bare", None)], scales=bad)
+
+
+class TestCheckMapSource:
+    def test_sources(self):
+        from lcd.relocalize import check_map_source
+
+        assert check_map_source("a", None, None, None, "auto", None, None) == "submap"
+        assert check_map_source(None, np.zeros((4, 6)), np.eye(3), None, "lcd", None, 32) == "cloud"
+        assert check_map_source(None, None, None, 3, "features", np.zeros((2, 2)), None) == "retrieve"
+
+    @pytest.mark.parametrize("args, message", [
+        (("a", None, None, None, "auto", np.zeros((2, 2)), 32), "depth or patch_size"),
+        (("a", np.zeros((4, 6)), None, None, "auto", None, None), "at most one of submap_id or cloud"),
+        (("a", None, None, 2, "auto", None, None), "candidates go with retrieval"),
+        ((None, np.zeros((4, 6)), None, 2, "auto", None, None), "candidates go with retrieval"),
+        (("a", None, np.eye(3), None, "auto", None, None), "keeps the axes it was added with"),
+        ((None, None, np.eye(3), None, "auto", None, None), "axes go with a cloud"),
+        ((None, np.zeros((4, 6)), None, None, "features", None, None), "no keyframe features"),
+    ])  # fmt: skip
+    def test_combinations_that_do_not_go_together(self, args, message):
+        from lcd.relocalize import check_map_source
+
+        with pytest.raises(InvalidInput, match=message):
+            check_map_source(*args)
