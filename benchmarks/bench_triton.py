@@ -94,7 +94,9 @@ def main() -> None:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rows", type=int, nargs="+", default=[1, 16], help="point patches a request")
-    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="extra LCD_* settings of lcd serve")
+    p.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="extra LCD_* settings of both servers: lcd serve's, and the Triton export's (LCD_INFERENCE_WORKERS -> instance_group count, "
+                        "LCD_INTRA_OP_THREADS -> intra_op_thread_count)")
     p.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
     args = p.parse_args()
 
@@ -104,13 +106,15 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-triton-"))
     repo = tmp / "repo"
+    env = dict(kv.split("=", 1) for kv in args.env)
+    os.environ.update(env)  # the export reads the same settings as lcd serve: both servers get the same instances and threads
     cli(["export", "triton", "--model", str(args.model), "--out", str(repo), "--backend", "python"])
     install = triton.find()
     peer = triton.TritonProcess(install, repo, tmp / "triton.log").wait_ready()
-    ours = ServerProcess(args.model, tmp / "data", tmp / "serve.log", dict(kv.split("=", 1) for kv in args.env)).wait_ready()
+    ours = ServerProcess(args.model, tmp / "data", tmp / "serve.log", env).wait_ready()
     urls = {"triton": peer.grpc_url, "lcd serve": f"127.0.0.1:{ours.grpc_port}"}
     print(f"machine: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} cores; model {args.model.name}; "
-          f"{args.clients} clients x {args.seconds:g} s, {args.repeats} repeats, alternating")  # fmt: skip
+          f"{args.clients} clients x {args.seconds:g} s, {args.repeats} repeats, alternating; settings of both: {env or 'defaults'}")  # fmt: skip
     cells: dict[str, list[dict]] = {}
     try:
         for rep in range(args.repeats):
