@@ -80,6 +80,14 @@ class TestBuildAndLocalize:
             frames |= set(r["metadata"]["keyframes"])
         assert not frames & {8, 9, 10, 11, 12, 28, 29, 30, 31, 32}  # the held-out frames never entered the map
 
+    def test_progress_shows_each_submap(self, capsys, srv, room):
+        """Without --quiet the build draws its bar on stderr, submap by submap (the same map again: replaced, as above)."""
+        quiet = [a for a in BUILD if a != "--quiet"]
+        main([str(a) for a in ("map", "build", "--scan", room["3dmatch"], "--name", "room", "--exclude", EXCLUDE, *quiet, "--server", srv.url)])
+        captured = capsys.readouterr()
+        err, n = captured.err, len(json.loads(captured.out.strip().splitlines()[-1])["ids"])
+        assert "lcd map build: 100%" in err and f"{n}/{n}" in err and "submap/s" in err, err
+
     @pytest.mark.parametrize("transport", ["http", "grpc"])
     def test_held_out_views_are_localized_by_retrieval(self, clients, room, transport):
         scan = open_scan(room["3dmatch"])

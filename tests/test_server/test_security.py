@@ -132,6 +132,29 @@ class TestMutualTLS:
                                       private_key=str(certs.client.key), certificate_chain=str(certs.client.cert)) as g:  # fmt: skip
             np.testing.assert_array_equal(g.infer("point_encoder", [inp], headers={"authorization": f"Bearer {key}"}).as_numpy("descriptors"), a)
 
+    def test_the_cli_reads_its_certificates_from_the_environment(self, mtls_server, certs, tmp_path, monkeypatch, capsys):
+        """``lcd`` commands over https:// and grpcs:// with LCD_TLS_CA / LCD_TLS_CLIENT_CERT / LCD_TLS_CLIENT_KEY / LCD_API_KEY."""
+        from lcd.cli import main
+
+        x = patches()
+        np.save(tmp_path / "pts.npy", x)
+        with LCDClient(mtls_server.url, api_key="reader-key", timeout=60, ca=certs.ca.cert, cert=certs.client.cert, key=certs.client.key) as c:
+            want = c.describe_points(patches=x)
+        monkeypatch.setenv("LCD_API_KEY", "reader-key")
+        monkeypatch.setenv("LCD_TLS_CA", str(certs.ca.cert))
+        monkeypatch.setenv("LCD_TLS_CLIENT_CERT", str(certs.client.cert))
+        monkeypatch.setenv("LCD_TLS_CLIENT_KEY", str(certs.client.key))
+        for url in (mtls_server.url, f"grpcs://127.0.0.1:{mtls_server.grpc_port}"):
+            main(["describe", str(tmp_path / "pts.npy"), "--server", url, "--out", str(tmp_path / "d.npy")])
+            capsys.readouterr()
+            np.testing.assert_array_equal(np.load(tmp_path / "d.npy"), want)
+        monkeypatch.delenv("LCD_TLS_CLIENT_CERT")
+        monkeypatch.delenv("LCD_TLS_CLIENT_KEY")
+        with pytest.raises(SystemExit) as info:  # the server asks for a client certificate: a clear error, exit 1
+            main(["describe", str(tmp_path / "pts.npy"), "--server", mtls_server.url, "--timeout", "10"])
+        assert info.value.code == 1
+        assert capsys.readouterr().err.strip()
+
     def test_no_client_certificate_is_refused(self, mtls_server, certs):
         with pytest.raises(httpx.HTTPError):
             httpx.get(mtls_server.url + "/readyz", verify=tls_ctx(certs.ca.cert), timeout=10).raise_for_status()
