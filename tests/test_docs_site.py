@@ -4,7 +4,7 @@ A block is runnable when the line before its fence is ``<!-- runnable -->``; bas
 with ``bash -euo pipefail``, python blocks with this interpreter, each page's blocks in order in
 one working folder. They run against a real ``lcd serve`` (the tests' bundle) and a synthetic
 RGB-D scan in the 3DMatch layout: ``$LCD_SERVER`` is its REST URL, ``$LCD_GRPC`` its gRPC
-address, ``$SCAN`` the scan. A guide whose command no longer works fails here.
+address, ``$SCAN`` the scan, ``$MODEL`` the server's bundle. A guide whose command no longer works fails here.
 """
 
 from __future__ import annotations
@@ -38,13 +38,14 @@ def docs_env(bundle_dir, tmp_path_factory):
     scan = write_scene(make_scene(seed=3, width=320, height=240, num_frames=24), root / "scan", "3dmatch")
     srv = ServerProcess(bundle_dir, root / "data", root / "serve.log").wait_ready()
     env = {k: v for k, v in os.environ.items() if not k.startswith("LCD_")}
-    env.update(LCD_SERVER=srv.url, LCD_GRPC=f"127.0.0.1:{srv.grpc_port}", SCAN=str(scan))
+    env.update(LCD_SERVER=srv.url, LCD_GRPC=f"127.0.0.1:{srv.grpc_port}", SCAN=str(scan), MODEL=str(bundle_dir))
     yield env
     assert srv.stop() == 0, srv.log()
 
 
 def test_there_are_runnable_guides():
-    assert {"getting-started.md", "guides/localize.md", "guides/registration.md", "guides/place-recognition.md", "guides/depth.md"} <= set(PAGES)
+    want = {"getting-started.md", "localize", "registration", "place-recognition", "depth", "datasets", "training", "adapt", "deploy", "operate"}
+    assert {w if w.endswith(".md") else f"guides/{w}.md" for w in want} <= set(PAGES)
 
 
 @pytest.mark.parametrize("page", PAGES)
