@@ -34,6 +34,31 @@ class TestSchema:
         assert dangling(spec) == []
         validate(spec)  # the OpenAPI 3.1 meta-schema, every $ref followed
 
+    def test_schemathesis_generates_every_body(self, spec):
+        """The fuzzer reads every operation and builds a body for each that takes one. (A body schema behind a dangling
+        $ref does not fail in schemathesis: it quietly generates requests without a body, so this asserts the bodies.)"""
+        schemathesis = pytest.importorskip("schemathesis")
+        from hypothesis import HealthCheck, given, settings
+        from schemathesis.core.result import Err
+
+        results = list(schemathesis.openapi.from_dict(spec).get_all_operations())
+        assert [str(r.err()) for r in results if isinstance(r, Err)] == []
+        missing = []
+        for op in (r.ok() for r in results):
+            if op.method.lower() != "post" or "application/json" not in (op.definition.raw.get("requestBody") or {}).get("content", {}):
+                continue
+            seen = []
+
+            @settings(max_examples=3, database=None, derandomize=True, suppress_health_check=list(HealthCheck), deadline=None)
+            @given(op.as_strategy())
+            def draw(case):
+                seen.append(case.media_type)  # None: no body was generated
+
+            draw()
+            if all(media is None for media in seen):
+                missing.append(f"{op.method.upper()} {op.path}")
+        assert missing == []
+
     def test_the_oip_bodies_have_their_definitions(self, spec):
         body = spec["paths"]["/v2/models/{name}/infer"]["post"]["requestBody"]["content"]["application/json"]["schema"]
         assert body["properties"]["inputs"]["items"]["$ref"] == "#/components/schemas/InferInput"
