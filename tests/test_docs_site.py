@@ -44,7 +44,7 @@ def docs_env(bundle_dir, tmp_path_factory):
 
 
 def test_there_are_runnable_guides():
-    want = {"getting-started.md", "localize", "registration", "place-recognition", "depth", "datasets", "training", "adapt", "deploy", "operate"}
+    want = {"getting-started.md", "localize", "registration", "place-recognition", "depth", "datasets", "training", "adapt", "deploy", "operate", "security"}
     assert {w if w.endswith(".md") else f"guides/{w}.md" for w in want} <= set(PAGES)
 
 
