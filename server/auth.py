@@ -121,6 +121,11 @@ class Keys:
     def enabled(self) -> bool:
         return bool(self._entries)
 
+    @property
+    def configured(self) -> bool:
+        """Keys were given (inline or a file): only then can a reload (SIGHUP) enable them."""
+        return bool(self._inline) or self._path is not None
+
     def __len__(self) -> int:
         return len(self._entries)
 

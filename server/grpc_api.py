@@ -376,7 +376,9 @@ def create_grpc_server(service: "Service", settings: "Settings", tls=None) -> Gr
     ]
     from .auth import GrpcAuth
 
-    server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs, interceptors=[GrpcAuth(service.keys, service.metrics)])
+    # no keys configured (none given, no keys file to reload): no interceptor, one coroutine hop less on every call
+    interceptors = [GrpcAuth(service.keys, service.metrics)] if service.keys.configured else []
+    server = grpc.aio.server(options=options, maximum_concurrent_rpcs=settings.grpc_max_concurrent_rpcs, interceptors=interceptors)
     servicer = LCDServicer(service)
     add_servicer(servicer, server)
     from .oip.grpc_api import InferenceServicer, add_inference_servicer

@@ -24,7 +24,7 @@ from lcd.client import LCDClient, LCDError, LCDGrpcClient
 from lcd.codec import to_tensor
 from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 from lcdtest.certs import make_certs
-from lcdtest.helpers import crop, point_patches
+from lcdtest.helpers import crop, point_patches, wait_for
 from lcdtest.servers import ServerProcess, free_port
 
 
@@ -287,5 +287,27 @@ class TestRotation:
             time.sleep(0.5)
             assert httpx.get(srv.url + "/models", headers={"Authorization": "Bearer new-key"}).status_code == 200
             assert "API keys not reloaded" in srv.log() and "API keys reloaded (1 keys)" in srv.log()
+        finally:
+            assert srv.stop() == 0, srv.log()
+
+    def test_an_empty_keys_file_filled_later_guards_grpc_too(self, bundle_dir, tmp_path):
+        """A keys file with no keys yet leaves the server open; once keys are added and SIGHUP sent, gRPC asks for them
+        as REST does (the gRPC auth interceptor is installed whenever keys are configured, even while none are in force)."""
+        keys = tmp_path / "keys.txt"
+        keys.write_text("# no keys yet\n")
+        srv = start(bundle_dir, tmp_path, {"LCD_API_KEYS_FILE": str(keys)})
+        try:
+            url = f"127.0.0.1:{srv.grpc_port}"
+            with LCDGrpcClient(url, timeout=30, retries=0) as c:
+                assert c.model_card()["name"]
+            keys.write_text("late-key:read\n")
+            os.kill(srv.proc.pid, signal.SIGHUP)
+            wait_for(lambda: "API keys reloaded (1 keys)" in srv.log(), 10)
+            with LCDGrpcClient(url, timeout=30, retries=0) as c:
+                with pytest.raises(LCDError) as info:
+                    c.model_card()
+            assert info.value.code == "UNAUTHENTICATED"
+            with LCDGrpcClient(url, api_key="late-key", timeout=30, retries=0) as c:
+                assert c.model_card()["name"]
         finally:
             assert srv.stop() == 0, srv.log()
