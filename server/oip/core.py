@@ -56,14 +56,25 @@ class ModelEntry:
                 "inputs": [self.input.metadata()], "outputs": [self.output.metadata()]}  # fmt: skip
 
 
+_last_table: tuple[Bundle | None, dict[str, ModelEntry]] = (None, {})
+
+
 def model_table(bundle: Bundle) -> dict[str, ModelEntry]:
-    """The OIP models of a bundle: graph name -> entry (version = the bundle name)."""
+    """The OIP models of a bundle: graph name -> entry (version = the bundle name); read-only.
+
+    Built once per bundle (every inference call asks for it; building it is ~16 us, 0.6% of a core at 370 calls/s).
+    """
+    global _last_table
+    cached, table = _last_table
+    if cached is bundle:
+        return table
     shapes = bundle.spec.item_shapes()
     table = {}
     for name in GRAPHS:
         graph = bundle.graphs[name]
         item_in, item_out = shapes[name]
         table[name] = ModelEntry(name, bundle.name, TensorSpec(graph.input, "FP32", item_in), TensorSpec(graph.output, "FP32", item_out))
+    _last_table = (bundle, table)
     return table
 
 
