@@ -35,8 +35,8 @@ def main() -> None:
     import httpx
 
     from lcd.arrays import dumps, encode
+    from lcdtest.helpers import big_png
     from lcdtest.servers import ServerProcess
-    from test_server.test_limits import big_png
 
     rng = np.random.default_rng(0)
     cloud = rng.uniform(0, 1, (100_000, 6)).astype(np.float32)

@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from lcd.errors import InvalidInput  # noqa: F401  (checks.InvalidInput)
+from lcd.errors import InvalidInput, TooLarge  # noqa: F401  (checks.InvalidInput)
 
 Shape = Sequence[int | str | None]  # ints are exact sizes; names (or None) are free dimensions
 
@@ -79,6 +79,12 @@ def array(
         if (lo is not None and mn < lo) or (hi is not None and mx > hi):
             raise InvalidInput(f"{name} must lie in [{'-inf' if lo is None else f'{lo:g}'}, {'inf' if hi is None else f'{hi:g}'}], got values in [{mn:.4g}, {mx:.4g}]")
     return x
+
+
+def at_most(value: int | float, cap: int | float, what: str, setting: str, note: str = "") -> None:
+    """TooLarge (413 / RESOURCE_EXHAUSTED) naming the setting and its ``LCD_*`` variable when ``value`` exceeds ``cap``."""
+    if value > cap:
+        raise TooLarge(f"{what}: over the limit of {cap:g}{note} (setting {setting}, environment LCD_{setting.upper()})")
 
 
 def number(x: Any, name: str, lo: float | None = None, hi: float | None = None, *, lo_open: bool = False, hi_open: bool = False) -> float:

@@ -5,7 +5,8 @@
 - :func:`encode_png` (zlib, no OpenCV needed: the SDK uses it), :func:`image_size` (the
   width and height in a PNG or JPEG header, read before anything is decoded, so an
   oversized image is refused cheaply), :func:`decode_image` and :func:`decode_depth_png`
-  (OpenCV, server side).
+  (OpenCV, server side); :func:`image_input` and :func:`depth_input` take either form a request may send
+  (arrays or encoded bytes) and check it.
 - :func:`encode_ply` / :func:`decode_ply`: coloured clouds (M, 6) as PLY, through ``plyfile``.
 - :func:`intrinsics` (any accepted form -> :class:`lcd.geometry.Intrinsics`) and
   :func:`intrinsics_dict` (-> ``{fx, fy, cx, cy[, width, height]}``).
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from lcd import arrays
+from lcd import DEPTH_SCALE, arrays, checks
 from lcd.errors import InvalidInput, TooLarge
 from lcd.geometry import Intrinsics
 
@@ -159,6 +160,33 @@ def decode_depth_png(data: bytes, depth_scale: float, name: str = "depth", max_p
     if img.ndim != 2 or img.dtype != np.uint16:
         raise InvalidInput(f"{name} must be a single-channel 16-bit PNG, got {img.dtype} with shape {img.shape}")
     return depth_metres(img, depth_scale)
+
+
+ENCODED = (bytes, bytearray, memoryview)
+
+
+def image_input(image: Any, name: str = "image", max_pixels: int | None = None, limit=checks.at_most) -> np.ndarray:
+    """An image as a request sends it: PNG/JPEG bytes (the header checked against ``max_pixels`` before decoding)
+    or an (H, W, 3) uint8 RGB array (``limit(pixels, max_pixels, what, "max_image_pixels")`` checks its size).
+    Returns (H, W, 3) uint8 RGB."""
+    if isinstance(image, ENCODED):
+        return decode_image(bytes(image), name, max_pixels)
+    image = checks.image(image, name)
+    if max_pixels is not None:
+        limit(image.shape[0] * image.shape[1], max_pixels, f"{name}: {image.shape[1]}x{image.shape[0]} pixels", "max_image_pixels")
+    return image
+
+
+def depth_input(depth: Any, height: int, width: int, depth_scale: float | None = None, max_pixels: int | None = None) -> np.ndarray:
+    """Depth as a request sends it: an array (float metres, or uint16 raw units / ``depth_scale``) or 16-bit PNG
+    bytes (raw units); ``depth_scale`` defaults to :data:`lcd.DEPTH_SCALE`. Returns (height, width) float32 metres."""
+    scale = DEPTH_SCALE if depth_scale is None else depth_scale
+    if isinstance(depth, ENCODED):
+        depth = decode_depth_png(bytes(depth), scale, "depth", max_pixels)
+    depth = checks.array(depth, "depth", dtype=None)
+    if depth.dtype == np.uint16:
+        depth = depth_metres(depth, scale)
+    return checks.array(depth, "depth", (height, width))
 
 
 # -------------------------------------------------------------------- PLY

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from lcd import RADIUS, checks
+from lcd import RADIUS, checks, codec
 from lcd.bundle import ModelSpec
 from lcd.errors import InvalidInput
 from lcd.describe import Encode, describe_map
@@ -97,6 +97,31 @@ def check_keyframe_fields(kf: Any, name: str) -> None:
     missing = [k for k in ("color", "depth", "pose", "intrinsics") if kf.get(k) is None]
     if unknown or missing:
         raise InvalidInput(f"{name}: " + "; ".join(x for x in (f"missing {missing}" if missing else "", f"unknown fields {sorted(unknown)}" if unknown else "") if x))
+
+
+def decode_keyframes(keyframes: Any, max_keyframes: int, max_pixels: int, max_image_pixels: int | None = None, limit=checks.at_most) -> list[Keyframe]:
+    """The keyframes of a submap upload, decoded and checked: a non-empty list of dicts {color (PNG/JPEG bytes or
+    (H, W, 3) uint8), depth (16-bit PNG bytes, (H, W) uint16 raw or float32 metres), pose (4, 4) camera-to-world,
+    intrinsics[, depth_scale]}, at most ``max_keyframes`` of them and ``max_pixels`` colour pixels in all
+    (``limit(value, cap, what, setting)`` raises past a cap; the settings ``submap_max_keyframes`` and
+    ``submap_max_keyframe_pixels``). The intrinsics' size is checked with the rest by :func:`check_keyframe`."""
+    if not isinstance(keyframes, (list, tuple)) or not keyframes:
+        raise InvalidInput("keyframes must be a non-empty list of {color, depth, pose, intrinsics[, depth_scale]}")
+    limit(len(keyframes), max_keyframes, f"{len(keyframes)} keyframes", "submap_max_keyframes")
+    out, pixels = [], 0
+    for i, kf in enumerate(keyframes):
+        name = f"keyframes[{i}]"
+        check_keyframe_fields(kf, name)
+        color = codec.image_input(kf["color"], f"{name}.color", max_image_pixels, limit)
+        h, w = color.shape[:2]
+        pixels += h * w
+        limit(pixels, max_pixels, f"{pixels} keyframe pixels (up to {name})", "submap_max_keyframe_pixels")
+        scale = kf.get("depth_scale")
+        if scale is not None:
+            scale = checks.positive(scale, f"{name}.depth_scale")
+        depth = codec.depth_input(kf["depth"], h, w, scale, max_image_pixels)
+        out.append(Keyframe(color, depth, checks.pose(kf["pose"], f"{name}.pose"), codec.intrinsics(kf["intrinsics"], w, h)))
+    return out
 
 
 def check_keyframe(kf: Keyframe, index: int = 0) -> Keyframe:

@@ -42,12 +42,12 @@ import cv2
 import faiss
 import numpy as np
 
-from lcd import DEPTH_SCALE, checks, codec
+from lcd import checks, codec
 from lcd.bundle import Bundle, ModelSpec, load_bundle
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
 from lcd.depth import check_samples, complete_depth
-from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, TooLarge, Unavailable
-from lcd.maps import Keyframe, build_submap, check_keyframe_fields
+from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
+from lcd.maps import Keyframe, build_submap, decode_keyframes
 from lcd.matching import match_descriptors
 from lcd.relocalize import METHODS, MapData, MapLocalization, check_map_source, localize_in_map
 
@@ -266,10 +266,10 @@ class Service:
         return d
 
     def limit(self, value: int | float, cap: int | float, what: str, setting: str, note: str = "") -> None:
-        """TooLarge (413 / RESOURCE_EXHAUSTED) naming the setting when ``value`` exceeds ``cap``."""
+        """:func:`lcd.checks.at_most`, counted in ``lcd_limit_rejections_total{limit=setting}`` when it refuses."""
         if value > cap:
             self.metrics.limit_rejections.labels(setting).inc()
-            raise TooLarge(f"{what}: over the limit of {cap:g}{note} (setting {setting}, environment LCD_{setting.upper()})")
+            checks.at_most(value, cap, what, setting, note)
 
     async def _prep_run(self, fn: Callable[..., T], *args, job: _Job | None = None, **kwargs) -> T:
         """Run ``fn`` on a prep thread; refused with 503 when ``max_prep_queue`` jobs are queued or running."""
@@ -331,22 +331,14 @@ class Service:
 
     # -- inputs ------------------------------------------------------------------------
     async def _image(self, image: Image, name: str = "image") -> np.ndarray:
-        if isinstance(image, (bytes, bytearray, memoryview)):
-            return await self._prep_run(codec.decode_image, bytes(image), name, self.settings.max_image_pixels)
-        image = checks.image(image, name)
-        self.limit(image.shape[0] * image.shape[1], self.settings.max_image_pixels, f"{name}: {image.shape[1]}x{image.shape[0]} pixels", "max_image_pixels")
-        return image
+        """:func:`lcd.codec.image_input`; encoded bytes are decoded on a prep thread."""
+        run = partial(codec.image_input, image, name, self.settings.max_image_pixels, self.limit)
+        return await self._prep_run(run) if isinstance(image, codec.ENCODED) else run()
 
     async def _depth(self, depth: np.ndarray | bytes, h: int, w: int, depth_scale: float | None) -> np.ndarray:
-        """(H, W) float32 metres from an array (metres, or uint16 / depth_scale) or 16-bit PNG bytes."""
-        scale = DEPTH_SCALE if depth_scale is None else depth_scale
-        if isinstance(depth, (bytes, bytearray, memoryview)):
-            depth = await self._prep_run(codec.decode_depth_png, bytes(depth), scale, "depth", self.settings.max_image_pixels)
-        depth = checks.array(depth, "depth", dtype=None)
-        if depth.dtype == np.uint16:
-            depth = codec.depth_metres(depth, scale)
-        depth = checks.array(depth, "depth", (h, w))
-        return depth
+        """:func:`lcd.codec.depth_input`: (H, W) float32 metres; a 16-bit PNG is decoded on a prep thread."""
+        run = partial(codec.depth_input, depth, h, w, depth_scale, self.settings.max_image_pixels)
+        return await self._prep_run(run) if isinstance(depth, codec.ENCODED) else run()
 
     async def _cloud(self, cloud: np.ndarray | bytes, name: str = "cloud") -> np.ndarray:
         if isinstance(cloud, (bytes, bytearray, memoryview)):
@@ -520,26 +512,9 @@ class Service:
             )
 
     async def _keyframes(self, keyframes: Any) -> list[Keyframe]:
-        """Decoded, checked keyframes of a submap upload, within ``submap_max_keyframes`` and ``submap_max_keyframe_pixels``."""
+        """:func:`lcd.maps.decode_keyframes` on a prep thread, within the submap_max_keyframe* settings."""
         s = self.settings
-        if not isinstance(keyframes, (list, tuple)) or not keyframes:
-            raise InvalidInput("keyframes must be a non-empty list of {color, depth, pose, intrinsics[, depth_scale]}")
-        self.limit(len(keyframes), s.submap_max_keyframes, f"{len(keyframes)} keyframes", "submap_max_keyframes")
-        out, pixels = [], 0
-        for i, kf in enumerate(keyframes):
-            name = f"keyframes[{i}]"
-            check_keyframe_fields(kf, name)
-            color = await self._image(kf["color"], f"{name}.color")
-            h, w = color.shape[:2]
-            pixels += h * w
-            self.limit(pixels, s.submap_max_keyframe_pixels, f"{pixels} keyframe pixels (up to {name})", "submap_max_keyframe_pixels")
-            scale = kf.get("depth_scale")
-            if scale is not None:
-                scale = checks.positive(scale, f"{name}.depth_scale")
-            depth = await self._depth(kf["depth"], h, w, scale)
-            # the size of the intrinsics is checked with the rest of the keyframe (lcd.maps.check_keyframe)
-            out.append(Keyframe(color, depth, checks.pose(kf["pose"], f"{name}.pose"), codec.intrinsics(kf["intrinsics"], w, h)))
-        return out
+        return await self._prep_run(decode_keyframes, keyframes, s.submap_max_keyframes, s.submap_max_keyframe_pixels, s.max_image_pixels, self.limit)
 
     def list_submaps(self) -> list[dict]:
         """Records of all stored submaps, sorted by id."""

@@ -44,8 +44,8 @@ def docs_env(bundle_dir, tmp_path_factory):
 
 
 def test_there_are_runnable_guides():
-    want = {"getting-started.md", "localize", "registration", "place-recognition", "depth", "datasets", "training", "adapt", "deploy", "operate", "security"}
-    assert {w if w.endswith(".md") else f"guides/{w}.md" for w in want} <= set(PAGES)
+    guides = ("localize", "registration", "place-recognition", "depth", "datasets", "training", "adapt", "deploy", "operate", "security")
+    assert {"getting-started.md", *(f"guides/{g}.md" for g in guides)} <= set(PAGES)
 
 
 @pytest.mark.parametrize("page", PAGES)

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
 from lcd.bundle import ModelSpec
+from lcd.errors import InvalidInput
 from lcdtest.helpers import fake_encode
 from lcd.geometry import project, rigid_inverse, transform
 from lcd.localize import sift_features
@@ -116,3 +119,41 @@ class TestBuildSubmap:
             check_keyframe(Keyframe(kf.color, -kf.depth, kf.pose, kf.intrinsics))
         with pytest.raises(ValueError, match="pose"):
             check_keyframe(Keyframe(kf.color, kf.depth, np.ones((4, 4)), kf.intrinsics))
+
+
+class TestDecodeKeyframes:
+    """An upload's keyframes as the service receives them: encoded bytes or arrays give the same Keyframes."""
+
+    def test_bytes_and_arrays_agree(self, synthetic_scene):
+        from lcd.codec import encode_png
+        from lcd.maps import decode_keyframes
+
+        s = synthetic_scene
+        raw = np.round(s.depths[4] * 1000).astype(np.uint16)
+        upload = [{"color": s.colors[4], "depth": raw, "pose": s.poses[4], "intrinsics": [s.intrinsics.fx, s.intrinsics.fy, s.intrinsics.cx, s.intrinsics.cy]},
+                  {"color": encode_png(s.colors[4]), "depth": encode_png(raw), "pose": s.poses[4].tolist(),
+                   "intrinsics": {"fx": s.intrinsics.fx, "fy": s.intrinsics.fy, "cx": s.intrinsics.cx, "cy": s.intrinsics.cy}}]  # fmt: skip
+        a, b = decode_keyframes(upload, max_keyframes=2, max_pixels=10**7)
+        np.testing.assert_array_equal(a.color, b.color)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_allclose(a.depth, raw / np.float32(1000), rtol=1e-6)
+        assert a.intrinsics == b.intrinsics and a.depth.dtype == np.float32
+
+    @pytest.mark.parametrize("cap, message", [({"max_keyframes": 1}, "2 keyframes: over the limit of 1 (setting submap_max_keyframes"),
+                                              ({"max_pixels": 100}, "keyframe pixels (up to keyframes[0]): over the limit of 100 (setting submap_max_keyframe_pixels")])  # fmt: skip
+    def test_caps_name_their_setting(self, synthetic_scene, cap, message):
+        from lcd.errors import TooLarge
+        from lcd.maps import decode_keyframes
+
+        s = synthetic_scene
+        kf = {"color": s.colors[4], "depth": s.depths[4], "pose": s.poses[4], "intrinsics": [s.intrinsics.fx, s.intrinsics.fy, s.intrinsics.cx, s.intrinsics.cy]}
+        with pytest.raises(TooLarge, match=re.escape(message)):
+            decode_keyframes([kf, kf], **{"max_keyframes": 2, "max_pixels": 10**7, **cap})
+
+    def test_bad_uploads(self, synthetic_scene):
+        from lcd.maps import decode_keyframes
+
+        with pytest.raises(InvalidInput, match="non-empty list"):
+            decode_keyframes([], 2, 10**7)
+        with pytest.raises(InvalidInput, match=r"keyframes\[0\]: missing \['depth', 'pose', 'intrinsics'\]"):
+            decode_keyframes([{"color": synthetic_scene.colors[4]}], 2, 10**7)

@@ -66,3 +66,18 @@ def fake_encode(graph: str, rows: np.ndarray) -> np.ndarray:
     flat = rows.reshape(len(rows), -1, rows.shape[-1]).mean(axis=1)[:, :3]
     z = np.concatenate([flat, np.ones((len(rows), 1), np.float32)], axis=1)
     return (z / np.linalg.norm(z, axis=1, keepdims=True)).astype(np.float32)
+
+
+def big_png(width: int, height: int) -> bytes:
+    """A valid PNG of width x height black RGB pixels, compressed row by row (never held decoded)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    z = zlib.compressobj(9)
+    row = bytes(1 + 3 * width)
+    body = b"".join(z.compress(row) for _ in range(height)) + z.flush()
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", body) + chunk(b"IEND", b"")

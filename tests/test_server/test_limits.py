@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import socket
 import time
-import zlib
 
 import grpc
 import httpx
@@ -24,7 +23,7 @@ import pytest
 from lcd import arrays
 from lcd.codec import encode_png, to_tensor
 from lcd.v1 import lcd_pb2, lcd_pb2_grpc
-from lcdtest.helpers import metric, point_patches, wait_for
+from lcdtest.helpers import big_png, metric, point_patches, wait_for
 from lcdtest.servers import ServerProcess
 
 LOW = {
@@ -55,20 +54,6 @@ def enc(x: np.ndarray) -> dict:
 def error(r: httpx.Response, status: int) -> str:
     assert r.status_code == status, r.text
     return r.json()["error"]["message"]
-
-
-def big_png(width: int, height: int) -> bytes:
-    """A valid PNG of width x height black RGB pixels, compressed row by row (never held decoded)."""
-    import struct
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
-
-    z = zlib.compressobj(9)
-    row = bytes(1 + 3 * width)
-    body = b"".join(z.compress(row) for _ in range(height)) + z.flush()
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
 
 
 @pytest.fixture(scope="module")
