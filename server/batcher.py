@@ -38,6 +38,7 @@ was cut up to one execution earlier, so its deadline checks are that much older.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 from collections import deque
@@ -56,7 +57,7 @@ RunFn = Callable[[np.ndarray], Awaitable[np.ndarray]]
 class _Request:
     """One caller's rows; ``taken`` rows were handed to batches, ``done`` came back."""
 
-    __slots__ = ("rows", "n", "taken", "done", "out", "future", "deadline", "enqueued")
+    __slots__ = ("rows", "n", "taken", "done", "out", "future", "deadline", "enqueued", "expired")
 
     def __init__(self, rows: np.ndarray, future: asyncio.Future, deadline: float):
         self.rows = rows
@@ -67,6 +68,7 @@ class _Request:
         self.future = future
         self.deadline = deadline
         self.enqueued = time.monotonic()
+        self.expired = False  # failed by its deadline timer (Batcher._expire)
 
 
 class Batcher:
@@ -158,24 +160,36 @@ class Batcher:
         if self._pending + n > self.max_queue_size:
             self._count_rejection("queue_full")
             raise Unavailable(f"{self.name} queue is full ({self._pending} of {self.max_queue_size} patches waiting); retry later", self.retry_after)
-        req = _Request(rows, asyncio.get_running_loop().create_future(), deadline)
+        loop = asyncio.get_running_loop()
+        req = _Request(rows, loop.create_future(), deadline)
         self._queue.append(req)
         self._pending += n
         self._idle.clear()
         self._set_depth()
         self._wakeup.set()
+        # one timer per request (asyncio.wait_for would add a waiter future and callbacks): at the
+        # deadline it fails the future; a caller that is cancelled cancels the future it awaits. Either
+        # way the worker then drops the request's rows that did not run yet.
+        timer = loop.call_later(max(0.0, deadline - time.monotonic()), self._expire, req)
         try:
-            # wait_for cancels the future on timeout or when our caller is cancelled;
-            # the worker then drops the request's rows that did not run yet.
-            return await asyncio.wait_for(req.future, timeout=max(0.0, deadline - time.monotonic()))
-        except TimeoutError:
-            self._count_outcome("deadline")
-            self._forget(req)
-            raise DeadlineExceeded(f"deadline exceeded after {time.monotonic() - req.enqueued:.3f} s waiting for {n} {self.name} patches") from None
+            return await req.future
+        except DeadlineExceeded:
+            if req.expired:
+                self._count_outcome("deadline")
+                self._forget(req)
+            raise
         except asyncio.CancelledError:
             self._count_outcome("cancelled")
             self._forget(req)
             raise
+        finally:
+            timer.cancel()
+
+    def _expire(self, req: _Request) -> None:
+        """The deadline of a request still waiting for (some of) its rows."""
+        if not req.future.done():
+            req.expired = True
+            req.future.set_exception(DeadlineExceeded(f"deadline exceeded after {time.monotonic() - req.enqueued:.3f} s waiting for {req.n} {self.name} patches"))
 
     def _forget(self, req: _Request) -> None:
         """A caller that stopped waiting: its rows not yet handed to a batch leave the queue now (not when a batch is cut)."""
@@ -301,7 +315,7 @@ class Batcher:
                 continue
             k = min(req.n - req.taken, self.max_batch_size - total)
             if req.taken == 0 and self.metrics:
-                self.metrics.queue_time.labels(self.name).observe(now - req.enqueued)
+                self._queue_time.observe(now - req.enqueued)
             parts.append((req, req.taken, req.taken + k))
             req.taken += k
             total += k
@@ -356,9 +370,22 @@ class Batcher:
             offset += k
 
     # -- metrics -----------------------------------------------------------------------
+    # the labelled children are looked up once (a labels() call costs a lock and a dict lookup per use)
+    @functools.cached_property
+    def _depth_gauge(self):
+        return self.metrics.queue_depth.labels(self.name)
+
+    @functools.cached_property
+    def _queue_time(self):
+        return self.metrics.queue_time.labels(self.name)
+
+    @functools.cached_property
+    def _outcomes(self) -> dict:
+        return {}
+
     def _set_depth(self) -> None:
         if self.metrics:
-            self.metrics.queue_depth.labels(self.name).set(self._pending)
+            self._depth_gauge.set(self._pending)
 
     def _count_rejection(self, reason: str) -> None:
         if self.metrics:
@@ -366,4 +393,7 @@ class Batcher:
 
     def _count_outcome(self, outcome: str) -> None:
         if self.metrics:
-            self.metrics.inference_requests.labels(self.name, outcome).inc()
+            child = self._outcomes.get(outcome)
+            if child is None:
+                child = self._outcomes[outcome] = self.metrics.inference_requests.labels(self.name, outcome)
+            child.inc()

@@ -317,15 +317,16 @@ class Service:
         """TooLarge when one request would run more than ``max_keypoints`` rows through a graph."""
         self.limit(rows, self.settings.max_keypoints, f"{rows} {what}", "max_keypoints")
 
-    async def run_graph(self, graph: str, rows: np.ndarray, deadline: float | None = None) -> np.ndarray:
+    async def run_graph(self, graph: str, rows: np.ndarray, deadline: float | None = None, name: str = "input") -> np.ndarray:
         """One graph of the bundle on (N, ...) float32 rows, through its batcher (the Open Inference Protocol's call).
 
-        rows: the graph's input item shape (``ModelSpec.item_shapes``), finite; N is bounded by
-        ``max_keypoints``. Returns (N, ...) float32 in the output item shape.
+        rows: the graph's input item shape (``ModelSpec.item_shapes``), finite (checked here, once; ``name``
+        is what the error calls them); N is bounded by ``max_keypoints``. Returns (N, ...) float32 in the
+        output item shape.
         """
         d = self._begin(deadline)
         item_in, _ = self.spec.item_shapes()[graph]
-        rows = checks.array(rows, "input", ("N", *item_in))
+        rows = checks.array(rows, name, ("N", *item_in))
         self.check_rows(len(rows))
         return await self._encode(graph, rows, d)
 

@@ -36,3 +36,18 @@ class TestModel:
         only = Model(model.bundle, graphs=("point_encoder",))
         with pytest.raises(ValueError, match="not loaded"):
             only.run("patch_encoder", np.zeros((1, 64, 64, 3), np.float32))
+
+
+def test_the_mean_point_stand_in_describes_the_mean_point(tmp_path):
+    """The near-free stand-in of benchmarks/bench_overhead.py: unit descriptors that depend on the mean point only."""
+    from lcdtest.standin import make_standin_bundle
+
+    m = Model(make_standin_bundle(tmp_path / "b", dim=256, point_encoder="mean"), graphs=("point_encoder",))
+    x = np.random.default_rng(3).random((4, 1024, 6), dtype=np.float32)
+    z = m.run("point_encoder", x)
+    assert z.shape == (4, 256)
+    np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(m.run("point_encoder", x[:, ::-1]), z, atol=1e-6)  # the order of the points does not matter
+    assert not np.allclose(z[0], z[1])
+    with pytest.raises(ValueError, match="'mlp' or 'mean'"):
+        make_standin_bundle(tmp_path / "c", point_encoder="max")

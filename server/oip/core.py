@@ -10,6 +10,8 @@ other endpoint (RESOURCE_EXHAUSTED).
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -110,7 +112,7 @@ def check_input(entry: ModelEntry, name: str, datatype: str, shape: tuple[int, .
         raise InvalidInput(f"input {name!r} of model {entry.name!r} has shape [-1, {', '.join(map(str, spec.item_shape))}]; got {list(shape)}")
     if shape[0] == 0:
         raise InvalidInput(f"input {name!r}: the batch dimension is 0; send at least one row")
-    return int(np.prod(shape))
+    return math.prod(shape)
 
 
 def check_outputs(entry: ModelEntry, names: list[str]) -> None:
@@ -123,7 +125,7 @@ def check_outputs(entry: ModelEntry, names: list[str]) -> None:
 def from_raw(data: bytes | memoryview, datatype: str, shape: tuple[int, ...], what: str) -> np.ndarray:
     """A raw little-endian row-major buffer as an array of ``shape``; its size must match exactly."""
     dtype = DATATYPES[datatype]
-    expected = int(np.prod(shape)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
         raise InvalidInput(f"{what}: {len(data)} bytes of data for shape {list(shape)} {datatype} ({expected} bytes)")
     return np.frombuffer(data, dtype=dtype).reshape(shape)
@@ -135,17 +137,15 @@ def from_values(values: object, datatype: str, shape: tuple[int, ...], what: str
         x = np.asarray(values, dtype=DATATYPES[datatype])
     except (TypeError, ValueError, OverflowError):
         raise InvalidInput(f"{what}: data must be a flat or nested list of numbers for {datatype}") from None
-    if x.size != int(np.prod(shape)):
-        raise InvalidInput(f"{what}: {x.size} values for shape {list(shape)} ({int(np.prod(shape))} values)")
+    if x.size != math.prod(shape):
+        raise InvalidInput(f"{what}: {x.size} values for shape {list(shape)} ({math.prod(shape)} values)")
     return x.reshape(shape)
 
 
-def check_values(x: np.ndarray, what: str) -> np.ndarray:
-    """The input rows as C-contiguous float32 without NaN or Inf."""
-    x = np.ascontiguousarray(x, dtype=np.float32)
-    if not np.isfinite(x).all():
-        raise InvalidInput(f"{what}: contains NaN or Inf")
-    return x
+def as_rows(x: np.ndarray) -> np.ndarray:
+    """The input rows as C-contiguous float32 (a view when they already are); NaN and Inf are refused by
+    :meth:`~lcd.server.service.Service.run_graph`, which checks every graph's rows once."""
+    return np.ascontiguousarray(x, dtype=np.float32)
 
 
 def timeout_s(value: object) -> float | None:

@@ -51,9 +51,13 @@ class InferenceServicer:
 
     def __init__(self, service: "Service"):
         self.service = service
+        self._counters: dict[tuple[str, str], object] = {}  # (method, code) -> its labelled counter, looked up once
 
     def _count(self, method: str, code: str) -> None:
-        self.service.metrics.grpc_requests.labels(method=f"inference.{method}", code=code).inc()
+        child = self._counters.get((method, code))
+        if child is None:
+            child = self._counters[method, code] = self.service.metrics.grpc_requests.labels(method=f"inference.{method}", code=code)
+        child.inc()
 
     def _table(self) -> dict[str, core.ModelEntry]:
         self.service._check_ready()
@@ -106,13 +110,13 @@ class InferenceServicer:
             x = core.from_raw(request.raw_input_contents[0], tensor.datatype, shape, what)
         else:
             x = core.from_values(np.asarray(tensor.contents.fp32_contents, np.float32), tensor.datatype, shape, what)
-        rows = core.check_values(x, what)
+        rows = core.as_rows(x)
         deadline = _deadline(context)
         timeout = core.timeout_s(params.get(core.TIMEOUT_PARAMETER))
         if timeout is not None:
             by_parameter = time.monotonic() + timeout
             deadline = by_parameter if deadline is None else min(deadline, by_parameter)
-        y = await self.service.run_graph(entry.name, rows, deadline)
+        y = await self.service.run_graph(entry.name, rows, deadline, name=what)
         out = pb.ModelInferResponse.InferOutputTensor(name=entry.output.name, datatype=entry.output.datatype, shape=list(y.shape))
         return pb.ModelInferResponse(
             model_name=entry.name, model_version=entry.version, id=request.id, outputs=[out],

@@ -267,7 +267,7 @@ def _read_input(entry: core.ModelEntry, service, doc: dict, binary: memoryview) 
         if "data" not in tensor:
             raise InvalidInput(f"input {name!r} has no 'data' and no binary_data_size")
         x = core.from_values(_list(tensor["data"], f"input {name!r} data"), datatype, shape, f"input {name!r}")
-    return core.check_values(x, f"input {name!r}")
+    return core.as_rows(x)
 
 
 def _wants_binary(entry: core.ModelEntry, doc: dict, params: dict) -> bool:
@@ -317,7 +317,7 @@ async def _infer(request: Request, name: str, version: str | None) -> Response:
         raise InvalidInput(f"id must be a string, got {type(request_id).__name__}")
     binary_out = _wants_binary(entry, doc, params)
     rows = _read_input(entry, service, doc, binary)
-    y = await service.run_graph(entry.name, rows, _deadline(request, params))
+    y = await service.run_graph(entry.name, rows, _deadline(request, params), name=f"input {entry.input.name!r}")
     out: dict[str, Any] = {"name": entry.output.name, "datatype": entry.output.datatype, "shape": list(y.shape)}
     reply: dict[str, Any] = {"model_name": entry.name, "model_version": entry.version}
     if request_id:

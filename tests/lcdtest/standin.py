@@ -31,8 +31,12 @@ def _init(name: str, array: np.ndarray) -> onnx.TensorProto:
     return numpy_helper.from_array(np.asarray(array), name)
 
 
-def make_standin_bundle(root: str | Path, dim: int = 32, seed: int = 0, patch: int = 64, points: int = 1024) -> Path:
-    """Write patch/point encoder/decoder ONNX graphs and model.json into ``root``; return it."""
+def make_standin_bundle(root: str | Path, dim: int = 32, seed: int = 0, patch: int = 64, points: int = 1024, point_encoder: str = "mlp") -> Path:
+    """Write patch/point encoder/decoder ONNX graphs and model.json into ``root``; return it.
+
+    point_encoder: ``"mlp"`` (a per-point MLP + max-pool) or ``"mean"`` (the mean point, projected: microseconds
+    a row, so that a benchmark of a server on it measures the server's own work per request).
+    """
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -57,18 +61,30 @@ def make_standin_bundle(root: str | Path, dim: int = 32, seed: int = 0, patch: i
 
     w1 = (rng.standard_normal((6, 64)) / np.sqrt(6)).astype(np.float32)
     w2 = (rng.standard_normal((64, dim)) / 8.0).astype(np.float32)
-    g = helper.make_graph(
-        [
+    if point_encoder == "mlp":
+        nodes = [
             helper.make_node("MatMul", ["points", "w1"], ["h1"]),
             helper.make_node("Relu", ["h1"], ["a1"]),
             helper.make_node("MatMul", ["a1", "w2"], ["h2"]),
             helper.make_node("ReduceMax", ["h2"], ["pooled"], axes=[1], keepdims=0),
             helper.make_node("LpNormalization", ["pooled"], ["descriptors"], axis=1, p=2),
-        ],
+        ]
+        weights = [_init("w1", w1), _init("w2", w2)]
+    elif point_encoder == "mean":
+        nodes = [
+            helper.make_node("ReduceMean", ["points"], ["mean"], axes=[1], keepdims=0),
+            helper.make_node("MatMul", ["mean", "w"], ["proj"]),
+            helper.make_node("LpNormalization", ["proj"], ["descriptors"], axis=1, p=2),
+        ]
+        weights = [_init("w", (rng.standard_normal((6, dim)) / np.sqrt(6)).astype(np.float32))]
+    else:
+        raise ValueError(f"point_encoder must be 'mlp' or 'mean', got {point_encoder!r}")
+    g = helper.make_graph(
+        nodes,
         "point_encoder",
         [helper.make_tensor_value_info("points", f32, ["N", points, 6])],
         [helper.make_tensor_value_info("descriptors", f32, ["N", dim])],
-        [_init("w1", w1), _init("w2", w2)],
+        weights,
     )
     files["point_encoder"] = ("point_encoder.onnx", g, "points", "descriptors")
 
