@@ -22,6 +22,8 @@ def _eval(commands) -> None:
                    help="2D patch from another frame (cross-view, the default) or the 3D patch's own frame (as the release model's training pairs)")
     m.add_argument("--min-distance", type=float, default=None, help="cross-view: camera baseline of the pairs (m; default 0.5)")
     m.add_argument("--fuse-frames", type=int, default=None, help="3D patches fused from frame i and up to this many frames on each side, as a map holds them; a cross-view pair fuses only frames at least --min-distance from its 2D patch's camera (default 0)")
+    m.add_argument("--centre", action="store_true",
+                   help="also score the model's descriptors centred per domain (each domain's mean over the evaluated pairs subtracted, renormalised)")
     m.set_defaults(func=_run_eval)
     im = esub.add_parser("image-matching", help="LCD 2D vs SIFT vs ORB descriptors on SIFT keypoints of frame pairs")
     im.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")

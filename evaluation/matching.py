@@ -89,6 +89,23 @@ def histogram_describer(bins: int = 4) -> Describer:
     return describe
 
 
+def centred(describe: Describer) -> Describer:
+    """``describe`` with each domain's descriptors centred on that domain's mean over the pairs described, renormalised.
+
+    A test-time adaptation that needs no labels: in a new room the 2D and the 3D descriptors may each sit off the
+    shared space by a room-wide offset (a colour cast, a sensor's depth noise); this removes both offsets.
+    """
+
+    def describe_centred(images: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        out = []
+        for z in describe(images, points):
+            z = z - z.mean(axis=0)
+            out.append((z / np.maximum(np.linalg.norm(z, axis=1, keepdims=True), 1e-12)).astype(np.float32))
+        return out[0], out[1]
+
+    return describe_centred
+
+
 def onnx_describer(model: str | Path, batch: int = 64, threads: int | None = None) -> Describer:
     """A bundle's patch and point encoders (:class:`lcd.runtime.Model`)."""
     enc = Model(model, graphs=("patch_encoder", "point_encoder"), threads=threads, chunk_sizes={"patch_encoder": batch, "point_encoder": batch})
@@ -143,6 +160,7 @@ def evaluate_matching(
     min_distance: float | None = None,
     pairing: str | None = None,
     fuse_frames: int | None = None,
+    centre: bool = False,
 ) -> dict:
     """Cross-domain matching scores of several descriptors on the same correspondences.
 
@@ -151,7 +169,7 @@ def evaluate_matching(
     (N, 1024, 6)) given directly. model: a bundle folder; baseline_model: the untrained
     bundle (skipped when None or the same folder as model). methods: extra or replacing
     describers (name -> describe, see the module docstring); with methods given and
-    model None only those run.
+    model None only those run. centre: also the model's descriptors :func:`centred` per domain.
     Returns ``{"scan", "frames", "pairs", "seed", "pools", "pool_sizes", "methods":
     {name: score_descriptors(...) + {"kind", "seconds"}}, "order": [names], "seconds"}``.
     """
@@ -177,6 +195,8 @@ def evaluate_matching(
     if model is not None:
         d = onnx_describer(model)
         todo[d.bundle.name] = ("model", d)
+        if centre:
+            todo[f"{d.bundle.name}, centred per domain"] = ("model", centred(d))
         if baseline_model is not None and Path(baseline_model).resolve() != Path(model).resolve():
             b = onnx_describer(baseline_model)
             todo[f"{b.bundle.name} (untrained baseline)" if b.bundle.name in todo else b.bundle.name] = ("baseline", b)
@@ -244,7 +264,7 @@ def main(args: argparse.Namespace) -> dict:
     result = evaluate_matching(
         args.scan, args.model, baseline_model=baseline, pairs=args.pairs, frames=args.frames, seed=args.seed,
         pool_sizes=tuple(args.pool_sizes), pools=args.pools, workers=args.workers, min_distance=args.min_distance, pairing=args.pairing,
-        fuse_frames=args.fuse_frames,
+        fuse_frames=args.fuse_frames, centre=args.centre,
     )  # fmt: skip
     out = Path(args.out)
     result["files"] = {"json": str(out / "matching.json"), "pr_plot": str(out / "matching_pr.png")}

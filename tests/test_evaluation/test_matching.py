@@ -9,6 +9,7 @@ import pytest
 
 from lcd.cli import main as cli_main
 from lcd.evaluation.matching import (
+    centred,
     colour_histograms,
     evaluate_matching,
     histogram_describer,
@@ -76,6 +77,21 @@ class TestEvaluateMatching:
         # colours of the two domains agree on the synthetic scene, so the histograms beat chance by far
         assert r["methods"]["colour-histogram-64"]["top1_2d3d"]["32"] > 0.3
         assert "2D->3D@16" in table(r) and "colour-histogram-64" in table(r)
+
+    def test_centred_removes_each_domains_offset(self, data):
+        """Descriptors that differ between the domains by one room-wide offset come out the same once centred."""
+        base = np.random.default_rng(5).normal(size=(len(data["images"]), 32))
+        offset = np.random.default_rng(6).normal(size=32) * 3.0
+
+        z2, z3 = centred(lambda images, points: (base, base + offset))(data["images"], data["points"])
+        np.testing.assert_allclose(z2, z3, atol=1e-6)
+        expected = (base - base.mean(axis=0)) / np.linalg.norm(base - base.mean(axis=0), axis=1, keepdims=True)
+        np.testing.assert_allclose(z2, expected, atol=1e-6)
+        assert z2.dtype == np.float32
+
+    def test_centre_adds_the_models_centred_row(self, data, tmp_path):
+        r = evaluate_matching(model=bundle_alias(tmp_path), baseline_model=None, data=data, pool_sizes=(16,), pools=2, centre=True)
+        assert r["order"] == ["lcd-d256-copy", "lcd-d256-copy, centred per domain", "colour-histogram-64"]
 
     def test_skips_pools_larger_than_data(self, data):
         r = evaluate_matching(data=data, methods={"perfect": perfect}, pool_sizes=(16, 1024), pools=2)
