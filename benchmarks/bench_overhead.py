@@ -41,27 +41,6 @@ sys.path.insert(0, str(REPO / "tests"))  # lcdtest: the real servers of the test
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 
-def process_cpu(pid: int) -> float:
-    """CPU seconds (user + system) of ``pid`` and its live descendants (Triton's python-backend stubs)."""
-    pids, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        pids.append(p)
-        try:
-            for task in os.listdir(f"/proc/{p}/task"):
-                todo += [int(c) for c in Path(f"/proc/{p}/task/{task}/children").read_text().split()]
-        except OSError:
-            pass
-    ticks = 0
-    for p in pids:
-        try:
-            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
-            ticks += int(fields[11]) + int(fields[12])
-        except OSError:
-            pass
-    return ticks / os.sysconf("SC_CLK_TCK")
-
-
 def bare_grpc_aio(port: int, dim: int) -> None:
     """A ``grpc.aio`` server whose ``ModelInfer`` returns a fixed reply (run in a child process)."""
     import grpc
@@ -158,6 +137,7 @@ def main() -> None:
     p.add_argument("--handler", action="store_true", help="also time lcd serve's handler alone, in this process (no transport)")
     args = p.parse_args()
 
+    from bench_service import process_cpu
     from bench_triton import load
 
     from lcdtest.servers import ServerProcess

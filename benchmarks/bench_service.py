@@ -66,12 +66,25 @@ def inputs_for(name: str, n: int, spec, rng: np.random.Generator) -> np.ndarray:
 
 
 def process_cpu(pid: int) -> float:
-    """CPU seconds (user + system) process ``pid`` used so far (Linux /proc)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return float("nan")
+    """CPU seconds (user + system) process ``pid`` and its live descendants used so far (Linux /proc; nan if ``pid`` is gone)."""
+    pids, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        pids.append(p)
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                todo += [int(c) for c in Path(f"/proc/{p}/task/{task}/children").read_text().split()]
+        except OSError:
+            pass
+    ticks = []
+    for p in pids:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            ticks.append(int(fields[11]) + int(fields[12]))
+        except (OSError, IndexError, ValueError):
+            if p == pid:
+                return float("nan")
+    return sum(ticks) / os.sysconf("SC_CLK_TCK")
 
 
 def cores() -> int:

@@ -38,7 +38,6 @@ was cut up to one execution earlier, so its deadline checks are that much older.
 from __future__ import annotations
 
 import asyncio
-import functools
 import logging
 import time
 from collections import deque
@@ -315,7 +314,7 @@ class Batcher:
                 continue
             k = min(req.n - req.taken, self.max_batch_size - total)
             if req.taken == 0 and self.metrics:
-                self._queue_time.observe(now - req.enqueued)
+                self.metrics.child(self.metrics.queue_time, self.name).observe(now - req.enqueued)
             parts.append((req, req.taken, req.taken + k))
             req.taken += k
             total += k
@@ -370,22 +369,9 @@ class Batcher:
             offset += k
 
     # -- metrics -----------------------------------------------------------------------
-    # the labelled children are looked up once (a labels() call costs a lock and a dict lookup per use)
-    @functools.cached_property
-    def _depth_gauge(self):
-        return self.metrics.queue_depth.labels(self.name)
-
-    @functools.cached_property
-    def _queue_time(self):
-        return self.metrics.queue_time.labels(self.name)
-
-    @functools.cached_property
-    def _outcomes(self) -> dict:
-        return {}
-
     def _set_depth(self) -> None:
         if self.metrics:
-            self._depth_gauge.set(self._pending)
+            self.metrics.child(self.metrics.queue_depth, self.name).set(self._pending)
 
     def _count_rejection(self, reason: str) -> None:
         if self.metrics:
@@ -393,7 +379,4 @@ class Batcher:
 
     def _count_outcome(self, outcome: str) -> None:
         if self.metrics:
-            child = self._outcomes.get(outcome)
-            if child is None:
-                child = self._outcomes[outcome] = self.metrics.inference_requests.labels(self.name, outcome)
-            child.inc()
+            self.metrics.child(self.metrics.inference_requests, self.name, outcome).inc()

@@ -27,6 +27,7 @@ class Metrics:
 
     def __init__(self) -> None:
         self.registry = r = CollectorRegistry()
+        self._children: dict[tuple[int, tuple[str, ...]], object] = {}  # (metric, labels) -> its child (:meth:`child`)
         self.http_requests = Counter("lcd_http_requests", "REST requests by route, method and status", ["route", "method", "status"], registry=r)
         self.http_latency = Histogram("lcd_http_request_duration_seconds", "REST request latency by route", ["route"], buckets=_TIME_BUCKETS, registry=r)
         self.grpc_requests = Counter("lcd_grpc_requests", "gRPC calls by method and status code", ["method", "code"], registry=r)
@@ -54,6 +55,15 @@ class Metrics:
                 self.rejections.labels(model, reason)
         for role, outcome in (("read", "allowed"), ("write", "allowed"), ("read", "permission_denied"), ("none", "unauthenticated")):
             self.auth_requests.labels(role, outcome)
+
+    def child(self, metric, *labels):
+        """``metric.labels(*labels)``, looked up once per label set: ``labels()`` takes a lock and a dict lookup on
+        every call, and the batchers and the Open Inference Protocol count on every request."""
+        key = (id(metric), labels)
+        found = self._children.get(key)
+        if found is None:
+            found = self._children[key] = metric.labels(*labels)
+        return found
 
     def render(self) -> bytes:
         """The text exposition format."""

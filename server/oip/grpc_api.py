@@ -51,13 +51,10 @@ class InferenceServicer:
 
     def __init__(self, service: "Service"):
         self.service = service
-        self._counters: dict[tuple[str, str], object] = {}  # (method, code) -> its labelled counter, looked up once
 
     def _count(self, method: str, code: str) -> None:
-        child = self._counters.get((method, code))
-        if child is None:
-            child = self._counters[method, code] = self.service.metrics.grpc_requests.labels(method=f"inference.{method}", code=code)
-        child.inc()
+        metrics = self.service.metrics
+        metrics.child(metrics.grpc_requests, f"inference.{method}", code).inc()
 
     def _table(self) -> dict[str, core.ModelEntry]:
         self.service._check_ready()
