@@ -257,6 +257,31 @@ class API:
         """The served model's card (model.json)."""
         return self._call(Call("model_card"), timeout)
 
+    def track(self, frames, intrinsics, *, method: str | None = None, submaps=None, candidates: int | None = None, window: int | None = 2,
+              timeout: float | None = None):  # fmt: skip
+        """Track a camera against the stored map: one pose per frame, as a stream (gRPC ``Track``; the HTTP
+        clients use the ``/track`` WebSocket).
+
+        Args:
+            frames: an iterable (async clients: also an async iterable) of images ((H, W, 3) uint8 RGB, encoded
+                JPEG / PNG bytes, or paths), (image, timestamp) pairs, or dicts {image, timestamp, intrinsics}
+                (timestamps in seconds scale the motion prior; a frame's intrinsics replace the session's).
+            intrinsics: the camera's {fx, fy, cx, cy, width, height} (or an object with those attributes).
+            method: how frames are relocalized: "auto" (default), "features" or "lcd";
+            submaps: track only in these submap ids; candidates: submaps tried at each relocalization.
+            window: frames sent and not yet answered, at most (2: the server always has the next frame and drops
+                none); None: send as fast as ``frames`` yields (a live camera; the server drops the oldest waiting
+                frames when behind and says so in ``TrackResult.dropped``).
+            timeout: seconds to wait for any one result (default: no limit). Not retried.
+        Returns:
+            an iterator (async clients: an async iterator) of :class:`~lcd.client.results.TrackResult`, one per
+            processed frame, in order. A stream the server refuses (no key, a bad config, too many sessions, an
+            idle stream) raises :class:`~lcd.client.errors.LCDError`.
+        """
+        from . import track
+
+        return self._track(track.config(intrinsics, method, submaps, candidates), frames, window, timeout)
+
 
 class SyncAPI(API):
     """Runs each call blocking: ``self._send(call, timeout)`` (the transport's) with the retry policy."""

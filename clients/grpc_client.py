@@ -25,7 +25,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from lcd.codec import from_struct, from_tensor, to_struct, to_tensor
 from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 
-from . import retry
+from . import retry, track
 from .calls import AsyncAPI, Call, SyncAPI, stream_chunk
 from .errors import LCDError
 from .http import _aiter
@@ -255,6 +255,9 @@ class LCDGrpcClient(_Grpc, SyncAPI):
         if failure:
             raise failure[0]
 
+    def _track(self, conf, frames, window, timeout):
+        return track.grpc_track(self, conf, frames, window, timeout)
+
     def _health(self, service: str, timeout: float | None) -> int | None:
         try:
             return self.health_stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=(self.timeout if timeout is None else timeout) or 5.0).status
@@ -327,6 +330,9 @@ class AsyncLCDGrpcClient(_Grpc, AsyncAPI):
             stream.cancel()
         if failure:
             raise failure[0]
+
+    def _track(self, conf, frames, window, timeout):
+        return track.agrpc_track(self, conf, frames, window, timeout)
 
     async def _health(self, service: str, timeout: float | None) -> int | None:
         try:

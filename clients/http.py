@@ -25,7 +25,7 @@ import numpy as np
 
 from lcd import arrays
 
-from . import retry
+from . import retry, track
 from .calls import AsyncAPI, Call, SyncAPI, stream_chunk
 from .errors import LCDError
 from .results import localization
@@ -158,8 +158,9 @@ class _Http:
         if api_key:
             self.headers["Authorization"] = f"Bearer {api_key}"
         out = {"base_url": self.url, "headers": self.headers}
+        self.ssl_context = None
         if self.url.startswith("https://"):
-            out["verify"] = tls_context(ca, cert, key)
+            out["verify"] = self.ssl_context = tls_context(ca, cert, key)
         return out
 
     def _request(self, call: Call, timeout: float | None) -> dict[str, Any]:
@@ -212,6 +213,9 @@ class LCDClient(_Http, SyncAPI):
         for chunk in chunks:
             yield self._call(stream_chunk(chunk), timeout)
 
+    def _track(self, conf, frames, window, timeout):
+        return track.ws_track(self, conf, frames, window, timeout)
+
     def _probe(self, path: str, timeout: float | None) -> bool:
         try:
             return self.http.get(path, timeout=self._probe_timeout(timeout)).status_code == 200
@@ -251,6 +255,9 @@ class AsyncLCDClient(_Http, AsyncAPI):
         """See :meth:`LCDClient.describe_points_stream`; ``chunks`` may be an async iterable."""
         async for chunk in _aiter(chunks):
             yield await self._call(stream_chunk(chunk), timeout)
+
+    def _track(self, conf, frames, window, timeout):
+        return track.aws_track(self, conf, frames, window, timeout)
 
     async def _probe(self, path: str, timeout: float | None) -> bool:
         try:

@@ -48,3 +48,47 @@ def localization(reply: Any, array: Callable[[Any], np.ndarray]) -> Localization
         inliers=np.asarray(array(get("inliers")), dtype=bool).reshape(-1), model=str(get("model", "")),
         submap_id=get("submap_id"), method=get("method"), candidates=tuple(dict(c) for c in (get("candidates") or ())),
     )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """One frame's answer in a tracking stream (``client.track``).
+
+    index: the frame's place in the stream (0-based: the n-th frame sent); state: "relocalized" (localized
+    from scratch: the first frame, or after a loss), "tracking" (from the motion prior and the map near it),
+    "lost" (no pose; the next frame relocalizes) or "error" (the frame could not be read: ``reason`` and
+    ``error_code`` say why; the stream goes on). pose: (4, 4) float64 camera-to-world, or None.
+    server_ms: the server's time for the frame; dropped: indices of frames the server skipped (it was behind)
+    since the previous result; dropped_total: in the whole stream; session: the server's id of the stream.
+    """
+
+    index: int
+    state: str
+    pose: np.ndarray | None
+    num_inliers: int
+    num_matches: int
+    reason: str
+    submap_id: str | None
+    server_ms: float
+    timestamp: float | None = None
+    dropped: tuple[int, ...] = ()
+    dropped_total: int = 0
+    error_code: str | None = None
+    session: str = ""
+
+    @property
+    def ok(self) -> bool:
+        """A pose was found (relocalized or tracking)."""
+        return self.pose is not None
+
+
+def track_result(reply: dict) -> TrackResult:
+    """A :class:`TrackResult` from a reply's fields (pose already an array or None)."""
+    pose = reply.get("pose")
+    return TrackResult(
+        index=int(reply["index"]), state=str(reply["state"]), pose=None if pose is None else np.asarray(pose, np.float64).reshape(4, 4),
+        num_inliers=int(reply.get("num_inliers", 0)), num_matches=int(reply.get("num_matches", 0)), reason=str(reply.get("reason", "")),
+        submap_id=reply.get("submap_id") or None, server_ms=float(reply.get("server_ms", 0.0)), timestamp=reply.get("timestamp"),
+        dropped=tuple(int(i) for i in reply.get("dropped") or ()), dropped_total=int(reply.get("dropped_total", 0)),
+        error_code=reply.get("error_code") or None, session=str(reply.get("session", "")),
+    )  # fmt: skip

@@ -285,3 +285,17 @@ def _pose(uv, desc2d, desc3d, xyz, intrinsics, ratio, used: str, pnp: dict) -> I
         num_keypoints=int(len(uv)), num_points=int(len(desc3d)), num_matches=int(len(matches)), num_inliers=int(est.num_inliers),
         uv=np.asarray(uv, np.float32)[matches[:, 0]], xyz=np.asarray(xyz, np.float32)[matches[:, 1]], inliers=np.asarray(est.inliers, bool).reshape(-1),
     )  # fmt: skip
+
+
+def relocalize(
+    encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, search: Callable[[np.ndarray, int], list[dict]],
+    load: Callable[[str], MapData], k: int, *, grid_step: int = 32, search_patch: int = 64, **kwargs,
+) -> MapLocalization:  # fmt: skip
+    """Where was this photo taken: the ``k`` submaps most like it (:func:`retrieve`), then a pose in each
+    (:func:`localize_in_map`, ``kwargs`` are its options). The service's ``POST /localize`` without a map, a
+    tracking session's relocalization, and ``lcd eval`` run it."""
+    check = getattr(encode, "check", None)
+    if check is not None:
+        check("before retrieval")
+    candidates = retrieve(encode, spec, image, search, k, grid_step, search_patch)
+    return localize_in_map(encode, spec, image, intrinsics, candidates, load, **kwargs)

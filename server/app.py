@@ -90,7 +90,8 @@ async def serve(settings: Settings) -> None:
     app = create_app(service, settings)
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="off",
-        access_log=settings.access_log, timeout_graceful_shutdown=max(settings.drain_timeout_s, 0.1), **(tls.uvicorn() if tls else {}),
+        access_log=settings.access_log, timeout_graceful_shutdown=max(settings.drain_timeout_s, 0.1), ws="websockets-sansio",
+        ws_max_size=settings.max_request_bytes, **(tls.uvicorn() if tls else {}),
     )  # fmt: skip
     http = _Uvicorn(config)
     health = None

@@ -43,6 +43,7 @@ from lcd.errors import InvalidInput, ServiceError
 
 from . import rpc
 from .auth import grpc_caller
+from .tracking import FrameIn, open_session
 
 if TYPE_CHECKING:
     from .service import Service
@@ -94,6 +95,41 @@ def _keyframe(kf: lcd_pb2.Keyframe, index: int) -> dict:
         "color": color, "depth": depth, "pose": from_tensor(kf.pose, f"{name}.pose") if kf.HasField("pose") else None,
         "intrinsics": _intrinsics(kf.intrinsics) if kf.HasField("intrinsics") else None, "depth_scale": _optional(kf, "depth_scale"),
     }  # fmt: skip
+
+
+def _track_config(config: lcd_pb2.TrackConfig) -> dict:
+    out = {"intrinsics": _intrinsics(config.intrinsics) if config.HasField("intrinsics") else None, "submaps": list(config.submaps)}
+    for field in ("method", "candidates"):
+        if config.HasField(field):
+            out[field] = getattr(config, field)
+    return out
+
+
+def _track_frame(message: Any) -> FrameIn:
+    """A TrackRequest after the config as a :class:`FrameIn` (an unreadable one carries its error)."""
+    try:
+        if isinstance(message, rpc.Malformed):
+            raise InvalidInput(message.message)
+        if message.WhichOneof("message") != "frame":
+            raise InvalidInput("every Track message after the first (the TrackConfig) must be a TrackFrame")
+        frame = message.frame
+        return FrameIn(_image(frame, "image_input", "a TrackFrame"), _optional(frame, "timestamp"),
+                       _intrinsics(frame.intrinsics) if frame.HasField("intrinsics") else None)  # fmt: skip
+    except ServiceError as err:
+        return FrameIn(error=err)
+
+
+def _track_reply(reply: dict) -> lcd_pb2.TrackReply:
+    out = lcd_pb2.TrackReply(
+        index=reply["index"], state=reply["state"], num_inliers=reply["num_inliers"], num_matches=reply["num_matches"], reason=reply["reason"],
+        submap_id=reply["submap_id"] or "", server_ms=reply["server_ms"], dropped=reply["dropped"], dropped_total=reply["dropped_total"],
+        error_code=reply["error_code"], session=reply["session"],
+    )  # fmt: skip
+    if reply["pose"] is not None:
+        out.pose.CopyFrom(to_tensor(np.asarray(reply["pose"], np.float64)))
+    if reply["timestamp"] is not None:
+        out.timestamp = reply["timestamp"]
+    return out
 
 
 def _intrinsics(message: lcd_pb2.Intrinsics) -> dict:
@@ -295,6 +331,48 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         )  # fmt: skip
         return lcd_pb2.CompleteDepthReply(model=self._model, depth=to_tensor(depth))
 
+    async def Track(self, request_iterator: AsyncIterator[Any], context) -> AsyncIterator[lcd_pb2.TrackReply]:
+        """A tracking session (:mod:`lcd.server.tracking`): the first message configures it, each later one is a
+        frame; replies come as frames are processed. A frame that cannot be read is answered with state "error"
+        and the stream goes on; a bad first message, a full server or an idle stream ends it with its status."""
+        code, session, reader = "OK", None, None
+        try:
+            with self.service.track():
+                first = await anext(aiter(request_iterator), None)
+                if first is None:
+                    return
+                if isinstance(first, rpc.Malformed):
+                    raise InvalidInput(first.message)
+                if first.WhichOneof("message") != "config":
+                    raise InvalidInput("the first message of a Track stream must be a TrackConfig (the camera's intrinsics)")
+                session = open_session(self.service, _track_config(first.config))
+
+                async def read() -> None:
+                    try:
+                        async for message in request_iterator:
+                            session.put(_track_frame(message))
+                    finally:
+                        session.end()
+
+                reader = asyncio.ensure_future(read())
+                async for reply in session.replies():
+                    yield _track_reply(reply)
+        except asyncio.CancelledError:
+            code = "CANCELLED"
+            raise
+        except Exception as exc:  # noqa: BLE001 - every failure becomes a status
+            if rpc.is_abort(exc):
+                raise
+            err = rpc.translate_error(exc)
+            code = err.grpc_code
+            await rpc.abort(context, err)
+        finally:
+            if reader is not None:
+                reader.cancel()
+            if session is not None:
+                session.close()
+            self._count("Track", code)
+
     @rpc.unary
     async def GetModel(self, request: lcd_pb2.GetModelRequest, context) -> lcd_pb2.ModelCard:
         card = self.service.card
@@ -313,7 +391,9 @@ def add_servicer(servicer: LCDServicer, server: grpc.aio.Server) -> None:
         rep_cls = getattr(lcd_pb2, method.output_type.name)
         impl = getattr(servicer, method.name)
         kwargs = {"request_deserializer": rpc.safe_parser(req_cls), "response_serializer": rep_cls.SerializeToString}
-        if method.client_streaming and method.server_streaming:
+        if method.name == "Track":  # a malformed frame is that frame's error reply, not the stream's end: the handler reads them
+            handlers[method.name] = grpc.stream_stream_rpc_method_handler(impl, **kwargs)
+        elif method.client_streaming and method.server_streaming:
             handlers[method.name] = grpc.stream_stream_rpc_method_handler(rpc.streaming(impl), **kwargs)
         else:
             handlers[method.name] = grpc.unary_unary_rpc_method_handler(rpc.checked(impl), **kwargs)

@@ -49,8 +49,9 @@ from lcd.depth import check_samples, complete_depth
 from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
 from lcd.maps import Keyframe, build_submap, decode_keyframes
 from lcd.matching import match_descriptors
-from lcd.relocalize import METHODS, MapData, MapLocalization, check_map_source, localize_in_map
+from lcd.relocalize import MapData, MapLocalization, check_map_source, localize_in_map, relocalize
 
+from . import defaults
 from .batcher import Batcher
 from .engine import Engine
 from .settings import Settings, keys_of
@@ -153,6 +154,7 @@ class Service:
         self._store_io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lcd-store")  # store writes: file fsyncs, database round trips
         self._prep_jobs = 0
         self._store_lock: asyncio.Lock | None = None
+        self.track_sessions: set = set()  # open tracking sessions (lcd.server.tracking)
         self.in_flight = 0  # requests the transports are serving (see track)
         self._idle: asyncio.Event | None = None
 
@@ -493,17 +495,20 @@ class Service:
             built = await self._pipeline(d, build_submap, frames, s.submap_voxel_size, s.submap_max_keypoints, {"features_per_keyframe": s.submap_features_per_keyframe},
                                          seed=s.seed, max_patch_points=s.max_patch_points, max_points=s.max_cloud_points, features=s.submap_features)  # fmt: skip
             descriptors, keypoints, num_points, axes, features = built.descriptors, built.keypoints, len(built.cloud), built.axes, built.features
+            xyz = built.cloud[:, :3]
             extra["keyframes"] = len(frames)
             if built.nominal_depth is not None:
                 extra["nominal_depth"] = round(built.nominal_depth, 4)
         else:
             cloud = await self._cloud(cloud)
             descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
-            num_points = len(cloud)
+            num_points, xyz = len(cloud), cloud[:, :3]
         if len(descriptors) == 0:
             raise InvalidInput(f"submap {id!r}: no voxel of the cloud has enough points for a {self.spec.radius} m patch")
         if axes is not None:
             extra["axes"] = axes.tolist()
+        if len(xyz):  # where it lies: a tracking session's local map takes the submaps near the camera
+            extra["bounds"] = [np.round(xyz.min(0), 3).tolist(), np.round(xyz.max(0), 3).tolist()]
         async with self._store_lock:
             if time.monotonic() >= d:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")
@@ -548,9 +553,7 @@ class Service:
         """
         d = self._begin(deadline)
         s = self.settings
-        k = checks.integer(s.search_k if k is None else k, "k", 1, s.max_search_k)
-        patch_size = checks.integer(s.search_patch_px if patch_size is None else patch_size, "patch_size", 1, s.max_patch_px)
-        grid_step = checks.integer(s.search_grid_step_px if grid_step is None else grid_step, "grid_step", 1, s.max_patch_px)
+        k, patch_size, grid_step = defaults.search(s, k, patch_size, grid_step)
         image = await self._image(image)
         n = grid_size(image.shape[0], image.shape[1], grid_step, patch_size)
         self.limit(n, s.max_keypoints, f"{n} grid keypoints (grid_step {grid_step} px)", "max_keypoints")
@@ -580,14 +583,9 @@ class Service:
         """
         d = self._begin(deadline)
         s = self.settings
-        max_keypoints = checks.integer(s.localize_keypoints if max_keypoints is None else max_keypoints, "max_keypoints", 1, s.localize_max_keypoints)
-        ratio = checks.number(s.localize_ratio if ratio is None else ratio, "ratio", 0.0, 1.0, lo_open=True)
-        reprojection_px = checks.positive(s.localize_reprojection_px if reprojection_px is None else reprojection_px, "reprojection_px")
-        method = checks.one_of(s.localize_method if method is None else method, "method", METHODS)
-        source = check_map_source(submap_id, cloud, axes, candidates, method, depth, patch_size)
-        if patch_size is not None:  # a fixed footprint; without one each candidate's own (its nominal depth), or localize_patch_px
-            patch_size = checks.integer(patch_size, "patch_size", 1, s.max_patch_px)
-        k = checks.integer(s.localize_candidates if candidates is None else candidates, "candidates", 1, s.localize_max_candidates)
+        options = defaults.localize(s, max_keypoints=max_keypoints, ratio=ratio, reprojection_px=reprojection_px, patch_size=patch_size, method=method)
+        source = check_map_source(submap_id, cloud, axes, candidates, options["method"], depth, patch_size)
+        k = defaults.candidates(s, candidates)
         if source == "submap":
             self.store.get(check_id(submap_id))  # an unknown id is 404 before the image is described
         elif source == "retrieve" and len(self.store) == 0:
@@ -601,23 +599,18 @@ class Service:
         if cloud is not None:
             cloud = await self._cloud(cloud)
             desc3d, xyz = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
-            maps, load = [("cloud", None)], lambda _: MapData(desc3d, xyz)
-        else:
-            if submap_id is not None:
-                maps = [(submap_id, None)]
-            else:
-                hits = await self._retrieve(d, image, k, s.search_grid_step_px, s.search_patch_px)
-                maps = [(str(h["id"]), float(h["score"])) for h in hits]
-            load = self.store.map_data
-        loc = await self._pipeline(
-            d, localize_in_map, image, intr, maps, load, "lcd" if cloud is not None else method, max_keypoints=max_keypoints, patch_size=patch_size,
-            depth=depth, ratio=None if ratio >= 1.0 else ratio, feature_ratio=None if s.localize_feature_ratio >= 1.0 else s.localize_feature_ratio,
-            reprojection_px=reprojection_px, iterations=s.localize_iterations, min_inliers=s.localize_min_inliers, seed=s.seed,
-            fallback_patch_px=s.localize_patch_px, scales=tuple(s.localize_scales),
-        )  # fmt: skip
-        if cloud is not None:  # not a stored submap: nothing to name
-            loc.submap_id, loc.candidates = None, []
-        return loc
+            options["method"] = "lcd"
+            loc = await self._pipeline(d, localize_in_map, image, intr, [("cloud", None)], lambda _: MapData(desc3d, xyz), depth=depth, **options)
+            loc.submap_id, loc.candidates = None, []  # not a stored submap: nothing to name
+            return loc
+        if submap_id is not None:
+            return await self._pipeline(d, localize_in_map, image, intr, [(submap_id, None)], self.store.map_data, depth=depth, **options)
+        return await self._pipeline(d, relocalize, image, intr, self._search, self.store.map_data, k, grid_step=s.search_grid_step_px,
+                                    search_patch=s.search_patch_px, depth=depth, **options)  # fmt: skip
+
+    def _search(self, descriptors: np.ndarray, k: int) -> list[dict]:
+        """The store's search from a prep thread, run on a compute thread (FAISS never runs beside ONNX)."""
+        return self.engine.executor.submit(self.store.search, descriptors, k).result()
 
     async def complete_depth(
         self, image: Image, sparse_uv: np.ndarray, sparse_z: np.ndarray, intrinsics: Any, grid: int | None = None, pose: Any = None,

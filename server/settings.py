@@ -167,6 +167,11 @@ class Settings(BaseSettings):
     localize_max_candidates: int = Field(20, ge=1, description="the most candidates a request may ask for")
     localize_method: Literal["auto", "features", "lcd"] = Field("auto", description="auto: keyframe features where a submap has them, LCD elsewhere")
     localize_feature_ratio: float = Field(0.9, gt=0.0, le=1.0, description="Lowe's ratio of the feature matches (1.0: off)")
+    # tracking (gRPC Track, the /track WebSocket; lcd.track): a pose for every frame of a camera stream
+    track_max_sessions: int = Field(16, ge=1, description="tracking sessions open at once; more are refused (503 / UNAVAILABLE)")
+    track_idle_timeout_s: float = Field(30.0, gt=0.0, description="a session that receives no frame for this long is ended")
+    track_queue: int = Field(2, ge=1, description="frames of one session waiting to be processed; a newer frame drops the oldest")
+    track_frame_timeout_s: float = Field(10.0, gt=0.0, description="deadline of one frame's work (a relocalization included)")
     # depth completion (POST /depth/complete): sparse depth -> patches -> 2D encoder -> 3D decoder -> dense depth
     depth_grid: int = Field(50, ge=1, description="grid of depth patches unless the request says")
     depth_max_grid: int = Field(100, ge=1, description="the largest grid a request may ask for")

@@ -45,6 +45,10 @@ class Metrics:
         self.limit_rejections = Counter("lcd_limit_rejections", "requests refused by a work limit before any work", ["limit"], registry=r)
         self.auth_requests = Counter("lcd_auth_requests", "API key checks by the key's role (none: no valid key) and outcome", ["role", "outcome"], registry=r)
         self.submap_writes = Counter("lcd_submap_writes", "submap writes and deletes (the audit trail) by route and outcome", ["route", "outcome"], registry=r)
+        self.track_sessions = Gauge("lcd_track_sessions", "tracking sessions open (gRPC Track and the /track WebSocket)", registry=r)
+        self.track_frames = Counter("lcd_track_frames", "tracked frames by state (relocalized, tracking, lost, error)", ["state"], registry=r)
+        self.track_dropped = Counter("lcd_track_dropped_frames", "frames dropped unprocessed because a session's client sent faster than it was served", registry=r)
+        self.track_latency = Histogram("lcd_track_frame_duration_seconds", "server time of one tracked frame, decoding included", buckets=_TIME_BUCKETS, registry=r)
         # every series exists (at 0) from the start, so dashboards and rate() see them before traffic
         for model in GRAPHS:
             for metric in (self.inference_count, self.inference_execs, self.batch_size, self.queue_time, self.compute_time, self.queue_depth):
@@ -53,6 +57,8 @@ class Metrics:
                 self.inference_requests.labels(model, outcome)
             for reason in REJECTIONS:
                 self.rejections.labels(model, reason)
+        for state in ("relocalized", "tracking", "lost", "error"):
+            self.track_frames.labels(state)
         for role, outcome in (("read", "allowed"), ("write", "allowed"), ("read", "permission_denied"), ("none", "unauthenticated")):
             self.auth_requests.labels(role, outcome)
 

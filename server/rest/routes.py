@@ -193,6 +193,8 @@ async def complete_depth(req: m.DepthCompleteRequest = body(m.DepthCompleteReque
     return _reply({"model": service.model_name, "depth": depth})
 
 
-ROUTERS = (health, describe, submaps, applications)
+from .track import router as track  # noqa: E402 - the /track WebSocket
+
+ROUTERS = (health, describe, submaps, applications, track)
 REQUEST_MODELS = (m.DescribeImageRequest, m.DescribePointsRequest, m.MatchRequest, m.ReconstructRequest, m.AddSubmapRequest,
                   m.SearchRequest, m.LocalizeRequest, m.DepthCompleteRequest)  # fmt: skip

@@ -364,3 +364,65 @@ class CompleteDepthReply(_message.Message):
     model: str
     depth: Tensor
     def __init__(self, model: _Optional[str] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+
+class TrackConfig(_message.Message):
+    __slots__ = ("intrinsics", "method", "submaps", "candidates")
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    SUBMAPS_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    intrinsics: Intrinsics
+    method: str
+    submaps: _containers.RepeatedScalarFieldContainer[str]
+    candidates: int
+    def __init__(self, intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., method: _Optional[str] = ..., submaps: _Optional[_Iterable[str]] = ..., candidates: _Optional[int] = ...) -> None: ...
+
+class TrackFrame(_message.Message):
+    __slots__ = ("image", "image_array", "timestamp", "intrinsics")
+    IMAGE_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    image: bytes
+    image_array: Tensor
+    timestamp: float
+    intrinsics: Intrinsics
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., timestamp: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ...) -> None: ...
+
+class TrackRequest(_message.Message):
+    __slots__ = ("config", "frame")
+    CONFIG_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    config: TrackConfig
+    frame: TrackFrame
+    def __init__(self, config: _Optional[_Union[TrackConfig, _Mapping]] = ..., frame: _Optional[_Union[TrackFrame, _Mapping]] = ...) -> None: ...
+
+class TrackReply(_message.Message):
+    __slots__ = ("index", "state", "pose", "num_inliers", "num_matches", "reason", "submap_id", "server_ms", "timestamp", "dropped", "dropped_total", "error_code", "session")
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
+    NUM_MATCHES_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    SUBMAP_ID_FIELD_NUMBER: _ClassVar[int]
+    SERVER_MS_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    DROPPED_FIELD_NUMBER: _ClassVar[int]
+    DROPPED_TOTAL_FIELD_NUMBER: _ClassVar[int]
+    ERROR_CODE_FIELD_NUMBER: _ClassVar[int]
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    index: int
+    state: str
+    pose: Tensor
+    num_inliers: int
+    num_matches: int
+    reason: str
+    submap_id: str
+    server_ms: float
+    timestamp: float
+    dropped: _containers.RepeatedScalarFieldContainer[int]
+    dropped_total: int
+    error_code: str
+    session: str
+    def __init__(self, index: _Optional[int] = ..., state: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_inliers: _Optional[int] = ..., num_matches: _Optional[int] = ..., reason: _Optional[str] = ..., submap_id: _Optional[str] = ..., server_ms: _Optional[float] = ..., timestamp: _Optional[float] = ..., dropped: _Optional[_Iterable[int]] = ..., dropped_total: _Optional[int] = ..., error_code: _Optional[str] = ..., session: _Optional[str] = ...) -> None: ...

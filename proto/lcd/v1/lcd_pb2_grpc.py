@@ -94,6 +94,11 @@ class LCDStub:
                 request_serializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthRequest.SerializeToString,
                 response_deserializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthReply.FromString,
                 _registered_method=True)
+        self.Track = channel.stream_stream(
+                '/lcd.v1.LCD/Track',
+                request_serializer=lcd_dot_v1_dot_lcd__pb2.TrackRequest.SerializeToString,
+                response_deserializer=lcd_dot_v1_dot_lcd__pb2.TrackReply.FromString,
+                _registered_method=True)
 
 
 class LCDServicer:
@@ -175,6 +180,13 @@ class LCDServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Track(self, request_iterator, context):
+        """A pose for every camera frame: a TrackConfig, then frames; one reply per processed frame.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_LCDServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -237,6 +249,11 @@ def add_LCDServicer_to_server(servicer, server):
                     servicer.CompleteDepth,
                     request_deserializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthRequest.FromString,
                     response_serializer=lcd_dot_v1_dot_lcd__pb2.CompleteDepthReply.SerializeToString,
+            ),
+            'Track': grpc.stream_stream_rpc_method_handler(
+                    servicer.Track,
+                    request_deserializer=lcd_dot_v1_dot_lcd__pb2.TrackRequest.FromString,
+                    response_serializer=lcd_dot_v1_dot_lcd__pb2.TrackReply.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -563,6 +580,33 @@ class LCD:
             '/lcd.v1.LCD/CompleteDepth',
             lcd_dot_v1_dot_lcd__pb2.CompleteDepthRequest.SerializeToString,
             lcd_dot_v1_dot_lcd__pb2.CompleteDepthReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Track(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/lcd.v1.LCD/Track',
+            lcd_dot_v1_dot_lcd__pb2.TrackRequest.SerializeToString,
+            lcd_dot_v1_dot_lcd__pb2.TrackReply.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,0 +1,141 @@
+"""The ``/track`` WebSocket: the gRPC ``Track`` stream for browsers and phones (:mod:`lcd.server.tracking`).
+
+Messages (client -> server):
+
+1. a text message, the config: ``{"intrinsics": {fx, fy, cx, cy, width, height}, "method"?, "submaps"?,
+   "candidates"?, "api_key"?}`` (``api_key`` where the client cannot send an ``Authorization`` header, as
+   browsers cannot on a WebSocket);
+2. per frame, one binary message: the JPEG or PNG bytes; a text message before it,
+   ``{"timestamp": s, "intrinsics": {...}}``, applies to the next frame only;
+3. ``{"end": true}`` (or closing the socket): no more frames; the waiting ones are still answered.
+
+Server -> client: one text message per processed frame, the JSON of a ``TrackReply`` (``pose`` a 4x4 list or
+null). A stream that cannot go on (a bad config, no key, a full server, an idle stream) gets
+``{"error": {"code", "message"}}`` and is closed with code 4000 + the HTTP status (4400, 4401, 4403, 4404, 4503, 4504).
+A message that is not valid JSON, or a frame that cannot be read, is answered like any frame (state ``error``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+from fastapi import APIRouter, WebSocket
+from starlette.websockets import WebSocketDisconnect
+
+from lcd.errors import InvalidInput, ServiceError
+
+from ..auth import Keys, check
+from ..tracking import FrameIn, open_session
+from ..http_errors import error_body
+
+router = APIRouter()
+
+CONFIG_FIELDS = ("intrinsics", "method", "submaps", "candidates")
+FRAME_FIELDS = ("timestamp", "intrinsics")
+
+
+def close_code(err: ServiceError) -> int:
+    return 4000 + err.http_status
+
+
+def _frame_meta(text: str) -> tuple[dict | None, ServiceError | None, bool]:
+    """A text message between frames: (the next frame's fields, an error, whether it ends the input)."""
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        return None, InvalidInput(f"a text message must be a JSON object: {exc}"), False
+    if not isinstance(data, dict):
+        return None, InvalidInput("a text message must be a JSON object"), False
+    if data.get("end") is True:
+        return None, None, True
+    unknown = set(data) - set(FRAME_FIELDS)
+    if unknown:
+        return None, InvalidInput(f"unknown frame fields {sorted(unknown)}; known: timestamp, intrinsics (the image is the next binary message)"), False
+    return data, None, False
+
+
+@router.websocket("/track")
+async def track(websocket: WebSocket) -> None:
+    service = websocket.app.state.service
+    await websocket.accept()
+    session = None
+    try:
+        try:
+            config = await asyncio.wait_for(websocket.receive_text(), service.settings.track_idle_timeout_s)
+        except TimeoutError:
+            raise InvalidInput(f"no config message within {service.settings.track_idle_timeout_s:g} s (setting track_idle_timeout_s)") from None
+        except KeyError:  # a binary message first
+            raise InvalidInput("the first message of /track must be a text message: the JSON config") from None
+        try:
+            config = json.loads(config)
+        except ValueError as exc:
+            raise InvalidInput(f"the config is not JSON: {exc}") from None
+        if not isinstance(config, dict):
+            raise InvalidInput("the config must be a JSON object {intrinsics, method, submaps, candidates}")
+        token = config.pop("api_key", None) or Keys.bearer(websocket.headers.get("authorization"))
+        check(service.keys, token, write=False, metrics=service.metrics if service.keys.enabled else None)
+        session = open_session(service, config)
+    except WebSocketDisconnect:
+        return
+    except ServiceError as err:
+        await _fail(websocket, err)
+        return
+
+    async def read() -> None:
+        meta: dict | None = None
+        try:
+            while True:
+                message = await websocket.receive()
+                if message["type"] == "websocket.disconnect":
+                    raise WebSocketDisconnect(message.get("code", 1000))
+                if message.get("bytes") is not None:
+                    meta, fields = None, meta or {}
+                    session.put(FrameIn(message["bytes"], fields.get("timestamp"), fields.get("intrinsics")))
+                    continue
+                fields, err, end = _frame_meta(message.get("text") or "")
+                if end:
+                    break
+                if err is not None:
+                    session.put(FrameIn(error=err))
+                else:
+                    meta = fields
+        finally:
+            session.end()
+
+    reader = asyncio.ensure_future(read())
+    try:
+        with service.track():
+            replies = session.replies().__aiter__()
+            while True:
+                next_reply = asyncio.ensure_future(replies.__anext__())
+                # a disconnect ends the session at once, not after the frames still waiting
+                await asyncio.wait({next_reply, reader}, return_when=asyncio.FIRST_COMPLETED)
+                if reader.done() and not next_reply.done() and reader.exception() is not None:
+                    next_reply.cancel()  # the client went away
+                    return
+                try:
+                    reply = await next_reply
+                except StopAsyncIteration:
+                    break
+                pose = reply["pose"]
+                await websocket.send_text(json.dumps({**reply, "pose": None if pose is None else pose.tolist()}))
+        await websocket.close(1000)
+    except WebSocketDisconnect:
+        return
+    except ServiceError as err:
+        await _fail(websocket, err)
+    finally:
+        reader.cancel()
+        if reader.done() and not reader.cancelled():
+            reader.exception()  # retrieved: a disconnect is how a stream often ends
+        session.close()
+
+
+async def _fail(websocket: WebSocket, err: ServiceError) -> None:
+    """The error as the last message, then the close code that names its status."""
+    try:
+        await websocket.send_text(json.dumps(error_body(err, "/track")))
+        await websocket.close(close_code(err), err.message[:120])
+    except (WebSocketDisconnect, RuntimeError):
+        pass
