@@ -10,6 +10,8 @@
     lcd map build --scan scans/my-room --submap-frames 30 --overlap 10     # submaps of an RGB-D scan, with keyframes
     lcd localize query.png --intrinsics '{"fx": 525, "fy": 525, "cx": 319.5, "cy": 239.5}' --out pose.npz   # retrieval, then pose
     lcd localize query.png --submap room-1 --intrinsics K.json       # in one stored submap
+    lcd track --scan scans/my-room --frames 100:200 --out track.json --tum track.txt   # a pose per frame, streamed
+    lcd track --video walk.mp4 --intrinsics K.json --fps 30 --server grpc://127.0.0.1:50051
     lcd complete-depth query.png --samples samples.npz --intrinsics K.json --grid 50 --out depth.png
 
 ``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC (``grpcs://`` and
@@ -217,7 +219,103 @@ def complete_depth(args: argparse.Namespace) -> None:
     _write(args.out, {"depth": depth}, summary)
 
 
-COMMANDS = {"describe": describe, "match": match, "submaps": submaps, "map": map_build, "localize": localize, "complete-depth": complete_depth}
+def _percentile(values: list[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 2) if values else None
+
+
+def track(args: argparse.Namespace) -> None:
+    """``lcd track --scan DIR | --video FILE | --images DIR``: stream the frames in order, write one pose per frame."""
+    import time
+
+    from lcd.client.track import image_files, scan_frames, video_frames
+    from lcd.geometry import matrix_to_quaternion
+    from lcd.scans import open_scan, parse_frames
+
+    sources = [x for x in (args.scan, args.video, args.images) if x is not None]
+    if len(sources) != 1:
+        raise SystemExit("lcd track: give one of --scan DIR (an RGB-D scan), --video FILE or --images DIR (with --intrinsics)")
+    frames = parse_frames(args.frames)
+    scan = None
+    if args.scan is not None:
+        scan = open_scan(args.scan, args.layout)
+        numbers, intrinsics, items = scan_frames(scan, frames)
+        if args.intrinsics is not None:
+            raise SystemExit("lcd track: --intrinsics goes with --video / --images; a scan has its own")
+    else:
+        if args.intrinsics is None:
+            raise SystemExit("lcd track: --video and --images need --intrinsics (JSON {fx, fy, cx, cy, width, height} or a .json file)")
+        intrinsics = _json_arg(args.intrinsics, "--intrinsics")
+        if args.video is not None:
+            numbers = []  # filled as the video is decoded
+
+            def decoded():
+                for i, image, stamp in video_frames(args.video, frames):
+                    numbers.append(i)
+                    yield {"image": image, "timestamp": stamp}
+
+            items = decoded()
+        else:
+            files = image_files(args.images, frames)
+            numbers, items = list(range(len(files)))[frames] if frames is not None else list(range(len(files))), ({"image": f} for f in files)
+    pace = 1.0 / args.fps if args.fps else 0.0
+    sent: list[float] = []
+
+    def paced():
+        for item in items:
+            if pace and sent:
+                time.sleep(max(0.0, sent[-1] + pace - time.perf_counter()))
+            if args.fps and item.get("timestamp") is None:
+                item = {**item, "timestamp": len(sent) * pace}
+            sent.append(time.perf_counter())
+            yield item
+
+    rows: dict[int, dict] = {}
+    total = len(numbers) if scan is not None or args.images is not None else None
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    session = None
+    with _client(args) as client, tqdm(total=total, unit="frame", disable=args.quiet, file=sys.stderr) as bar:
+        for r in client.track(paced(), intrinsics, method=args.method, candidates=args.candidates, window=None if args.fps else args.window,
+                              timeout=args.timeout):  # fmt: skip
+            now = time.perf_counter()
+            session = r.session
+            for d in r.dropped:
+                rows[d] = {"frame": numbers[d], "state": "dropped", "pose": None, "server_ms": None, "round_trip_ms": None, "received_at": None}
+            rows[r.index] = {"frame": numbers[r.index], "state": r.state, "pose": None if r.pose is None else r.pose.tolist(), "num_inliers": r.num_inliers,
+                             "reason": r.reason, "server_ms": round(r.server_ms, 2), "round_trip_ms": round(1000.0 * (now - sent[r.index]), 2),
+                             "received_at": time.time()}  # fmt: skip
+            bar.update(1 + len(r.dropped))
+            bar.set_postfix(state=r.state, refresh=False)
+    wall = time.perf_counter() - t0
+    out = [rows[i] for i in sorted(rows)]
+    states = [r["state"] for r in out]
+    served = [r["server_ms"] for r in out if r["server_ms"] is not None]
+    trips = [r["round_trip_ms"] for r in out if r["round_trip_ms"] is not None]
+    tracked = [r["server_ms"] for r in out if r["state"] == "tracking"]
+    summary = {"source": str(sources[0]), "frames": len(out), "with_pose": sum(r["pose"] is not None for r in out),
+               **{k: states.count(k) for k in ("relocalized", "tracking", "lost", "error", "dropped")}, "session": session,
+               "fps": round(len(served) / wall, 2) if wall > 0 else None, "server_ms_p50": _percentile(served, 50), "server_ms_p95": _percentile(served, 95),
+               "tracking_ms_p50": _percentile(tracked, 50), "tracking_ms_p95": _percentile(tracked, 95),
+               "round_trip_ms_p50": _percentile(trips, 50), "round_trip_ms_p95": _percentile(trips, 95)}  # fmt: skip
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"frames": out, "summary": summary}))
+        summary["out"] = str(args.out)
+    if args.tum is not None:  # timestamp tx ty tz qx qy qz qw: the scan's timestamps where it has them, else the frame numbers
+        lines = []
+        for r in out:
+            if r["pose"] is not None:
+                T = np.asarray(r["pose"])
+                stamp = float(scan.frame_names[r["frame"]]) if scan is not None and scan.layout == "tum" else float(r["frame"])
+                lines.append(" ".join(f"{v:.6f}" for v in [stamp, *T[:3, 3], *matrix_to_quaternion(T[:3, :3])]))
+        args.tum.parent.mkdir(parents=True, exist_ok=True)
+        args.tum.write_text("# timestamp tx ty tz qx qy qz qw (camera-to-world)\n" + "\n".join(lines) + ("\n" if lines else ""))
+        summary["tum"] = str(args.tum)
+    print(json.dumps(summary))
+
+
+COMMANDS = {"describe": describe, "match": match, "submaps": submaps, "map": map_build, "localize": localize, "complete-depth": complete_depth, "track": track}
 
 
 def main(args: argparse.Namespace) -> None:
@@ -312,6 +410,24 @@ def register(commands) -> None:
     lo.add_argument("--out", type=Path, default=None, help=".npz: pose (when found), uv, xyz, inliers")
     common(lo)
     lo.set_defaults(func=_run_client, client_command="localize")
+
+    tr = sub.add_parser("track", help="a pose for every frame of a camera stream: stream a scan, a video or an image folder to a running server")
+    tr.add_argument("--scan", type=Path, default=None, help="an RGB-D scan folder: its colour frames and intrinsics (nothing else is sent)")
+    tr.add_argument("--layout", default=None, help="the scan's layout (default: detected)")
+    tr.add_argument("--video", type=Path, default=None, help="a video file (decoded with OpenCV), with --intrinsics")
+    tr.add_argument("--images", type=Path, default=None, help="a folder of .png / .jpg frames in name order, with --intrinsics")
+    tr.add_argument("--intrinsics", default=None, help='--video / --images: JSON {"fx", "fy", "cx", "cy", "width", "height"} or a .json file')
+    tr.add_argument("--frames", default=None, help="frame range a:b (the scan's frame numbers, as everywhere else)")
+    tr.add_argument("--fps", type=float, default=None, help="send at this rate, as a live camera (frames the server cannot keep up with are dropped); "
+                                                             "default: as fast as the server answers")  # fmt: skip
+    tr.add_argument("--window", type=int, default=2, help="without --fps: frames sent and not yet answered (default 2: none dropped)")
+    tr.add_argument("--method", choices=["auto", "features", "lcd"], default=None, help="how frames are relocalized (server default auto)")
+    tr.add_argument("--candidates", type=int, default=None, help="retrieval at relocalization: submaps tried (server default 3)")
+    tr.add_argument("--out", type=Path, default=None, help="FILE.json: {frames: [{frame, state, pose, server_ms, round_trip_ms, received_at}], summary}")
+    tr.add_argument("--tum", type=Path, default=None, help="also a TUM trajectory file (timestamp tx ty tz qx qy qz qw) of the frames with a pose")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    common(tr)
+    tr.set_defaults(func=_run_client, client_command="track")
 
     cd = sub.add_parser("complete-depth", help="dense depth of an image from sparse depth samples, from a running server")
     cd.add_argument("image", type=Path, help="image (.png/.jpg) or (H, W, 3) uint8 .npy")

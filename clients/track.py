@@ -236,50 +236,50 @@ def ws_track(client, conf: dict, frames: Iterable[Any], window: int | None, time
     url = ws_url(client.url)
     ssl = client.ssl_context if url.startswith("wss://") else None
     try:
-        ws = connect(url, additional_headers=client.headers, ssl=ssl, max_size=None, open_timeout=client._probe_timeout(None))
+        opened = connect(url, additional_headers=client.headers, ssl=ssl, max_size=None, compression=None, open_timeout=client._probe_timeout(None))
     except (OSError, InvalidHandshake) as exc:
         raise LCDError(503, "UNAVAILABLE", f"cannot open {url}: {exc}") from None
     credit, failure, stop = _Credit(_window(window)), [], threading.Event()
+    with opened as ws:
 
-    def send() -> None:
-        try:
-            for item in frames:
-                body = frame(item)
-                credit.take()
-                if stop.is_set():
-                    return
-                for message in _ws_messages(body):
-                    ws.send(message)
-            ws.send(json.dumps({"end": True}))
-        except ConnectionClosed:
-            pass
-        except Exception as exc:  # noqa: BLE001 - raised on the caller's side
-            failure.append(exc)
-            ws.close()
-
-    sender = threading.Thread(target=send, name="lcd-track-send", daemon=True)
-    try:
-        ws.send(json.dumps(conf))
-        sender.start()
-        while True:
+        def send() -> None:
             try:
-                text = ws.recv(timeout=timeout)
-            except TimeoutError:
-                raise LCDError(504, "DEADLINE_EXCEEDED", f"no tracking reply within {timeout} s") from None
-            except ConnectionClosed as exc:
-                if failure:
-                    raise failure[0] from None
-                if exc.rcvd is not None and exc.rcvd.code == 1000:
-                    return
-                raise _ws_closed(exc) from None
-            result = _ws_reply(text)
-            credit.give(result)
-            yield result
-    finally:
-        stop.set()
-        if credit.sem is not None:
-            credit.sem.release()
-        ws.close()
+                for item in frames:
+                    body = frame(item)
+                    credit.take()
+                    if stop.is_set():
+                        return
+                    for message in _ws_messages(body):
+                        ws.send(message)
+                ws.send(json.dumps({"end": True}))
+            except ConnectionClosed:
+                pass
+            except Exception as exc:  # noqa: BLE001 - raised on the caller's side
+                failure.append(exc)
+                ws.close()
+
+        sender = threading.Thread(target=send, name="lcd-track-send", daemon=True)
+        try:
+            ws.send(json.dumps(conf))
+            sender.start()
+            while True:
+                try:
+                    text = ws.recv(timeout=timeout)
+                except TimeoutError:
+                    raise LCDError(504, "DEADLINE_EXCEEDED", f"no tracking reply within {timeout} s") from None
+                except ConnectionClosed as exc:
+                    if failure:
+                        raise failure[0] from None
+                    if exc.rcvd is not None and exc.rcvd.code == 1000:
+                        return
+                    raise _ws_closed(exc) from None
+                result = _ws_reply(text)
+                credit.give(result)
+                yield result
+        finally:
+            stop.set()
+            if credit.sem is not None:
+                credit.sem.release()
 
 
 async def aws_track(client, conf: dict, frames, window: int | None, timeout: float | None) -> AsyncIterator[TrackResult]:
@@ -289,7 +289,7 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
     url = ws_url(client.url)
     ssl = client.ssl_context if url.startswith("wss://") else None
     try:
-        ws = await connect(url, additional_headers=client.headers, ssl=ssl, max_size=None, open_timeout=client._probe_timeout(None))
+        ws = await connect(url, additional_headers=client.headers, ssl=ssl, max_size=None, compression=None, open_timeout=client._probe_timeout(None))
     except (OSError, InvalidHandshake) as exc:
         raise LCDError(503, "UNAVAILABLE", f"cannot open {url}: {exc}") from None
     credit, failure = _ACredit(_window(window)), []
@@ -331,3 +331,66 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
             sender.cancel()
         await ws.close()
 
+
+# ------------------------------------------------------------------------------ frame sources (lcd track)
+def scan_frames(scan, frames: slice | None = None) -> tuple[list[int], Any, Iterator[dict]]:
+    """A scan's frames as the stream sends them: (frame numbers, intrinsics, frames). A frame whose file already
+    has the scan's image size goes as the file's own bytes (no decoding here); others are decoded and resized."""
+    from lcd.codec import image_size
+
+    numbers = list(range(len(scan)))[frames] if frames is not None else list(range(len(scan)))
+    intr = scan.intrinsics
+    size = (intr.width, intr.height)
+
+    def gen():
+        for i in numbers:
+            data = open(scan.color_paths[i], "rb").read()
+            head = image_size(data)
+            if head is not None and head[1:] == size:
+                yield {"image": data, "timestamp": _stamp(scan, i), "intrinsics": None}
+            else:
+                yield {"image": scan.color(i), "timestamp": _stamp(scan, i), "intrinsics": None}
+
+    return numbers, intr, gen()
+
+
+def _stamp(scan, i: int) -> float | None:
+    """The frame's capture time where the layout records one (TUM: the file names), else None (frame counts)."""
+    if scan.layout != "tum":
+        return None
+    try:
+        return float(scan.frame_names[i])
+    except ValueError:
+        return None
+
+
+def video_frames(path, frames: slice | None = None) -> Iterator[tuple[int, np.ndarray, float | None]]:
+    """(frame number, (H, W, 3) uint8 RGB, timestamp s) of a video file, decoded with OpenCV."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"{path}: OpenCV cannot open it as a video")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+    start, stop, step = (frames.start or 0, frames.stop, frames.step or 1) if frames is not None else (0, None, 1)
+    i = 0
+    try:
+        while stop is None or i < stop:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            if i >= start and (i - start) % step == 0:
+                yield i, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), (i / fps if fps > 0 else None)
+            i += 1
+    finally:
+        cap.release()
+
+
+def image_files(folder, frames: slice | None = None) -> list:
+    """The PNG / JPEG files of a folder in name order (the frame numbers are their places in it)."""
+    from pathlib import Path
+
+    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    if not files:
+        raise ValueError(f"{folder}: no .png / .jpg images")
+    return files[frames] if frames is not None else files

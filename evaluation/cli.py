@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "lcd-d256"
+
 def _eval(commands) -> None:
     esub = commands.group("eval", help="the paper's evaluations on an RGB-D scan: tables, JSON and PNG plots")
     m = esub.add_parser("matching", help="2D-3D patch matching: top-1 accuracy at pool sizes, FPR95, precision-recall")
@@ -36,7 +38,7 @@ def _eval(commands) -> None:
     im.add_argument("--threshold", type=float, default=3.0, help="reprojection error (px) of a correct match")
     im.add_argument("--extra-thresholds", type=float, nargs="*", default=[5.0, 10.0], help="also report precision at these errors (px)")
     im.set_defaults(func=_run_eval)
-    for add in (_eval_registration, _eval_place_recognition, _eval_place_study, _eval_localization, _eval_depth):
+    for add in (_eval_registration, _eval_place_recognition, _eval_place_study, _eval_localization, _eval_depth, _eval_tracking):
         add(esub)
 
 
@@ -148,6 +150,22 @@ def _eval_localization(esub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_eval)
 
 
+def _eval_tracking(esub: argparse._SubParsersAction) -> None:
+    """``lcd eval tracking`` (lcd.evaluation.tracking)."""
+    p = esub.add_parser("tracking", help="live tracking: a run of frames held out of the map, tracked frame by frame (ATE, share within 0.10 m / 5 deg, ms)")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="model bundle folder (default: the shipped models/lcd-d256)")
+    p.add_argument("--frames", required=True, help="the consecutive frames to track, e.g. 100:160; the map is the rest of the scan")
+    p.add_argument("--exclude", type=int, default=0, help="frames on each side of the range also left out of the map")
+    p.add_argument("--method", choices=["auto", "features", "lcd"], default="auto", help="relocalization method (the service's default auto)")
+    p.add_argument("--candidates", type=int, default=3, help="submaps tried at each relocalization (the service's default)")
+    p.add_argument("--submap-voxel", type=float, default=None, help="the submaps' LCD keypoint grid (m; default 0.15, the service's)")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for tracking.json")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_run_eval)
+
+
 def _eval_depth(esub: argparse._SubParsersAction) -> None:
     """``lcd eval depth`` (lcd.evaluation.depth)."""
     p = esub.add_parser("depth", help="sparse-to-dense depth: LCD 2D -> 3D patch reconstruction vs nearest / linear interpolation")
@@ -174,6 +192,7 @@ _EVAL_MODULES = {
     "place-study": "place_study",
     "localization": "localization",
     "depth": "depth",
+    "tracking": "tracking",
 }
 
 

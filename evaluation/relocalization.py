@@ -83,6 +83,27 @@ def oracle_submap(pose: np.ndarray, plans: list[list[int]], poses: np.ndarray) -
     return best
 
 
+def build_maps(s, enc, plans: list[list[int]], conf: dict, seed: int = 0, quiet: bool = True):
+    """The submaps of ``plans`` (keyframe lists of scan ``s``) as the service builds uploaded ones: (maps {id: MapData},
+    info [{"id", "keyframes", "points", "descriptors", "features", "bounds"}], VLADs (S, D), the VLAD dictionary)."""
+    maps: dict[str, MapData] = {}
+    info, vlads = [], []
+    centers = enc.bundle.vocabulary
+    for k, keys in enumerate(plans):
+        kfs = [Keyframe(s.color(i), s.depth(i), s.poses[i], s.intrinsics) for i in keys]
+        sub = build_submap(enc, enc.spec, kfs, conf["voxel_size"], conf["max_keypoints"], seed=seed, max_patch_points=conf["max_patch_points"])
+        sid = f"{s.name}-{k:03d}"
+        if centers is None:  # the store's rule: a dictionary fitted once on the first submap
+            centers = fit_dictionary(sub.descriptors, conf["clusters"], seed)
+        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features, sub.nominal_depth)
+        vlads.append(vlad(sub.descriptors, centers))
+        xyz = sub.cloud[:, :3]
+        info.append({"id": sid, "keyframes": keys, "points": len(sub.cloud), "descriptors": len(sub.descriptors), "features": len(sub.features),
+                     "bounds": [xyz.min(0).tolist(), xyz.max(0).tolist()]})  # fmt: skip
+        _log(quiet, f"submap {k + 1}/{len(plans)}: frames {keys[0]}..{keys[-1]}, {len(sub.descriptors)} descriptors, {len(sub.features)} features")
+    return maps, info, vlads, centers
+
+
 def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slice | str | None = None, conf: dict | None = None, seed: int = 0,
                             threads: int | None = None, quiet: bool = True) -> dict:  # fmt: skip
     """Build the map of a scan minus its query frames, then localize each query by retrieval (see the module docstring).
@@ -107,20 +128,8 @@ def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slic
         raise EvalError(f"no frame is left for the map: {len(queries)} queries with +-{conf['exclude']} frames cover the whole range; "
                         "ask for fewer --queries or a smaller --exclude")  # fmt: skip
     plans = plan_submaps(usable, conf["submap_frames"], conf["overlap"], conf["keyframe_stride"])
-    maps: dict[str, MapData] = {}
-    info, vlads = [], []
-    centers = enc.bundle.vocabulary
     t = time.perf_counter()
-    for k, keys in enumerate(plans):
-        kfs = [Keyframe(s.color(i), s.depth(i), s.poses[i], s.intrinsics) for i in keys]
-        sub = build_submap(enc, spec, kfs, conf["voxel_size"], conf["max_keypoints"], seed=seed, max_patch_points=conf["max_patch_points"])
-        sid = f"{s.name}-{k:03d}"
-        if centers is None:  # the store's rule: a dictionary fitted once on the first submap
-            centers = fit_dictionary(sub.descriptors, conf["clusters"], seed)
-        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features, sub.nominal_depth)
-        vlads.append(vlad(sub.descriptors, centers))
-        info.append({"id": sid, "keyframes": keys, "points": len(sub.cloud), "descriptors": len(sub.descriptors), "features": len(sub.features)})
-        _log(quiet, f"submap {k + 1}/{len(plans)}: frames {keys[0]}..{keys[-1]}, {len(sub.descriptors)} descriptors, {len(sub.features)} features")
+    maps, info, vlads, centers = build_maps(s, enc, plans, conf, seed, quiet)
     t_map = time.perf_counter() - t
     ids = list(maps)
     database = np.stack(vlads)

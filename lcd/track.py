@@ -77,6 +77,7 @@ confs = {
         "max_submaps": 6,  # submaps of the local map
         "map_voxel": 0.02,  # m; one local-map point per voxel (overlapping submaps share their frames)
         "min_depth": 0.05,  # m; map points nearer the camera are not projected
+        "near_m": 3.0,  # submaps whose box lies farther than this from the camera are not part of its local map
     },
 }
 
@@ -143,6 +144,18 @@ def assemble(ids: list[str], load: Callable[[str], MapData], centre: np.ndarray,
         keep = np.sort(first)
         xyz_all, desc_all = xyz_all[keep], desc_all[keep]
     return LocalMap(list(ids), xyz_all, desc_all, centre, cKDTree(xyz_all))
+
+
+def box_distance(bounds: Any, p: np.ndarray) -> float:
+    """Distance (m) from a point (3,) to an axis-aligned box ``[[min x, y, z], [max x, y, z]]`` (0 inside it)."""
+    lo, hi = np.asarray(bounds, np.float64)
+    return float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
+
+
+def near(bounds: dict[str, Any], position: np.ndarray, radius: float) -> list[str]:
+    """Ids of the submaps whose box (``bounds``: id -> box) lies within ``radius`` m of ``position`` (3,), nearest first."""
+    found = sorted((box_distance(b, position), sid) for sid, b in bounds.items())
+    return [sid for d, sid in found if d <= radius]
 
 
 def _angle_deg(R: np.ndarray) -> float:

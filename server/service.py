@@ -508,7 +508,7 @@ class Service:
         if axes is not None:
             extra["axes"] = axes.tolist()
         if len(xyz):  # where it lies: a tracking session's local map takes the submaps near the camera
-            extra["bounds"] = [np.round(xyz.min(0), 3).tolist(), np.round(xyz.max(0), 3).tolist()]
+            extra["bounds"] = [np.round(xyz.min(0).astype(np.float64), 3).tolist(), np.round(xyz.max(0).astype(np.float64), 3).tolist()]
         async with self._store_lock:
             if time.monotonic() >= d:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")

@@ -36,15 +36,12 @@ import numpy as np
 from lcd import checks, codec
 from lcd.errors import DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
 from lcd.relocalize import relocalize
-from lcd.track import Tracker
+from lcd.track import Tracker, near
 
 from . import defaults
 
 if TYPE_CHECKING:
     from .service import Service
-
-NEAR_M = 3.0  # submaps whose bounds lie farther than this from the camera are not part of its local map
-
 
 @dataclass
 class FrameIn:
@@ -55,12 +52,6 @@ class FrameIn:
     timestamp: float | None = None
     intrinsics: Any = None
     error: ServiceError | None = None
-
-
-def box_distance(bounds: Any, p: np.ndarray) -> float:
-    """Distance (m) from a point (3,) to an axis-aligned box ``[[min x, y, z], [max x, y, z]]`` (0 inside it)."""
-    lo, hi = np.asarray(bounds, np.float64)
-    return float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
 
 
 class TrackSession:
@@ -159,7 +150,7 @@ class TrackSession:
 
     # -- the store's side -------------------------------------------------------------------
     def nearby(self, submap_id: str, position: np.ndarray) -> list[str]:
-        """Submaps of ``submap_id``'s map (``metadata.map``) whose bounds lie within NEAR_M of the camera, nearest first."""
+        """Submaps of ``submap_id``'s map (``metadata.map``) whose bounds lie within ``near_m`` of the camera, nearest first."""
         store = self.service.store
         try:
             name = store.get(submap_id)["metadata"].get("map")
@@ -167,15 +158,9 @@ class TrackSession:
             return []
         if name is None:
             return []
-        found = []
-        for record in store.list():
-            sid = record["id"]
-            if record["metadata"].get("map") != name or "bounds" not in record or (self.allowed is not None and sid not in self.allowed):
-                continue
-            d = box_distance(record["bounds"], position)
-            if d <= NEAR_M:
-                found.append((d, sid))
-        return [sid for _, sid in sorted(found)]
+        boxes = {r["id"]: r["bounds"] for r in store.list()
+                 if r["metadata"].get("map") == name and "bounds" in r and (self.allowed is None or r["id"] in self.allowed)}  # fmt: skip
+        return near(boxes, position, self.tracker.conf["near_m"])
 
 
 def open_session(service: "Service", config: dict) -> TrackSession:

@@ -9,9 +9,10 @@ import httpx
 import numpy as np
 
 
-def metric(url: str, name: str, **labels) -> float:
-    """Sum of the Prometheus samples ``name{labels...}`` of a server (0 when absent)."""
-    text = httpx.get(url + "/metrics", timeout=10.0).text
+def metric(url: str, name: str, *, api_key: str | None = None, **labels) -> float:
+    """Sum of the Prometheus samples ``name{labels...}`` of a server (0 when absent); ``api_key`` where keys are on."""
+    headers = {"Authorization": f"Bearer {api_key}"} if api_key else None
+    text = httpx.get(url + "/metrics", timeout=10.0, headers=headers).text
     total = 0.0
     for line in text.splitlines():
         m = re.match(r'^([a-zA-Z_:][\w:]*)(\{(?:[^}"]|"[^"]*")*\})?\s+(\S+)$', line)  # label values may hold braces
