@@ -54,6 +54,7 @@ nav:
   - Getting started: getting-started.md
   - Guides:
       - Localize photos in a scanned room: guides/localize.md
+      - Track a camera live: guides/track.md
       - Build training data from your scans: guides/datasets.md
       - Train and export: guides/training.md
       - Fit the model to your room: guides/adapt.md

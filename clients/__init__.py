@@ -17,10 +17,10 @@ is an :class:`LCDError` with the HTTP ``status``, the gRPC ``code`` and the serv
 from .errors import LCDError
 from .grpc_client import AsyncLCDGrpcClient, LCDGrpcClient
 from .http import AsyncLCDClient, LCDClient
-from .results import Localization
+from .results import Localization, TrackResult
 from .retry import Retry
 
-__all__ = ["AsyncLCDClient", "AsyncLCDGrpcClient", "LCDClient", "LCDError", "LCDGrpcClient", "Localization", "Retry", "connect"]
+__all__ = ["AsyncLCDClient", "AsyncLCDGrpcClient", "LCDClient", "LCDError", "LCDGrpcClient", "Localization", "Retry", "TrackResult", "connect"]
 
 
 def connect(server: str, **kwargs) -> LCDClient | LCDGrpcClient:

@@ -227,7 +227,8 @@ def track(args: argparse.Namespace) -> None:
     """``lcd track --scan DIR | --video FILE | --images DIR``: stream the frames in order, write one pose per frame."""
     import time
 
-    from lcd.client.track import image_files, scan_frames, video_frames
+    from lcd.client.track import image_files, scan_frames
+    from lcd.scans import video_frames
     from lcd.geometry import matrix_to_quaternion
     from lcd.scans import open_scan, parse_frames
 

@@ -364,28 +364,6 @@ def _stamp(scan, i: int) -> float | None:
         return None
 
 
-def video_frames(path, frames: slice | None = None) -> Iterator[tuple[int, np.ndarray, float | None]]:
-    """(frame number, (H, W, 3) uint8 RGB, timestamp s) of a video file, decoded with OpenCV."""
-    import cv2
-
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise ValueError(f"{path}: OpenCV cannot open it as a video")
-    fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
-    start, stop, step = (frames.start or 0, frames.stop, frames.step or 1) if frames is not None else (0, None, 1)
-    i = 0
-    try:
-        while stop is None or i < stop:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            if i >= start and (i - start) % step == 0:
-                yield i, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), (i / fps if fps > 0 else None)
-            i += 1
-    finally:
-        cap.release()
-
-
 def image_files(folder, frames: slice | None = None) -> list:
     """The PNG / JPEG files of a folder in name order (the frame numbers are their places in it)."""
     from pathlib import Path

@@ -60,6 +60,8 @@ confs = {
         "reprojection_px": 8.0,
         "iterations": 2000,  # the service's localize_iterations
         "min_inliers": 12,
+        "enough_inliers": 50,
+        "sift_scale": 1.0,  # the service's localize_sift_scale: the query's SIFT on the photo resized by this  # the service's localize_enough_inliers: a candidate with this many ends the search
         "clusters": 64,
         "thresholds": ((0.25, 10.0), (0.1, 5.0), (0.05, 5.0)),
     },
@@ -155,7 +157,8 @@ def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slic
             tried = [(oracle, None)] if "oracle" in name else cands
             tq = time.perf_counter()
             loc = localize_in_map(enc, spec, frame.color, frame.intrinsics, tried, maps.__getitem__, method, max_keypoints=conf["query_keypoints"],
-                                  patch_size=conf["patch_size"], scales=conf["scales"], ratio=conf["ratio"], feature_ratio=conf["feature_ratio"], **pnp)  # fmt: skip
+                                  patch_size=conf["patch_size"], scales=conf["scales"], ratio=conf["ratio"], feature_ratio=conf["feature_ratio"],
+                                  enough_inliers=conf["enough_inliers"], sift_scale=conf["sift_scale"], **pnp)  # fmt: skip
             rot, trans = pose_error(loc.pose, frame.pose) if loc.success else (None, None)
             res[name] = {
                 "success": bool(loc.success), "rotation_deg": rot, "translation_m": trans, "matches": loc.num_matches, "inliers": loc.num_inliers,

@@ -38,7 +38,7 @@ confs = {
     "default": {
         **{k: reloc_confs["default"][k] for k in ("submap_frames", "overlap", "keyframe_stride", "candidates", "voxel_size", "max_keypoints",
                                                    "max_patch_points", "query_keypoints", "patch_size", "scales", "grid_step", "search_patch",
-                                                   "feature_ratio", "ratio", "reprojection_px", "iterations", "min_inliers", "clusters")},  # fmt: skip
+                                                   "feature_ratio", "ratio", "reprojection_px", "iterations", "min_inliers", "enough_inliers", "sift_scale", "clusters")},  # fmt: skip
         "exclude": 0,  # frames on each side of the tracked range also left out of the map
         "method": "auto",
         "threshold": (0.10, 5.0),  # m, deg: a frame "within"
@@ -132,7 +132,8 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
 
     options = {"method": conf["method"], "max_keypoints": conf["query_keypoints"], "patch_size": conf["patch_size"], "scales": conf["scales"],
                "ratio": conf["ratio"], "feature_ratio": conf["feature_ratio"], "reprojection_px": conf["reprojection_px"],
-               "iterations": conf["iterations"], "min_inliers": conf["min_inliers"], "seed": seed}  # fmt: skip
+               "iterations": conf["iterations"], "min_inliers": conf["min_inliers"], "enough_inliers": conf["enough_inliers"],
+               "sift_scale": conf["sift_scale"], "seed": seed}  # fmt: skip
 
     def reloc(encode, image, intrinsics):
         return relocalize(encode, enc.spec, image, intrinsics, search, maps.__getitem__, conf["candidates"], grid_step=conf["grid_step"],

@@ -115,10 +115,12 @@ def detect_keypoints(image: np.ndarray, max_keypoints: int = 1024, margin_px: in
     return uv[inside][:max_keypoints].astype(np.float32)
 
 
-def sift_features(image: np.ndarray, max_features: int = 1024) -> tuple[np.ndarray, np.ndarray]:
+def sift_features(image: np.ndarray, max_features: int = 1024, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV SIFT keypoints and descriptors of an image, strongest first.
 
-    image: (H, W, 3) uint8 RGB; max_features: at most this many (SIFT's own ``nfeatures``).
+    image: (H, W, 3) uint8 RGB; max_features: at most this many (SIFT's own ``nfeatures``); scale: detect on the
+    image resized by this factor (0.5: about 4x faster, without SIFT's finest octave), pixels given back in the
+    image's own coordinates.
     Returns uv (K, 2) float64 pixel (x, y) and descriptors (K, 128) float32. The query side of
     feature localization and the map side (:func:`lcd.maps.lift_features`) both use it.
     """
@@ -127,11 +129,18 @@ def sift_features(image: np.ndarray, max_features: int = 1024) -> tuple[np.ndarr
         raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.shape} {image.dtype}")
     if max_features < 1:
         raise ValueError(f"max_features must be >= 1, got {max_features}")
-    kps, desc = cv2.SIFT_create(nfeatures=int(max_features)).detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"scale must be in (0, 1], got {scale}")
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    if scale != 1.0:
+        gray = cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    kps, desc = cv2.SIFT_create(nfeatures=int(max_features)).detectAndCompute(gray, None)
     if desc is None or not kps:
         return np.zeros((0, 2)), np.zeros((0, 128), np.float32)
     order = np.argsort(-np.array([k.response for k in kps]), kind="stable")[:max_features]
     uv = np.array([k.pt for k in kps], np.float64)[order]
+    if scale != 1.0:
+        uv = (uv + 0.5) / scale - 0.5  # pixel centres of the resized image back in the full one
     return uv, desc[order].astype(np.float32)
 
 

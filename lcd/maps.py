@@ -44,7 +44,7 @@ confs = {
         "cloud_voxel": 0.005,  # metres; about the pixel spacing of single-view patches at 1.5-2 m
         "feature": "sift",
         "features_per_keyframe": 2048,  # SIFT keypoints detected per keyframe (strongest first)
-        "feature_voxel": 0.02,  # metres; one lifted feature per voxel
+        "feature_voxel": 0.01,  # metres; one lifted feature per voxel (a tracked camera needs them dense: 0.02 lost 1 in 4 frames on the APC desk)
         "voxel_size": RADIUS,  # metres; the LCD keypoint grid of a submap (the service's submap_voxel_size)
         "max_keypoints": 2048,  # LCD keypoints of a submap beyond this are subsampled, seeded (submap_max_keypoints)
         "max_patch_points": 16384,  # points gathered per cube; a denser cube is subsampled first (the service's max_patch_points)

@@ -15,38 +15,46 @@ from lcd import checks
 _CHUNK_ELEMENTS = 1 << 24  # float32 entries of one distance block (64 MiB)
 
 
-def _two_nearest(q: np.ndarray, db: np.ndarray, check: Callable[[], None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each row of ``q`` (N, D): nearest index in ``db`` (M, D), its distance and the second distance.
+def _two_nearest(q: np.ndarray, db: np.ndarray, check: Callable[[], None] | None = None, back: bool = False):
+    """For each row of ``q`` (N, D): nearest index in ``db`` (M, D), its distance and the second distance; with
+    ``back``, also each row of ``db``'s nearest index in ``q``, from the same distance blocks (one product).
 
-    Returns (idx (N,) int64, d1 (N,) float32, d2 (N,) float32); d2 is inf when M < 2.
+    Returns (idx (N,) int64, d1 (N,) float32, d2 (N,) float32[, back (M,) int64]); d2 is inf when M < 2.
+    Ties go to the lower index.
     """
     n, m = len(q), len(db)
-    idx = np.empty(n, np.int64)
+    idx = np.zeros(n, np.int64)
     d1 = np.empty(n, np.float32)
     d2 = np.full(n, np.inf, np.float32)
+    back_i, back_d = np.zeros(m, np.int64), np.full(m, np.inf, np.float32)
     if n == 0 or m == 0:
-        return idx, d1, d2
+        return (idx, d1, d2, back_i) if back else (idx, d1, d2)
     db_sq = np.einsum("ij,ij->i", db, db)
     step = max(1, _CHUNK_ELEMENTS // m)
+    cols = np.arange(m)
     for s in range(0, n, step):
         if check is not None:
             check()
         qc = q[s : s + step]
-        d = db_sq[None, :] - 2.0 * (qc @ db.T)
+        d = qc @ db.T
+        d *= -2.0
+        d += db_sq[None, :]
         d += np.einsum("ij,ij->i", qc, qc)[:, None]
         np.maximum(d, 0.0, out=d)
+        rows = np.arange(len(qc))
+        j = d.argmin(axis=1)
+        v1 = d[rows, j]
+        if back:
+            ci = d.argmin(axis=0)
+            cv = d[ci, cols]
+            better = cv < back_d
+            back_i[better], back_d[better] = ci[better] + s, cv[better]
+        idx[s : s + step] = j
+        d1[s : s + step] = np.sqrt(v1)
         if m >= 2:
-            part = np.argpartition(d, 1, axis=1)[:, :2]
-            dp = np.take_along_axis(d, part, axis=1)
-            first = np.argmin(dp, axis=1)
-            rows = np.arange(len(qc))
-            idx[s : s + step] = part[rows, first]
-            d1[s : s + step] = np.sqrt(dp[rows, first])
-            d2[s : s + step] = np.sqrt(dp[rows, 1 - first])
-        else:
-            idx[s : s + step] = 0
-            d1[s : s + step] = np.sqrt(d[:, 0])
-    return idx, d1, d2
+            d[rows, j] = np.inf
+            d2[s : s + step] = np.sqrt(d.min(axis=1))
+    return (idx, d1, d2, back_i) if back else (idx, d1, d2)
 
 
 def match_descriptors(
@@ -85,10 +93,9 @@ def match_descriptors(
         max_distance = checks.number(max_distance, "max_distance", 0.0)
     if len(a) == 0 or len(b) == 0:
         return np.empty((0, 2), np.int64), np.empty(0, np.float32)
-    j, d1, d2 = _two_nearest(a, b, check)
+    j, d1, d2, back = _two_nearest(a, b, check, back=True)
     keep = np.ones(len(a), bool)
     if mutual:
-        back, _, _ = _two_nearest(b, a, check)
         keep &= back[j] == np.arange(len(a))
     if ratio is not None:
         keep &= d1 < ratio * d2

@@ -96,8 +96,9 @@ def retrieve(encode: Encode, spec: ModelSpec, image: np.ndarray, search: Callabl
 class _Query:
     """The photo's descriptors, computed on first use: SIFT (uv, desc), and LCD (uv, desc) per 2D footprint."""
 
-    def __init__(self, encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_px=DEFAULT_PATCH_PX, scales=DEFAULT_SCALES):
-        self.encode, self.spec, self.image, self.intrinsics = encode, spec, image, intrinsics
+    def __init__(self, encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_px=DEFAULT_PATCH_PX, scales=DEFAULT_SCALES,
+                 sift_scale: float = 1.0):  # fmt: skip
+        self.encode, self.spec, self.image, self.intrinsics, self.sift_scale = encode, spec, image, intrinsics, float(sift_scale)
         self.max_keypoints, self.patch_size, self.depth, self.fallback_px = max_keypoints, patch_size, depth, int(fallback_px)
         self.scales = tuple(scales)
         self._sift: tuple[np.ndarray, np.ndarray] | None = None
@@ -106,7 +107,7 @@ class _Query:
     @property
     def sift(self) -> tuple[np.ndarray, np.ndarray]:
         if self._sift is None:
-            self._sift = sift_features(self.image, self.max_keypoints)
+            self._sift = sift_features(self.image, self.max_keypoints, self.sift_scale)
         return self._sift
 
     def footprint(self, data: "MapData") -> int | None:
@@ -215,7 +216,8 @@ def localize_in_map(
     load: Callable[[str], MapData], method: str = "auto", *, max_keypoints: int = 1024, patch_size: int | None = None,
     depth: np.ndarray | None = None, ratio: float | None = None, feature_ratio: float | None = 0.9, reprojection_px: float = 8.0,
     iterations: int = 2000, min_inliers: int = 12, seed: int = 0, check: Callable[[str], None] | None = None,
-    fallback_patch_px: int = DEFAULT_PATCH_PX, scales: tuple[float, ...] = DEFAULT_SCALES,
+    fallback_patch_px: int = DEFAULT_PATCH_PX, scales: tuple[float, ...] = DEFAULT_SCALES, enough_inliers: int | None = None,
+    sift_scale: float = 1.0,
 ) -> MapLocalization:  # fmt: skip
     """The pose of a photo against each candidate submap; the one with the most inliers wins.
 
@@ -225,17 +227,23 @@ def localize_in_map(
     candidate's nominal depth (``fallback_patch_px`` for one without), unless ``depth`` gives each keypoint its own;
     scales: without depth, the footprint's multiples each keypoint is described at (:func:`describe_at_scales`);
     ratio: Lowe's ratio of LCD matches (None: mutual nearest neighbours only);
-    feature_ratio: that of feature matches; check(what): called before each candidate (default:
+    feature_ratio: that of feature matches; enough_inliers: a candidate whose pose has this many inliers ends the
+    search (the later candidates are listed as not tried; None: every candidate is tried); sift_scale: the query's SIFT
+    runs on the photo resized by this (:func:`lcd.localize.sift_features`); check(what): called before each candidate (default:
     ``encode.check`` when it has one: the service's deadline and cancellation). A photo that no candidate localizes is
     ``success=False`` with every candidate's reason, not an error.
     """
     if method not in METHODS:
         raise checks.InvalidInput(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     check = check if check is not None else getattr(encode, "check", None)  # the service's encode bridge has one
-    query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_patch_px, check_scales(scales))
+    query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_patch_px, check_scales(scales), sift_scale)
     pnp = {"reprojection_px": reprojection_px, "iterations": iterations, "min_inliers": min_inliers, "seed": seed}
     outcomes: list[tuple[Candidate, ImageLocalization | None]] = []
-    for submap_id, score in candidates:
+    for n, (submap_id, score) in enumerate(candidates):
+        if enough_inliers is not None and outcomes and outcomes[-1][0].success and outcomes[-1][0].num_inliers >= enough_inliers:
+            why = f"not tried: submap {outcomes[-1][0].submap_id!r} gave a pose with {outcomes[-1][0].num_inliers} >= enough_inliers {enough_inliers} inliers"
+            outcomes += [(Candidate(sid, sc, method, False, why, 0, 0), None) for sid, sc in candidates[n:]]
+            break
         if check is not None:
             check(f"before localizing in submap {submap_id!r}")
         data = load(submap_id)

@@ -30,6 +30,7 @@ import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -474,3 +475,26 @@ def plan_submaps(frames: list[int] | np.ndarray, submap_frames: int = 30, overla
             keys.append(run[-1])
         out.append(keys)
     return out
+
+
+def video_frames(path, frames: slice | None = None) -> Iterator[tuple[int, np.ndarray, float | None]]:
+    """(frame number, (H, W, 3) uint8 RGB, timestamp s from the container's frame rate) of a video file, decoded
+    with OpenCV one at a time; ``frames`` picks a slice of the frame numbers."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"{path}: OpenCV cannot open it as a video")
+    fps = cap.get(cv2.CAP_PROP_FPS) or 0.0
+    start, stop, step = (frames.start or 0, frames.stop, frames.step or 1) if frames is not None else (0, None, 1)
+    i = 0
+    try:
+        while stop is None or i < stop:
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            if i >= start and (i - start) % step == 0:
+                yield i, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), (i / fps if fps > 0 else None)
+            i += 1
+    finally:
+        cap.release()

@@ -21,7 +21,8 @@ A tracked frame (cheap: no model, no retrieval):
 3. **window matching** when fewer than ``min_tracked`` points survive (or every
    ``refresh_every`` frames): SIFT on the half-resolution frame, matched to the local map's
    lifted SIFT features (:class:`lcd.maps.LiftedFeatures` of the submaps near the pose) whose
-   projection under the prior lies within ``window_px`` (Lowe's ratio among those, mutual);
+   projection lies within ``window_refined_px`` of a keypoint under the pose of the flow tracks (when they give
+   one), else within ``window_px`` under the prior (Lowe's ratio among those, mutual);
 4. **pose**: P3P RANSAC on the correspondences, SQPnP refit and Levenberg-Marquardt on the
    inliers (:func:`lcd.localize.estimate_pose`, ``reprojection_px``);
 5. **check against the prior**: a pose more than ``max_jump_m`` or ``max_jump_deg`` away from
@@ -49,7 +50,7 @@ from scipy.spatial import cKDTree
 
 from lcd import checks
 from lcd.geometry import Intrinsics, rigid_inverse
-from lcd.localize import estimate_pose
+from lcd.localize import estimate_pose, sift_features
 from lcd.relocalize import MapData, MapLocalization
 
 STATES = ("relocalized", "tracking", "lost")
@@ -61,7 +62,8 @@ confs = {
         "min_tracked": 80,  # fewer flow tracks than this: window matching in this frame
         "refresh_every": 10,  # frames between window matchings even when flow holds
         "max_tracks": 600,  # correspondences kept from one frame to the next (the most recent inliers)
-        "window_px": 40.0,  # a map point is matched to SIFT keypoints within this radius of its prior projection
+        "window_px": 40.0,  # a map point is matched to SIFT keypoints within this radius of its projection under the prior ...
+        "window_refined_px": 12.0,  # ... or within this one under the pose of the frame's flow tracks, when they give one
         "match_ratio": 0.85,  # Lowe's ratio among the keypoints of one window
         "sift_scale": 0.5,  # window matching runs SIFT on the frame resized by this (4x cheaper at 0.5)
         "sift_features": 800,
@@ -75,7 +77,7 @@ confs = {
         "max_prior_gap_frames": 15,
         "map_radius_m": 1.0,  # the local map is assembled again when the camera moves this far from where it was
         "max_submaps": 6,  # submaps of the local map
-        "map_voxel": 0.02,  # m; one local-map point per voxel (overlapping submaps share their frames)
+        "map_voxel": 0.01,  # m; one local-map point per voxel (overlapping submaps share their frames)
         "min_depth": 0.05,  # m; map points nearer the camera are not projected
         "near_m": 3.0,  # submaps whose box lies farther than this from the camera are not part of its local map
     },
@@ -205,7 +207,7 @@ def window_matches(uv_q: np.ndarray, desc_q: np.ndarray, uv_m: np.ndarray, desc_
     if not counts.sum():
         return np.zeros((0, 2), np.int64)
     qi = np.repeat(np.arange(len(uv_q)), counts)
-    mi = np.fromiter((j for x in lists for j in x), np.int64, int(counts.sum()))
+    mi = np.concatenate([np.asarray(x, np.int64) for x in lists if x])
     d = np.linalg.norm(desc_q[qi] - desc_m[mi], axis=1)
     # per query keypoint: nearest and second nearest among its window (pairs grouped by qi, in order)
     order = np.lexsort((d, qi))
@@ -248,7 +250,6 @@ class Tracker:
         self.state = "lost"
         self.submap_id: str | None = None
         self.local: LocalMap | None = None
-        self._sift = cv2.SIFT_create(nfeatures=int(self.conf["sift_features"]))
         self._gray: np.ndarray | None = None  # the last frame with a pose
         self._tracks_uv = np.zeros((0, 2), np.float32)  # its inliers: pixels, world points, local-map index (-1: none)
         self._tracks_xyz = np.zeros((0, 3))
@@ -323,11 +324,16 @@ class Tracker:
         refreshed = False
         self._since_refresh += 1
         if tracked < c["min_tracked"] or self._since_refresh >= c["refresh_every"]:
-            uv, xyz, ids, matched = self._refresh(image, intr, prior, uv, xyz, ids)
+            guide, window = prior, c["window_px"]
+            if tracked >= c["min_inliers"]:  # the flow's own pose projects the map within a few pixels: a narrow window
+                flow_est, _ = self._pose(uv, xyz, intr, prior)
+                if flow_est is not None:
+                    guide, window = flow_est.T_wc, c["window_refined_px"]
+            uv, xyz, ids, matched = self._refresh(image, intr, guide, window, uv, xyz, ids)
             refreshed = True
         est, why = self._pose(uv, xyz, intr, prior)
         if est is None and not refreshed and self.local is not None and len(self.local):
-            uv, xyz, ids, matched = self._refresh(image, intr, prior, uv, xyz, ids)
+            uv, xyz, ids, matched = self._refresh(image, intr, prior, c["window_px"], uv, xyz, ids)
             est, why = self._pose(uv, xyz, intr, prior)
         if est is None:
             self._why = why
@@ -404,25 +410,22 @@ class Tracker:
         ok = status.reshape(-1).astype(bool) & (nxt[:, 0] >= 0) & (nxt[:, 0] <= intr.width - 1) & (nxt[:, 1] >= 0) & (nxt[:, 1] <= intr.height - 1)
         return nxt[ok], self._tracks_xyz[ok], self._tracks_id[ok]
 
-    def _refresh(self, image: np.ndarray, intr: Intrinsics, prior: np.ndarray, uv, xyz, ids):
-        """Window matching of this frame's SIFT against the local map under the prior, merged with the flow tracks
-        (a map point both tracked and matched keeps its match)."""
+    def _refresh(self, image: np.ndarray, intr: Intrinsics, guide: np.ndarray, window: float, uv, xyz, ids):
+        """Window matching (``window`` px) of this frame's SIFT against the local map projected through ``guide``
+        (4, 4), merged with the flow tracks (a map point both tracked and matched keeps its match)."""
         self._since_refresh = 0
         local = self.local
         if local is None or not len(local):
             return uv, xyz, ids, 0
         c = self.conf
-        proj, inside = project_points(prior, local.xyz, intr, c["min_depth"])
+        proj, inside = project_points(guide, local.xyz, intr, c["min_depth"])
         if not inside.any():
             return uv, xyz, ids, 0
-        s = float(c["sift_scale"])
-        small = image if s == 1.0 else cv2.resize(image, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-        kps, desc = self._sift.detectAndCompute(cv2.cvtColor(small, cv2.COLOR_RGB2GRAY), None)
-        if desc is None or not kps:
+        uv_q, desc = sift_features(image, int(c["sift_features"]), float(c["sift_scale"]))
+        if not len(uv_q):
             return uv, xyz, ids, 0
-        uv_q = (np.array([k.pt for k in kps], np.float64) + 0.5) / s - 0.5
         visible = np.flatnonzero(inside)
-        m = window_matches(uv_q, desc.astype(np.float32), proj[visible], local.descriptors[visible], c["window_px"], c["match_ratio"])
+        m = window_matches(uv_q, desc.astype(np.float32), proj[visible], local.descriptors[visible], window, c["match_ratio"])
         if not len(m):
             return uv, xyz, ids, 0
         new_ids = visible[m[:, 1]]

@@ -27,6 +27,7 @@ def localize(s: Settings, *, max_keypoints: Any = None, ratio: Any = None, repro
         "reprojection_px": checks.positive(s.localize_reprojection_px if reprojection_px is None else reprojection_px, "reprojection_px"),
         "iterations": s.localize_iterations,
         "min_inliers": s.localize_min_inliers,
+        "enough_inliers": s.localize_enough_inliers,
         "seed": s.seed,
         "fallback_patch_px": s.localize_patch_px,
         "scales": tuple(s.localize_scales),

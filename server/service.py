@@ -18,7 +18,7 @@ matching, the pipelines) runs on ``settings.prep_threads`` prep threads, at most
 ``settings.max_prep_queue`` jobs at once (503 beyond); ONNX inference and FAISS searches
 run on the engine's compute threads; store writes (file fsyncs, database round trips) on
 one store thread of their own, one at a time. A pipeline's ``encode`` submits to the batchers
-from its prep thread (:class:`_Job`), so cutting chunk k + 1 overlaps encoding chunk
+from its prep thread (:class:`Job`), so cutting chunk k + 1 overlaps encoding chunk
 k. Each job checks its deadline and its caller's cancellation before every chunk; a
 caller that goes away (REST disconnect, gRPC cancel) drops its queued rows.
 
@@ -32,9 +32,8 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import threading
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 from typing import Any, Callable, TypeVar
 
@@ -46,13 +45,14 @@ from lcd import checks, codec
 from lcd.bundle import Bundle, ModelSpec, load_bundle
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
 from lcd.depth import check_samples, complete_depth
-from lcd.errors import Cancelled, DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
+from lcd.errors import DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
 from lcd.maps import Keyframe, build_submap, decode_keyframes
 from lcd.matching import match_descriptors
 from lcd.relocalize import MapData, MapLocalization, check_map_source, localize_in_map, relocalize
 
 from . import defaults
 from .batcher import Batcher
+from .jobs import Job
 from .engine import Engine
 from .settings import Settings, keys_of
 from .submaps import MAX_METADATA_BYTES, SubmapStore, check_id, open_store
@@ -62,73 +62,6 @@ log = logging.getLogger("lcd.server")
 T = TypeVar("T")
 
 Image = np.ndarray | bytes  # (H, W, 3) uint8 RGB or encoded PNG / JPEG
-
-
-class _TimedFuture:
-    """A batcher future seen from a prep thread; ``result()`` adds its blocking time to the job's."""
-
-    __slots__ = ("future", "job")
-
-    def __init__(self, future: Future, job: "_Job"):
-        self.future, self.job = future, job
-
-    def result(self):
-        t0 = time.monotonic()
-        try:
-            return self.future.result()
-        finally:
-            self.job.waited += time.monotonic() - t0
-
-    def cancel(self) -> bool:
-        return self.future.cancel()
-
-
-class _Job:
-    """One request's preparation work: its deadline, its cancellation, and where its time goes.
-
-    Called as ``encode(graph, rows)`` (blocking) or ``encode.submit(graph, rows)`` from a
-    prep thread: each call first checks the deadline and the cancellation, then submits
-    the rows to the graph's batcher on the event loop.
-    """
-
-    def __init__(self, service: "Service", loop: asyncio.AbstractEventLoop, deadline: float, t0: float):
-        self.service, self.loop, self.deadline, self.t0 = service, loop, deadline, t0
-        self.cancelled = threading.Event()
-        self.futures: set[Future] = set()
-        self.started: float | None = None
-        self.waited = 0.0  # seconds blocked on the batchers
-        self.rows = 0
-
-    def check(self, what: str = "") -> None:
-        if self.cancelled.is_set():
-            raise Cancelled("the caller went away")
-        if time.monotonic() >= self.deadline:
-            raise DeadlineExceeded(self.expired(what or "while preparing"))
-
-    def expired(self, what: str) -> str:
-        now = time.monotonic()
-        start = self.started or now
-        return (
-            f"deadline of {self.deadline - self.t0:.3g} s exceeded {what}, after {now - self.t0:.3f} s in all: "
-            f"{start - self.t0:.3f} s waiting for a prep thread, {max(0.0, now - start - self.waited):.3f} s preparing "
-            f"(decoding, patch extraction, matching), {self.waited:.3f} s waiting for inference of {self.rows} patches"
-        )
-
-    def submit(self, graph: str, rows: np.ndarray) -> _TimedFuture:
-        self.check(f"before {len(rows)} {graph} patches were queued")
-        self.rows += len(rows)
-        future = asyncio.run_coroutine_threadsafe(self.service.batchers[graph].submit(rows, self.deadline), self.loop)
-        self.futures.add(future)
-        future.add_done_callback(self.futures.discard)
-        return _TimedFuture(future, self)
-
-    def __call__(self, graph: str, rows: np.ndarray) -> np.ndarray:
-        return self.submit(graph, rows).result()
-
-    def cancel(self) -> None:
-        self.cancelled.set()
-        for future in list(self.futures):
-            future.cancel()
 
 
 class Service:
@@ -273,7 +206,7 @@ class Service:
             self.metrics.limit_rejections.labels(setting).inc()
             checks.at_most(value, cap, what, setting, note)
 
-    async def _prep_run(self, fn: Callable[..., T], *args, job: _Job | None = None, **kwargs) -> T:
+    async def _prep_run(self, fn: Callable[..., T], *args, job: Job | None = None, **kwargs) -> T:
         """Run ``fn`` on a prep thread; refused with 503 when ``max_prep_queue`` jobs are queued or running."""
         if self._prep_jobs >= self.settings.max_prep_queue:
             self.metrics.limit_rejections.labels("max_prep_queue").inc()
@@ -303,7 +236,7 @@ class Service:
 
     async def _pipeline(self, deadline: float, fn: Callable[..., T], *args, spec: ModelSpec | None = None, **kwargs) -> T:
         """``fn(encode, spec, *args, **kwargs)`` on a prep thread, ``encode`` bridged into the batchers."""
-        job = _Job(self, asyncio.get_running_loop(), deadline, time.monotonic())
+        job = Job(self, asyncio.get_running_loop(), deadline, time.monotonic())
         try:
             return await self._prep_run(fn, job, spec or self.spec, *args, job=job, **kwargs)
         except DeadlineExceeded as exc:
@@ -448,7 +381,7 @@ class Service:
         a = checks.array(a, "a", ("N", "D"))
         b = checks.array(b, "b", ("M", "D"))
         self.limit(len(a) * len(b), self.settings.max_match_pairs, f"{len(a)} x {len(b)} descriptor pairs", "max_match_pairs")
-        job = _Job(self, asyncio.get_running_loop(), d, time.monotonic())
+        job = Job(self, asyncio.get_running_loop(), d, time.monotonic())
         mutual = True if mutual is None else bool(mutual)
         return await self._prep_run(match_descriptors, a, b, mutual, ratio, max_distance, job.check, job=job)
 
@@ -492,7 +425,7 @@ class Service:
         features = None
         if keyframes is not None:
             frames = await self._keyframes(keyframes)
-            built = await self._pipeline(d, build_submap, frames, s.submap_voxel_size, s.submap_max_keypoints, {"features_per_keyframe": s.submap_features_per_keyframe},
+            built = await self._pipeline(d, build_submap, frames, s.submap_voxel_size, s.submap_max_keypoints, {"features_per_keyframe": s.submap_features_per_keyframe, "feature_voxel": s.submap_feature_voxel},
                                          seed=s.seed, max_patch_points=s.max_patch_points, max_points=s.max_cloud_points, features=s.submap_features)  # fmt: skip
             descriptors, keypoints, num_points, axes, features = built.descriptors, built.keypoints, len(built.cloud), built.axes, built.features
             xyz = built.cloud[:, :3]

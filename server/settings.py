@@ -142,6 +142,7 @@ class Settings(BaseSettings):
     submap_max_keyframe_pixels: int = Field(40_000_000, ge=1, description="colour pixels of all keyframes of one submap upload")
     submap_features: bool = Field(True, description="store the keyframes' SIFT features lifted to 3D (feature localization)")
     submap_features_per_keyframe: int = Field(lcd_maps.confs["default"]["features_per_keyframe"], ge=1, description="SIFT keypoints detected per keyframe")
+    submap_feature_voxel: float = Field(lcd_maps.confs["default"]["feature_voxel"], ge=0.0, description="metres: one lifted feature per voxel (0: every one)")
     search_grid_step_px: int = Field(32, ge=1, description="pixels between a search image's grid patches")
     search_patch_px: int = Field(64, ge=4, description="side in pixels of a search image's grid patches")
     search_k: int = Field(5, ge=1, description="hits of a submap search unless the request says")
@@ -162,6 +163,7 @@ class Settings(BaseSettings):
     localize_reprojection_px: float = Field(8.0, gt=0.0, description="RANSAC inlier threshold (px)")
     localize_iterations: int = Field(2000, ge=1, description="P3P RANSAC iterations per candidate")
     localize_min_inliers: int = Field(12, ge=4, description="fewer inliers: success=false")
+    localize_enough_inliers: int = Field(50, ge=4, description="retrieval: a candidate submap whose pose has this many inliers ends the search (the rest are not tried)")
     # a photo with neither submap_id nor cloud: the top localize_candidates submaps by VLAD, a pose in each, the most inliers wins
     localize_candidates: int = Field(3, ge=1, description="submaps retrieved and tried for a photo given no submap_id or cloud")
     localize_max_candidates: int = Field(20, ge=1, description="the most candidates a request may ask for")

@@ -44,7 +44,7 @@ def docs_env(bundle_dir, tmp_path_factory):
 
 
 def test_there_are_runnable_guides():
-    guides = ("localize", "registration", "place-recognition", "depth", "datasets", "training", "adapt", "deploy", "operate", "security")
+    guides = ("localize", "track", "registration", "place-recognition", "depth", "datasets", "training", "adapt", "deploy", "operate", "security")
     assert {"getting-started.md", *(f"guides/{g}.md" for g in guides)} <= set(PAGES)
 
 
@@ -74,6 +74,7 @@ def test_the_site_builds_strictly_with_generated_reference(tmp_path):
     assert "/localize" in schema["paths"] and "InferInput" in schema["components"]["schemas"]
     assert (site / "assets" / "redoc.standalone.js").stat().st_size > 100_000  # ReDoc offline
     sdk = (site / "reference" / "sdk.html").read_text()
-    assert "build_map" in sdk and "localize" in sdk
+    assert "build_map" in sdk and "localize" in sdk and "TrackResult" in sdk
+    assert "lcd track" in cli and "lcd eval tracking" in cli and "TrackReply" in grpc
     assert "cdn.jsdelivr" not in (site / "reference" / "rest.html").read_text()
     assert (site / "model" / "card.html").is_file() and (site / "index.html").is_file()

@@ -44,9 +44,13 @@ def srv(bundle_dir, room, tmp_path_factory):
     root = tmp_path_factory.mktemp("track-server")
     env = {"LCD_API_KEYS": f"{READER}:read,{WRITER}", "LCD_TRACK_MAX_SESSIONS": "2", "LCD_TRACK_IDLE_TIMEOUT_S": "3", "LCD_SUBMAP_VOXEL_SIZE": "0.3"}
     s = ServerProcess(bundle_dir, root / "data", root / "serve.log", env).wait_ready()
-    with LCDClient(s.url, api_key=WRITER, timeout=120) as c:
-        records = c.build_map(room[1], frames="0:40", exclude=f"{TRACKED[0]}:{TRACKED[-1] + 1}", submap_frames=10, overlap=3, progress=False)
-    assert len(records) == 4 and all("bounds" in r for r in records)
+    try:
+        with LCDClient(s.url, api_key=WRITER, timeout=120) as c:
+            records = c.build_map(room[1], frames="0:40", exclude=f"{TRACKED[0]}:{TRACKED[-1] + 1}", submap_frames=10, overlap=3, progress=False)
+        assert len(records) == 4 and all("bounds" in r for r in records)
+    except BaseException:
+        s.stop()
+        raise
     yield s
     assert s.stop() == 0, s.log()
 
@@ -240,7 +244,7 @@ class TestTrack:
         assert len(lines) == len(TRACKED) and [float(x[0]) for x in lines] == list(TRACKED)
         np.testing.assert_allclose([float(v) for v in lines[0][1:4]], np.array(rows[0]["pose"])[:3, 3], atol=1e-5)
 
-    def test_the_cli_reads_an_image_folder(self, srv, room, intr, tmp_path):
+    def test_the_cli_reads_an_image_folder_and_a_video(self, srv, room, intr, tmp_path):
         folder = tmp_path / "frames"
         folder.mkdir()
         for n, i in enumerate(TRACKED[:5]):
@@ -251,6 +255,22 @@ class TestTrack:
         assert done.returncode == 0, done.stderr
         rows = json.loads((tmp_path / "t.json").read_text())["frames"]
         assert [r["frame"] for r in rows] == list(range(5)) and all(r["pose"] is not None for r in rows)
+        import cv2
+
+        video = tmp_path / "walk.avi"
+        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, (intr["width"], intr["height"]))
+        for i in TRACKED[:6]:
+            writer.write(cv2.cvtColor(room[0].frame(i).color, cv2.COLOR_RGB2BGR))
+        writer.release()
+        cmd = [sys.executable, "-m", "lcd.cli", "track", "--video", str(video), "--frames", "1:6", "--intrinsics", json.dumps(intr), "--server",
+               f"grpc://{grpc_url(srv)}", "--out", str(tmp_path / "v.json"), "--quiet"]  # fmt: skip
+        done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "LCD_API_KEY": READER}, cwd=REPO, timeout=300)
+        assert done.returncode == 0, done.stderr
+        rows = json.loads((tmp_path / "v.json").read_text())["frames"]
+        assert [r["frame"] for r in rows] == [1, 2, 3, 4, 5] and all(r["pose"] is not None for r in rows)
+        for r in rows:  # MJPG's loss moves a keypoint a little, not the pose
+            rot, trans = pose_error(np.array(r["pose"]), room[0].frame(TRACKED[r["frame"]]).pose)
+            assert trans < 0.05 and rot < 2.0
         bad = subprocess.run([sys.executable, "-m", "lcd.cli", "track", "--images", str(folder), "--server", srv.url], capture_output=True,
                              text=True, cwd=REPO, timeout=120)  # fmt: skip
         assert bad.returncode != 0 and "--intrinsics" in bad.stderr
