@@ -60,8 +60,8 @@ confs = {
         "reprojection_px": 8.0,
         "iterations": 2000,  # the service's localize_iterations
         "min_inliers": 12,
-        "enough_inliers": 50,
-        "sift_scale": 1.0,  # the service's localize_sift_scale: the query's SIFT on the photo resized by this  # the service's localize_enough_inliers: a candidate with this many ends the search
+        "enough_inliers": 50,  # the service's localize_enough_inliers: a candidate with this many ends the search
+        "sift_scale": 0.5,  # the service's localize_sift_scale: the query's SIFT on the photo resized by this
         "clusters": 64,
         "thresholds": ((0.25, 10.0), (0.1, 5.0), (0.05, 5.0)),
     },
@@ -101,7 +101,7 @@ def build_maps(s, enc, plans: list[list[int]], conf: dict, seed: int = 0, quiet:
         vlads.append(vlad(sub.descriptors, centers))
         xyz = sub.cloud[:, :3]
         info.append({"id": sid, "keyframes": keys, "points": len(sub.cloud), "descriptors": len(sub.descriptors), "features": len(sub.features),
-                     "bounds": [xyz.min(0).tolist(), xyz.max(0).tolist()]})  # fmt: skip
+                     "bounds": [xyz.min(0).tolist(), xyz.max(0).tolist()], "cameras": [np.r_[s.poses[i][:3, 3], s.poses[i][:3, 2]].tolist() for i in keys]})  # fmt: skip
         _log(quiet, f"submap {k + 1}/{len(plans)}: frames {keys[0]}..{keys[-1]}, {len(sub.descriptors)} descriptors, {len(sub.features)} features")
     return maps, info, vlads, centers
 

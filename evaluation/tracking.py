@@ -124,7 +124,7 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
     maps, info, vlads, centers = build_maps(s, enc, plans, conf, seed, quiet)
     t_map = time.perf_counter() - t
     ids, database = list(maps), np.stack(vlads)
-    boxes = {x["id"]: x["bounds"] for x in info}
+    records = {x["id"]: x for x in info}
 
     def search(descriptors: np.ndarray, k: int) -> list[dict]:
         scores = database @ vlad(descriptors, centers)
@@ -139,7 +139,7 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
         return relocalize(encode, enc.spec, image, intrinsics, search, maps.__getitem__, conf["candidates"], grid_step=conf["grid_step"],
                           search_patch=conf["search_patch"], **options)  # fmt: skip
 
-    tracker = Tracker(s.intrinsics, reloc, maps.__getitem__, lambda sid, p: near(boxes, p, tracker.conf["near_m"]), conf["tracker"])
+    tracker = Tracker(s.intrinsics, reloc, maps.__getitem__, lambda sid, T: near(records, T, tracker.conf["near_m"]), conf["tracker"])
     rows, gt = [], {}
     t = time.perf_counter()
     for n, i in enumerate(tracked):

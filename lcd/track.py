@@ -20,9 +20,11 @@ A tracked frame (cheap: no model, no retrieval):
    projects its 3D point;
 3. **window matching** when fewer than ``min_tracked`` points survive (or every
    ``refresh_every`` frames): SIFT on the half-resolution frame, matched to the local map's
-   lifted SIFT features (:class:`lcd.maps.LiftedFeatures` of the submaps near the pose) whose
-   projection lies within ``window_refined_px`` of a keypoint under the pose of the flow tracks (when they give
-   one), else within ``window_px`` under the prior (Lowe's ratio among those, mutual);
+   lifted SIFT features (:class:`lcd.maps.LiftedFeatures` of the submaps that see what the camera
+   sees, :func:`near`) whose projection lies within ``window_refined_px`` of a keypoint under the pose
+   of the flow tracks (when they give one), else within ``window_px`` under the prior (Lowe's ratio
+   among those, mutual); ``replace_tracks`` matches or more replace the flow tracks (flow drifts
+   slowly, a match to the map does not), fewer are merged with them;
 4. **pose**: P3P RANSAC on the correspondences, SQPnP refit and Levenberg-Marquardt on the
    inliers (:func:`lcd.localize.estimate_pose`, ``reprojection_px``);
 5. **check against the prior**: a pose more than ``max_jump_m`` or ``max_jump_deg`` away from
@@ -59,12 +61,14 @@ confs = {
     "default": {
         "klt_window": 21,  # px, Lucas-Kanade window side
         "klt_levels": 3,  # pyramid levels above the frame
-        "min_tracked": 80,  # fewer flow tracks than this: window matching in this frame
+        "flow_check_px": 0.0,  # > 0: a track must flow back within this many px of where it started (off: it cost APC-desk frames)
+        "min_tracked": 40,  # fewer flow tracks than this: window matching in this frame
         "refresh_every": 10,  # frames between window matchings even when flow holds
         "max_tracks": 600,  # correspondences kept from one frame to the next (the most recent inliers)
         "window_px": 40.0,  # a map point is matched to SIFT keypoints within this radius of its projection under the prior ...
         "window_refined_px": 12.0,  # ... or within this one under the pose of the frame's flow tracks, when they give one
         "match_ratio": 0.85,  # Lowe's ratio among the keypoints of one window
+        "replace_tracks": 40,  # window matching with this many matches replaces the flow tracks (fewer: they are merged)
         "sift_scale": 0.5,  # window matching runs SIFT on the frame resized by this (4x cheaper at 0.5)
         "sift_features": 800,
         "reprojection_px": 4.0,
@@ -75,7 +79,8 @@ confs = {
         "strong_inliers": 60,  # ... is kept only with this many inliers
         "max_prior_gap_s": 1.0,  # no prior from a pose older than this (frames without timestamps: max_prior_gap_frames)
         "max_prior_gap_frames": 15,
-        "map_radius_m": 1.0,  # the local map is assembled again when the camera moves this far from where it was
+        "map_radius_m": 1.0,  # the local map is assembled again when the camera moves this far from where it was ...
+        "map_turn_deg": 30.0,  # ... or turns this far
         "max_submaps": 6,  # submaps of the local map
         "map_voxel": 0.01,  # m; one local-map point per voxel (overlapping submaps share their frames)
         "min_depth": 0.05,  # m; map points nearer the camera are not projected
@@ -84,7 +89,7 @@ confs = {
 }
 
 Relocalize = Callable[[Any, np.ndarray, Intrinsics], MapLocalization]  # (encode, image, intrinsics) -> the best candidate's pose
-Nearby = Callable[[str, np.ndarray], list[str]]  # (submap id, camera position (3,)) -> submap ids of its map, nearest first
+Nearby = Callable[[str, np.ndarray], list[str]]  # (submap id, camera pose (4, 4)) -> submap ids of its map, nearest first
 
 
 @dataclass
@@ -121,6 +126,7 @@ class LocalMap:
     descriptors: np.ndarray
     centre: np.ndarray
     tree: Any = field(default=None, repr=False)  # cKDTree of xyz (relocalization inliers are looked up in it)
+    view: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))  # the camera's optical axis (3,) then
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -154,10 +160,24 @@ def box_distance(bounds: Any, p: np.ndarray) -> float:
     return float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
 
 
-def near(bounds: dict[str, Any], position: np.ndarray, radius: float) -> list[str]:
-    """Ids of the submaps whose box (``bounds``: id -> box) lies within ``radius`` m of ``position`` (3,), nearest first."""
-    found = sorted((box_distance(b, position), sid) for sid, b in bounds.items())
-    return [sid for d, sid in found if d <= radius]
+def near(records: dict[str, dict], T_wc: np.ndarray, radius: float, turn_weight: float = 0.5) -> list[str]:
+    """Ids of the submaps that see what a camera at ``T_wc`` (4, 4) sees, best first. ``records``: id -> {"cameras":
+    [[x, y, z, dx, dy, dz], ...] (its keyframes' centres and optical axes), "bounds": box}. A submap with cameras scores
+    its nearest keyframe's distance plus ``turn_weight`` m x (1 - cos) of the angle between their optical axes; one
+    without (a bare cloud) scores the distance to its box. Those scoring within ``radius`` are returned."""
+    p, view = np.asarray(T_wc, np.float64)[:3, 3], np.asarray(T_wc, np.float64)[:3, 2]
+    found = []
+    for sid, r in records.items():
+        cams = r.get("cameras")
+        if cams:
+            c = np.asarray(cams, np.float64).reshape(-1, 6)
+            d = float(np.min(np.linalg.norm(c[:, :3] - p, axis=1) + turn_weight * (1.0 - c[:, 3:] @ view)))
+        elif r.get("bounds") is not None:
+            d = box_distance(r["bounds"], p)
+        else:
+            continue
+        found.append((d, sid))
+    return [sid for d, sid in sorted(found) if d <= radius]
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -233,8 +253,8 @@ class Tracker:
         relocalize: ``(encode, image, intrinsics) -> MapLocalization``: retrieval and a pose (the service binds its
             store and settings; :func:`lcd.relocalize.relocalize`).
         load: submap id -> :class:`~lcd.relocalize.MapData` (its lifted features make the local map).
-        nearby: ``(submap_id, position) -> ids`` of the submaps of the same map near a camera position, nearest first
-            (None: the relocalized submap alone).
+        nearby: ``(submap_id, T_wc (4, 4)) -> ids`` of the submaps of the same map that see what a camera there sees,
+            best first (:func:`near`; None: the relocalized submap alone).
         conf: overrides of ``confs["default"]``.
     """
 
@@ -377,14 +397,16 @@ class Tracker:
         """(Re)assemble the local map when there is none or the camera left its radius."""
         if self.submap_id is None:
             return
-        here = T_wc[:3, 3]
-        if self.local is not None and np.linalg.norm(here - self.local.centre) <= self.conf["map_radius_m"]:
+        here, view = T_wc[:3, 3], T_wc[:3, 2]
+        if self.local is not None and np.linalg.norm(here - self.local.centre) <= self.conf["map_radius_m"] and \
+                float(view @ self.local.view) >= np.cos(np.radians(self.conf["map_turn_deg"])):  # fmt: skip
             return
         ids = [self.submap_id]
         if self.nearby is not None:
-            near = [s for s in self.nearby(self.submap_id, here) if s != self.submap_id]
-            ids += near[: self.conf["max_submaps"] - 1]
+            near_ids = [s for s in self.nearby(self.submap_id, T_wc) if s != self.submap_id]
+            ids += near_ids[: self.conf["max_submaps"] - 1]
         self.local = assemble(ids, self.load, here.copy(), self.conf["map_voxel"])
+        self.local.view = view.copy()
         self._tracks_id = self._map_ids(self._tracks_xyz)
 
     def _map_ids(self, xyz: np.ndarray) -> np.ndarray:
@@ -408,11 +430,20 @@ class Tracker:
         )  # fmt: skip
         nxt = nxt.reshape(-1, 2)
         ok = status.reshape(-1).astype(bool) & (nxt[:, 0] >= 0) & (nxt[:, 0] <= intr.width - 1) & (nxt[:, 1] >= 0) & (nxt[:, 1] <= intr.height - 1)
+        if ok.any() and self.conf["flow_check_px"] > 0:  # forward-backward: a track that does not flow back to where it came from has slid
+            back, status_b, _ = cv2.calcOpticalFlowPyrLK(
+                gray, self._gray, nxt[ok].reshape(-1, 1, 2).copy(), self._tracks_uv[ok].reshape(-1, 1, 2).copy(), winSize=(win, win),
+                maxLevel=int(self.conf["klt_levels"]), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03),
+            )  # fmt: skip
+            err = np.linalg.norm(back.reshape(-1, 2) - self._tracks_uv[ok], axis=1)
+            ok[np.flatnonzero(ok)] = status_b.reshape(-1).astype(bool) & (err <= self.conf["flow_check_px"])
         return nxt[ok], self._tracks_xyz[ok], self._tracks_id[ok]
 
     def _refresh(self, image: np.ndarray, intr: Intrinsics, guide: np.ndarray, window: float, uv, xyz, ids):
         """Window matching (``window`` px) of this frame's SIFT against the local map projected through ``guide``
-        (4, 4), merged with the flow tracks (a map point both tracked and matched keeps its match)."""
+        (4, 4), merged with the flow tracks (a map point both tracked and matched keeps its match), or replacing them
+        when there are ``replace_tracks`` matches (flow accumulates drift; fresh matches to the map do not)."""
         self._since_refresh = 0
         local = self.local
         if local is None or not len(local):
@@ -429,6 +460,8 @@ class Tracker:
         if not len(m):
             return uv, xyz, ids, 0
         new_ids = visible[m[:, 1]]
+        if len(m) >= c["replace_tracks"]:  # enough fresh matches: the flow tracks (which slide, slowly) are dropped
+            return uv_q[m[:, 0]].astype(np.float32), local.xyz[new_ids], new_ids, len(m)
         keep_old = ~np.isin(ids, new_ids) | (ids < 0)
         uv = np.concatenate([np.asarray(uv, np.float32)[keep_old], uv_q[m[:, 0]].astype(np.float32)])
         xyz = np.concatenate([xyz[keep_old], local.xyz[new_ids]])

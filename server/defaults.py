@@ -28,6 +28,7 @@ def localize(s: Settings, *, max_keypoints: Any = None, ratio: Any = None, repro
         "iterations": s.localize_iterations,
         "min_inliers": s.localize_min_inliers,
         "enough_inliers": s.localize_enough_inliers,
+        "sift_scale": s.localize_sift_scale,
         "seed": s.seed,
         "fallback_patch_px": s.localize_patch_px,
         "scales": tuple(s.localize_scales),

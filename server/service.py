@@ -130,6 +130,8 @@ class Service:
         self.metrics.ready.set(0)
         for b in self.batchers.values():
             b.hurry()
+        for session in list(self.track_sessions):
+            session.drain()  # a stream has no end of its own: it ends after its current frame
 
     async def stop(self, timeout: float | None = None) -> None:
         """Refuse new work, finish what is queued (up to ``timeout`` s), release threads."""
@@ -430,6 +432,8 @@ class Service:
             descriptors, keypoints, num_points, axes, features = built.descriptors, built.keypoints, len(built.cloud), built.axes, built.features
             xyz = built.cloud[:, :3]
             extra["keyframes"] = len(frames)
+            # where its keyframes looked from: a tracking session's local map takes the submaps that see what the camera sees
+            extra["cameras"] = [np.round(np.r_[kf.pose[:3, 3], kf.pose[:3, 2]].astype(np.float64), 3).tolist() for kf in frames]
             if built.nominal_depth is not None:
                 extra["nominal_depth"] = round(built.nominal_depth, 4)
         else:

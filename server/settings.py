@@ -164,6 +164,7 @@ class Settings(BaseSettings):
     localize_iterations: int = Field(2000, ge=1, description="P3P RANSAC iterations per candidate")
     localize_min_inliers: int = Field(12, ge=4, description="fewer inliers: success=false")
     localize_enough_inliers: int = Field(50, ge=4, description="retrieval: a candidate submap whose pose has this many inliers ends the search (the rest are not tried)")
+    localize_sift_scale: float = Field(0.5, gt=0.0, le=1.0, description="the photo's SIFT runs on it resized by this (0.5: 4x faster than 1; as many localized, measured)")
     # a photo with neither submap_id nor cloud: the top localize_candidates submaps by VLAD, a pose in each, the most inliers wins
     localize_candidates: int = Field(3, ge=1, description="submaps retrieved and tried for a photo given no submap_id or cloud")
     localize_max_candidates: int = Field(20, ge=1, description="the most candidates a request may ask for")

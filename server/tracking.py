@@ -69,6 +69,7 @@ class TrackSession:
         self.ended = False
         self._wake = asyncio.Event()
         self._closed = False
+        self._draining = False
 
     # -- the transport's side -----------------------------------------------------------
     def put(self, frame: FrameIn) -> int:
@@ -89,6 +90,11 @@ class TrackSession:
         self.ended = True
         self._wake.set()
 
+    def drain(self) -> None:
+        """The server is shutting down: end the stream after the frame in progress (UNAVAILABLE: reconnect elsewhere)."""
+        self._draining = True
+        self._wake.set()
+
     def close(self) -> None:
         """Free the session's slot (idempotent); the transports call it when the stream ends, however it ends."""
         if not self._closed:
@@ -101,7 +107,9 @@ class TrackSession:
 
         Raises DeadlineExceeded when no frame arrives for ``track_idle_timeout_s``."""
         while True:
-            while not self.inbox:
+            while not self.inbox or self._draining:
+                if self._draining:
+                    raise Unavailable("the server is shutting down: open the stream again (on another replica)", self.service.settings.retry_after_s)
                 if self.ended:
                     return
                 self._wake.clear()
@@ -149,8 +157,9 @@ class TrackSession:
         return self.tracker.step(image, frame.timestamp, encode=job, intrinsics=intr, index=index)
 
     # -- the store's side -------------------------------------------------------------------
-    def nearby(self, submap_id: str, position: np.ndarray) -> list[str]:
-        """Submaps of ``submap_id``'s map (``metadata.map``) whose bounds lie within ``near_m`` of the camera, nearest first."""
+    def nearby(self, submap_id: str, T_wc: np.ndarray) -> list[str]:
+        """Submaps of ``submap_id``'s map (``metadata.map``) that see what the camera sees (:func:`lcd.track.near` on their
+        keyframe ``cameras`` and ``bounds``), best first."""
         store = self.service.store
         try:
             name = store.get(submap_id)["metadata"].get("map")
@@ -158,9 +167,8 @@ class TrackSession:
             return []
         if name is None:
             return []
-        boxes = {r["id"]: r["bounds"] for r in store.list()
-                 if r["metadata"].get("map") == name and "bounds" in r and (self.allowed is None or r["id"] in self.allowed)}  # fmt: skip
-        return near(boxes, position, self.tracker.conf["near_m"])
+        records = {r["id"]: r for r in store.list() if r["metadata"].get("map") == name and (self.allowed is None or r["id"] in self.allowed)}
+        return near(records, T_wc, self.tracker.conf["near_m"])
 
 
 def open_session(service: "Service", config: dict) -> TrackSession:

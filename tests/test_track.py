@@ -88,8 +88,13 @@ def test_pose_gap_and_boxes():
     box = [[0, 0, 0], [1, 1, 1]]
     assert box_distance(box, np.array([0.5, 0.5, 0.5])) == 0.0
     assert box_distance(box, np.array([2.0, 0.5, 3.0])) == pytest.approx(np.hypot(1.0, 2.0))
-    boxes = {"far": [[10, 10, 10], [11, 11, 11]], "near": [[1.5, 0, 0], [2, 1, 1]], "in": box}
-    assert near(boxes, np.array([0.5, 0.5, 0.5]), 3.0) == ["in", "near"]
+    T = np.eye(4)
+    T[:3, 3] = [0.5, 0.5, 0.5]  # looking along +z
+    records = {"far": {"bounds": [[10, 10, 10], [11, 11, 11]]}, "near": {"bounds": [[1.5, 0, 0], [2, 1, 1]]}, "in": {"bounds": box},
+               "behind": {"cameras": [[0.5, 0.5, 0.6, 0, 0, -1]]}, "same": {"cameras": [[0.6, 0.5, 0.5, 0, 0, 1], [5, 5, 5, 0, 0, 1]]}}  # fmt: skip
+    # a keyframe 0.1 m away looking the same way first; one as near looking back costs 0.5 m x (1 - cos 180 deg)
+    assert near(records, T, 3.0) == ["in", "same", "near", "behind"]
+    assert near(records, T, 0.5) == ["in", "same"]
 
 
 def test_horn_alignment_and_ate():

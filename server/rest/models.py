@@ -168,7 +168,8 @@ class Submap(Reply):
     features: dict[str, Any] | None = Field(None, description="the stored lifted features: kind, count, dim")
     written_by: str | None = Field(None, description="fingerprint (sha256:...) of the API key that wrote it last; none without keys")
     axes: list[list[float]] | None = Field(None, description="the patch axes its descriptors were cut in (3x3), when not the cloud's own")
-    bounds: list[list[float]] | None = Field(None, description="[[min x, y, z], [max x, y, z]] metres: the box of its cloud (tracking's local map takes the submaps near the camera)")
+    bounds: list[list[float]] | None = Field(None, description="[[min x, y, z], [max x, y, z]] metres: the box of its cloud")
+    cameras: list[list[float]] | None = Field(None, description="keyframe submaps: [x, y, z, dx, dy, dz] of each keyframe, its centre and optical axis (tracking's local map takes the submaps that see what the camera sees)")
 
 
 class SubmapList(Reply):

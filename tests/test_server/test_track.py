@@ -278,3 +278,32 @@ class TestTrack:
     def test_no_500_was_served(self, srv):
         assert metric(srv.url, "lcd_grpc_requests_total", code="INTERNAL") == 0
         assert "Traceback" not in srv.log()
+
+
+def test_a_shutdown_ends_open_streams_with_unavailable(bundle_dir, room, frames, intr, tmp_path):
+    """SIGTERM while a stream waits for its next frame: the stream ends with 503 / UNAVAILABLE at once and the
+    server exits 0 well inside its drain timeout (a stream has no end of its own to wait for)."""
+    import signal
+
+    s = ServerProcess(bundle_dir, tmp_path / "data", tmp_path / "serve.log", {"LCD_SUBMAP_VOXEL_SIZE": "0.3"}).wait_ready()
+    stop = threading.Event()
+    try:
+        with LCDClient(s.url, timeout=120) as c:
+            c.build_map(room[1], frames="0:12", submap_frames=12, progress=False)
+
+        def held():
+            yield frames[0]
+            stop.wait(60)
+
+        with LCDGrpcClient(f"127.0.0.1:{s.grpc_port}") as g:
+            stream = g.track(held(), intr)
+            assert next(stream).state in ("relocalized", "lost")
+            t0 = time.monotonic()
+            s.proc.send_signal(signal.SIGTERM)
+            with pytest.raises(LCDError) as e:
+                next(stream)
+            assert e.value.status == 503 and "shutting down" in e.value.message
+            assert s.proc.wait(30) == 0 and time.monotonic() - t0 < 25
+    finally:
+        stop.set()
+        s.stop()
