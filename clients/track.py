@@ -226,6 +226,8 @@ def _ws_closed(exc: Exception) -> LCDError:
     reason = getattr(rcvd, "reason", "") or str(exc)
     if code is not None and 4000 <= code < 5000:
         return LCDError.from_http(code - 4000, reason)
+    if code == 1009:  # the server's WebSocket message limit (LCD_MAX_REQUEST_BYTES)
+        return LCDError(413, "RESOURCE_EXHAUSTED", f"a frame was larger than the server takes (its LCD_MAX_REQUEST_BYTES): {reason}")
     return LCDError(503, "UNAVAILABLE", f"the /track WebSocket closed: {reason}")
 
 

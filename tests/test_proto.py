@@ -34,9 +34,10 @@ class TestService:
         assert service.full_name == "lcd.v1.LCD"
         methods = {m.name: m for m in service.methods}
         assert {"DescribeImage", "DescribePoints", "Match", "Reconstruct", "AddSubmap", "SearchSubmaps",
-                "ListSubmaps", "GetSubmap", "DeleteSubmap", "GetModel", "Localize", "CompleteDepth"} == set(methods)
-        assert methods["DescribePoints"].client_streaming and methods["DescribePoints"].server_streaming
-        assert not any(m.client_streaming or m.server_streaming for n, m in methods.items() if n != "DescribePoints")
+                "ListSubmaps", "GetSubmap", "DeleteSubmap", "GetModel", "Localize", "CompleteDepth", "Track"} == set(methods)
+        for name in ("DescribePoints", "Track"):
+            assert methods[name].client_streaming and methods[name].server_streaming
+        assert not any(m.client_streaming or m.server_streaming for n, m in methods.items() if n not in ("DescribePoints", "Track"))
 
     def test_tensor_fields(self):
         fields = {f.name: f for f in lcd_pb2.Tensor.DESCRIPTOR.fields}

@@ -109,6 +109,7 @@ def _valid(method) -> bytes:
                                             cloud=t(np.random.default_rng(1).uniform(0, 1, (50, 6)).astype(np.float32))),
         "CompleteDepth": lcd_pb2.CompleteDepthRequest(image_array=t(np.zeros((48, 64, 3), np.uint8)), sparse_uv=t(np.array([[5.0, 5.0]], np.float32)),
                                                       sparse_z=t(np.array([1.0], np.float32)), intrinsics=lcd_pb2.Intrinsics(fx=50, fy=50, cx=32, cy=24), grid=2),
+        "Track": lcd_pb2.TrackRequest(config=lcd_pb2.TrackConfig(intrinsics=lcd_pb2.Intrinsics(fx=50, fy=50, cx=32, cy=32))),
     }  # fmt: skip
     return examples[method.name].SerializeToString()
 

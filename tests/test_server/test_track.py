@@ -42,7 +42,8 @@ def room(tmp_path_factory):
 @pytest.fixture(scope="module")
 def srv(bundle_dir, room, tmp_path_factory):
     root = tmp_path_factory.mktemp("track-server")
-    env = {"LCD_API_KEYS": f"{READER}:read,{WRITER}", "LCD_TRACK_MAX_SESSIONS": "2", "LCD_TRACK_IDLE_TIMEOUT_S": "3", "LCD_SUBMAP_VOXEL_SIZE": "0.3"}
+    env = {"LCD_API_KEYS": f"{READER}:read,{WRITER}", "LCD_TRACK_MAX_SESSIONS": "2", "LCD_TRACK_IDLE_TIMEOUT_S": "3", "LCD_SUBMAP_VOXEL_SIZE": "0.3",
+           "LCD_MAX_REQUEST_BYTES": str(4 * 2**20), "LCD_GRPC_MAX_RECEIVE_BYTES": str(4 * 2**20)}  # fmt: skip
     s = ServerProcess(bundle_dir, root / "data", root / "serve.log", env).wait_ready()
     try:
         with LCDClient(s.url, api_key=WRITER, timeout=120) as c:
@@ -121,6 +122,14 @@ class TestTrack:
         for r, i in ((results[2], TRACKED[1]), (results[5], TRACKED[3])):
             rot, trans = pose_error(r.pose, room[0].frame(i).pose)
             assert trans < 0.05 and rot < 2.0
+
+    @pytest.mark.parametrize("transport", ["grpc", "ws"])
+    def test_an_oversized_frame_is_refused_with_resource_exhausted(self, srv, frames, intr, transport):
+        huge = b"\xff\xd8" + bytes(5 * 2**20)  # 5 MiB, over the server's 4 MiB message limits
+        client = LCDGrpcClient(grpc_url(srv), api_key=READER) if transport == "grpc" else LCDClient(srv.url, api_key=READER)
+        with client as c, pytest.raises(LCDError) as e:
+            list(c.track([frames[0], huge], intr))
+        assert e.value.status == 413 and e.value.code == "RESOURCE_EXHAUSTED"
 
     def test_frames_sent_faster_than_served_drop_the_oldest(self, srv, frames, intr):
         """No window: all 15 frames arrive while the first one relocalizes; the inbox keeps the newest."""
