@@ -91,7 +91,8 @@ async def serve(settings: Settings) -> None:
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="off",
         access_log=settings.access_log, timeout_graceful_shutdown=max(settings.drain_timeout_s, 0.1), ws="websockets-sansio",
-        ws_max_size=settings.max_request_bytes, **(tls.uvicorn() if tls else {}),
+        ws_max_size=2 * settings.max_request_bytes,  # /track answers a frame over max_request_bytes itself (that frame's error)
+        **(tls.uvicorn() if tls else {}),
     )  # fmt: skip
     http = _Uvicorn(config)
     health = None

@@ -12,7 +12,8 @@ Messages (client -> server):
 Server -> client: one text message per processed frame, the JSON of a ``TrackReply`` (``pose`` a 4x4 list or
 null). A stream that cannot go on (a bad config, no key, a full server, an idle stream) gets
 ``{"error": {"code", "message"}}`` and is closed with code 4000 + the HTTP status (4400, 4401, 4403, 4404, 4503, 4504).
-A message that is not valid JSON, or a frame that cannot be read, is answered like any frame (state ``error``).
+A message that is not valid JSON, a frame that cannot be read or one over ``max_request_bytes`` is answered like any
+frame (state ``error``); a message over twice that closes the socket (1009).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import json
 from fastapi import APIRouter, WebSocket
 from starlette.websockets import WebSocketDisconnect
 
-from lcd.errors import InvalidInput, ServiceError
+from lcd.errors import InvalidInput, ServiceError, TooLarge
 
 from ..auth import Keys, check
 from ..tracking import FrameIn, open_session
@@ -82,6 +83,8 @@ async def track(websocket: WebSocket) -> None:
         await _fail(websocket, err)
         return
 
+    limit = service.settings.max_request_bytes
+
     async def read() -> None:
         meta: dict | None = None
         try:
@@ -91,7 +94,12 @@ async def track(websocket: WebSocket) -> None:
                     raise WebSocketDisconnect(message.get("code", 1000))
                 if message.get("bytes") is not None:
                     meta, fields = None, meta or {}
-                    session.put(FrameIn(message["bytes"], fields.get("timestamp"), fields.get("intrinsics")))
+                    data = message["bytes"]
+                    if len(data) > limit:
+                        service.metrics.limit_rejections.labels("max_request_bytes").inc()
+                        session.put(FrameIn(error=TooLarge(f"a frame of {len(data)} bytes is over the limit of {limit} (setting max_request_bytes)")))
+                    else:
+                        session.put(FrameIn(data, fields.get("timestamp"), fields.get("intrinsics")))
                     continue
                 fields, err, end = _frame_meta(message.get("text") or "")
                 if end:

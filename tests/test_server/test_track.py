@@ -126,10 +126,15 @@ class TestTrack:
     @pytest.mark.parametrize("transport", ["grpc", "ws"])
     def test_an_oversized_frame_is_refused_with_resource_exhausted(self, srv, frames, intr, transport):
         huge = b"\xff\xd8" + bytes(5 * 2**20)  # 5 MiB, over the server's 4 MiB message limits
-        client = LCDGrpcClient(grpc_url(srv), api_key=READER) if transport == "grpc" else LCDClient(srv.url, api_key=READER)
-        with client as c, pytest.raises(LCDError) as e:
-            list(c.track([frames[0], huge], intr))
-        assert e.value.status == 413 and e.value.code == "RESOURCE_EXHAUSTED"
+        if transport == "grpc":  # gRPC's own receive limit ends the call
+            with LCDGrpcClient(grpc_url(srv), api_key=READER) as c, pytest.raises(LCDError) as e:
+                list(c.track([frames[0], huge], intr))
+            assert e.value.status == 413 and e.value.code == "RESOURCE_EXHAUSTED"
+        else:  # the WebSocket answers that frame and goes on
+            with LCDClient(srv.url, api_key=READER) as c:
+                results = list(c.track([frames[0], huge, frames[1]], intr))
+            assert [r.state for r in results] == ["relocalized", "error", "tracking"]
+            assert results[1].error_code == "RESOURCE_EXHAUSTED" and "max_request_bytes" in results[1].reason
 
     def test_frames_sent_faster_than_served_drop_the_oldest(self, srv, frames, intr):
         """No window: all 15 frames arrive while the first one relocalizes; the inbox keeps the newest."""
