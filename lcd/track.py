@@ -318,6 +318,8 @@ class Tracker:
             raise checks.InvalidInput(f"frame index {index} is not after the last one, {self.index}")
         self.index = index
         gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if self._gray is not None and self._gray.shape != gray.shape:  # a resized stream: nothing to follow by flow
+            self._lose()
         prior = self.prior(index, timestamp)
         result = None
         if prior is not None and self._gray is not None and self.state != "lost":

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import logging
 import time
 import uuid
 from collections import deque
@@ -34,7 +35,7 @@ from typing import TYPE_CHECKING, Any, AsyncIterator
 import numpy as np
 
 from lcd import checks, codec
-from lcd.errors import DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
+from lcd.errors import DeadlineExceeded, Internal, InvalidInput, NotFound, ServiceError, Unavailable
 from lcd.relocalize import relocalize
 from lcd.track import Tracker, near
 
@@ -42,6 +43,8 @@ from . import defaults
 
 if TYPE_CHECKING:
     from .service import Service
+
+log = logging.getLogger("lcd.server")
 
 @dataclass
 class FrameIn:
@@ -132,9 +135,14 @@ class TrackSession:
             if frame.error is not None:
                 raise frame.error
             result = await self.service._pipeline(time.monotonic() + self.frame_s, self._step, index, frame)
-        except ServiceError as err:
-            if isinstance(err, Unavailable) and self.service.draining:
+        except Exception as exc:  # noqa: BLE001 - a frame's failure is that frame's reply; the stream goes on
+            if isinstance(exc, Unavailable) and self.service.draining:
                 raise
+            if isinstance(exc, ServiceError):
+                err = exc
+            else:
+                log.exception("tracking session %s: frame %d failed", self.id, index, exc_info=exc)
+                err = Internal(f"internal error: {type(exc).__name__}")
             metrics.track_frames.labels("error").inc()
             return {"index": index, "state": "error", "pose": None, "num_inliers": 0, "num_matches": 0, "reason": err.message,
                     "error_code": err.grpc_code, "submap_id": self.tracker.submap_id, "server_ms": 1000.0 * (time.monotonic() - t0),

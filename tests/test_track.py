@@ -189,3 +189,21 @@ def test_motion_prior_uses_timestamps(room):
     np.testing.assert_allclose(tracker.prior(2, 10.2), T16 @ step, atol=1e-9)
     np.testing.assert_allclose(tracker.prior(2, 10.15), T16 @ scale_motion(step, 0.5), atol=1e-9)
     assert tracker.prior(2, 12.0) is None  # older than max_prior_gap_s: relocalize
+
+
+def test_a_resized_stream_relocalizes_instead_of_following_flow(room):
+    """Frames whose size changes mid-stream (each with its own intrinsics): no flow across sizes, no error."""
+    import cv2
+
+    from lcd.geometry import Intrinsics
+
+    scene, maps = room
+    tracker = Tracker(None, feature_relocalize(maps), maps.__getitem__)
+    assert tracker.step(scene.frame(15).color, intrinsics=scene.intrinsics).state == "relocalized"
+    assert tracker.step(scene.frame(16).color, intrinsics=scene.intrinsics).state == "tracking"
+    k = scene.intrinsics
+    small = Intrinsics(k.fx * 1.5, k.fy * 1.5, (k.cx + 0.5) * 1.5 - 0.5, (k.cy + 0.5) * 1.5 - 0.5, 480, 360)
+    r = tracker.step(cv2.resize(scene.frame(17).color, (480, 360), interpolation=cv2.INTER_LINEAR), intrinsics=small)
+    assert r.state == "relocalized"
+    rot, trans = pose_error(r.pose, scene.frame(17).pose)
+    assert trans < 0.05 and rot < 2.0
