@@ -24,6 +24,8 @@ class Commands:
     def __init__(self, sub: argparse._SubParsersAction):
         self.sub = sub
         self._groups: dict[str, argparse._SubParsersAction] = {}
+        self.shared: dict[str, argparse._SubParsersAction] = {}  # a command's own subcommands, open to other subsystems
+        self._after: list = []
 
     def add(self, name: str, **kwargs) -> argparse.ArgumentParser:
         """A top-level command ``lcd NAME``."""
@@ -36,11 +38,22 @@ class Commands:
         return self._groups[name]
 
 
+    def share(self, name: str, sub: argparse._SubParsersAction) -> None:
+        """Let other subsystems add subcommands under ``lcd NAME`` (its owner made ``sub``)."""
+        self.shared[name] = sub
+
+    def after(self, fn) -> None:
+        """Run ``fn()`` once every subsystem has registered (to add to a command another subsystem owns)."""
+        self._after.append(fn)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lcd", description=__doc__.splitlines()[0])
     commands = Commands(parser.add_subparsers(dest="command", required=True))
     for ep in sorted(entry_points(group=GROUP), key=lambda e: e.name):
         ep.load()(commands)
+    for fn in commands._after:
+        fn()
     return parser
 
 

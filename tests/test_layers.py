@@ -25,9 +25,7 @@ FORBIDDEN = {
     "lcd.client": ("lcd.server", "lcd.training", "lcd.evaluation", "torch", "onnxruntime", "fastapi", "cv2", "faiss", "scipy"),
 }
 # named exceptions: (file, module) -> why
-ALLOWED = {
-    ("training/cli.py", "lcd.server.settings"): "lcd export triton writes the service's own batching numbers (one settings object)",
-}
+ALLOWED: dict[tuple[str, str], str] = {}
 
 
 def imports(path: Path, package: str) -> set[str]:

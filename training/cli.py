@@ -152,17 +152,7 @@ def _export(commands) -> None:
     p.add_argument("--seed", type=int, default=0, help="torch.manual_seed for --untrained")
     p.set_defaults(func=functools.partial(_run_export, parser=p))
     sub = p.add_subparsers(dest="export_command", title="other exports", metavar="{triton,vocabulary}")
-    t = sub.add_parser("triton", help="a Triton model repository (config.pbtxt + 1/model.onnx per graph) of a bundle",
-                       description="Batching numbers come from lcd serve's settings (LCD_* environment); flags override them.")
-    t.add_argument("--model", type=Path, required=True, help="bundle folder (model.json + four graphs)")
-    t.add_argument("--out", type=Path, required=True, help="repository folder to write")
-    t.add_argument("--max-batch-size", type=int, default=None, help="rows per batch of every graph (default: LCD_MAX_BATCH_SIZE(S))")
-    t.add_argument("--instances", type=int, default=None, help="model instances per graph (default: LCD_INFERENCE_WORKERS)")
-    t.add_argument("--kind", choices=["cpu", "gpu"], default="cpu", help="instance_group kind")
-    t.add_argument("--backend", choices=["onnxruntime", "python"], default="onnxruntime",
-                   help="Triton backend: onnxruntime (NGC images), or python (a model.py that runs the graph in onnxruntime)")
-    t.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
-    t.set_defaults(func=_run_export_triton)
+    commands.share("export", sub)  # `lcd export triton` is the server's (lcd.server.cli)
     v = sub.add_parser("vocabulary", help="fit the VLAD vocabulary of a bundle on training pairs (both domains) and ship it in the bundle",
                        description="Writes BUNDLE/vocabulary.npy and lists it (sha256, words, domains, seed, data) in BUNDLE/model.json.")
     v.add_argument("--model", type=Path, required=True, help="bundle folder to add the vocabulary to")
@@ -184,36 +174,6 @@ def _run_export(args: argparse.Namespace, parser: argparse.ArgumentParser | None
     from lcd.training import export
 
     export.main(args)
-
-
-def _service_settings():
-    """``lcd.server.settings.Settings()``: the LCD_* environment over the defaults.
-
-    The one import of the server layer from lcd.training (allowed by name in tests/test_layers.py):
-    the Triton numbers are the service's, from its one settings object. The ``train`` extra
-    installs the ``server`` extra, so the module is there whenever this command can run.
-    """
-    try:
-        from lcd.server.settings import Settings
-    except ImportError as exc:
-        raise SystemExit(f"lcd export triton: needs the service's settings (pip install 'lcd-service[server]'): {exc}") from None
-    try:
-        return Settings()
-    except ValueError as exc:  # pydantic ValidationError: a bad LCD_* value
-        raise SystemExit(f"lcd export triton: invalid settings: {exc}") from None
-
-
-def _run_export_triton(args: argparse.Namespace) -> None:
-    from lcd.training.triton import TritonConf, TritonExportError, write_repository
-
-    if args.checkpoint is not None or args.untrained:
-        raise SystemExit("lcd export triton: --checkpoint/--untrained belong to `lcd export`; triton takes --model BUNDLE")
-    try:
-        conf = TritonConf.from_settings(_service_settings(), max_batch_size=args.max_batch_size, instances=args.instances, kind=args.kind)
-        out = write_repository(args.model, args.out, conf, overwrite=args.overwrite, backend=args.backend)
-    except TritonExportError as exc:
-        raise SystemExit(f"lcd export triton: {exc}") from None
-    print(f"wrote {out} (models: patch_encoder, patch_decoder, point_encoder, point_decoder); serve: tritonserver --model-repository={out}")
 
 
 def _run_export_vocabulary(args: argparse.Namespace) -> None:

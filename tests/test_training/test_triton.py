@@ -1,4 +1,4 @@
-"""Tests for lcd.training.triton (``lcd export triton``): a Triton model repository of a stand-in bundle.
+"""Tests for lcd.server.triton (``lcd export triton``): a Triton model repository of a stand-in bundle.
 
 Every ``config.pbtxt`` is parsed into Triton's own ``ModelConfig`` (tritonclient ships the
 proto) and every ``1/model.onnx`` runs in onnxruntime with the config's dims. A real Triton
@@ -23,8 +23,9 @@ from lcd.bundle import GRAPHS, load_bundle
 from lcd.cli import build_parser, main as cli
 from lcd.runtime import Model
 from lcd.server.settings import Settings
+from lcd.server import cli as server_cli
 from lcd.training import cli as training_cli
-from lcd.training.triton import TritonConf, TritonExportError, check_graph, quote, to_pbtxt, write_repository
+from lcd.server.triton import TritonConf, TritonExportError, check_graph, quote, to_pbtxt, write_repository
 from lcdtest.standin import make_standin_bundle
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -251,21 +252,21 @@ class TestChecks:
         with pytest.raises(TritonExportError, match="instances must be >= 1"):
             TritonConf(max_batch_sizes={g: 1 for g in GRAPHS}, max_queue_delay_us=0, max_queue_size=1, default_timeout_us=0, instances=0)
 
-    def test_no_tritonclient_or_server_import(self):
+    def test_no_tritonclient_protobuf_or_training_import(self):
         names = set()
-        for node in ast.walk(ast.parse((ROOT / "training" / "triton.py").read_text())):
+        for node in ast.walk(ast.parse((ROOT / "server" / "triton.py").read_text())):
             if isinstance(node, ast.Import):
                 names |= {a.name for a in node.names}
             elif isinstance(node, ast.ImportFrom):
                 names.add(node.module or "")
-        assert not any(n.startswith(("tritonclient", "lcd.server", "google.protobuf")) for n in names), names
+        assert not any(n.startswith(("tritonclient", "google.protobuf", "lcd.training")) for n in names), names
 
-    def test_the_cli_is_the_one_server_import(self):
-        """training/cli.py's import of lcd.server.settings is the layer rule's one named exception."""
+    def test_training_imports_nothing_of_the_server(self):
+        """`lcd export triton` is the server's (lcd.server.cli adds it under the training subsystem's `lcd export`)."""
         from test_layers import ALLOWED, imports, modules
 
         found = {(p.relative_to(ROOT).as_posix(), n) for package, pkg, p in modules() if package == "lcd.training" for n in imports(p, pkg) if n.startswith("lcd.server")}
-        assert found == {("training/cli.py", "lcd.server.settings")} == {k for k in ALLOWED if k[0].startswith("training/")}
+        assert found == set() and not ALLOWED
 
 
 class TestCli:
@@ -299,7 +300,7 @@ class TestCli:
 
     def test_triton_parses(self):
         args = build_parser().parse_args(["export", "triton", "--model", "models/lcd-d256", "--out", "model_repository/"])
-        assert args.export_command == "triton" and args.func is training_cli._run_export_triton
+        assert args.export_command == "triton" and args.func is server_cli._run_export_triton
         assert (args.model, args.out, args.kind, args.max_batch_size, args.instances) == (Path("models/lcd-d256"), Path("model_repository"), "cpu", None, None)
 
 

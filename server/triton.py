@@ -191,7 +191,7 @@ class TritonConf:
     def from_settings(cls, settings: Any, max_batch_size: int | None = None, instances: int | None = None, kind: str = "cpu") -> "TritonConf":
         """The numbers of ``lcd serve``: ``settings`` is an ``lcd.server.settings.Settings``.
 
-        Only its attributes are read (this module does not import the server layer).
+        Only its attributes are read.
         ``max_batch_size`` / ``instances`` (CLI flags) override the settings when given.
         """
         return cls(
