@@ -13,7 +13,7 @@ from __future__ import annotations
 import asyncio
 import json
 import threading
-from typing import Any, AsyncIterable, AsyncIterator, Iterable, Iterator
+from typing import Any, AsyncIterator, Iterable, Iterator
 
 import numpy as np
 
@@ -83,15 +83,6 @@ class _ACredit(_Credit):
     async def take(self) -> None:  # type: ignore[override]
         if self.sem is not None:
             await self.sem.acquire()
-
-
-async def aiter_frames(frames: Iterable[Any] | AsyncIterable[Any]) -> AsyncIterator[Any]:
-    if hasattr(frames, "__aiter__"):
-        async for item in frames:
-            yield item
-    else:
-        for item in frames:
-            yield item
 
 
 # ------------------------------------------------------------------------------ gRPC
@@ -165,13 +156,14 @@ async def agrpc_track(client, conf: dict, frames, window: int | None, timeout: f
     import grpc
 
     from .grpc_client import _error
+    from .http import _aiter
 
     credit, failure = _ACredit(_window(window)), []
 
     async def requests():
         yield _grpc_request("config", conf)
         try:
-            async for item in aiter_frames(frames):
+            async for item in _aiter(frames):
                 body = frame(item)
                 await credit.take()
                 yield _grpc_request("frame", body)
@@ -231,6 +223,17 @@ def _ws_closed(exc: Exception) -> LCDError:
     return LCDError(503, "UNAVAILABLE", f"the /track WebSocket closed: {reason}")
 
 
+def _ws_end(exc: Exception, failure: list[BaseException]) -> BaseException | None:
+    """What a closed socket means: None when the server ended the stream (1000), else the error to raise (the
+    sender's own failure first)."""
+    if failure:
+        return failure[0]
+    rcvd = getattr(exc, "rcvd", None)
+    if rcvd is not None and rcvd.code == 1000:
+        return None
+    return _ws_closed(exc)
+
+
 def ws_track(client, conf: dict, frames: Iterable[Any], window: int | None, timeout: float | None) -> Iterator[TrackResult]:
     from websockets.exceptions import ConnectionClosed, InvalidHandshake
     from websockets.sync.client import connect
@@ -270,11 +273,10 @@ def ws_track(client, conf: dict, frames: Iterable[Any], window: int | None, time
                 except TimeoutError:
                     raise LCDError(504, "DEADLINE_EXCEEDED", f"no tracking reply within {timeout} s") from None
                 except ConnectionClosed as exc:
-                    if failure:
-                        raise failure[0] from None
-                    if exc.rcvd is not None and exc.rcvd.code == 1000:
+                    err = _ws_end(exc, failure)
+                    if err is None:
                         return
-                    raise _ws_closed(exc) from None
+                    raise err from None
                 result = _ws_reply(text)
                 credit.give(result)
                 yield result
@@ -288,6 +290,8 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
     from websockets.asyncio.client import connect
     from websockets.exceptions import ConnectionClosed, InvalidHandshake
 
+    from .http import _aiter
+
     url = ws_url(client.url)
     ssl = client.ssl_context if url.startswith("wss://") else None
     try:
@@ -298,7 +302,7 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
 
     async def send() -> None:
         try:
-            async for item in aiter_frames(frames):
+            async for item in _aiter(frames):
                 body = frame(item)
                 await credit.take()
                 for message in _ws_messages(body):
@@ -320,11 +324,10 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
             except TimeoutError:
                 raise LCDError(504, "DEADLINE_EXCEEDED", f"no tracking reply within {timeout} s") from None
             except ConnectionClosed as exc:
-                if failure:
-                    raise failure[0] from None
-                if exc.rcvd is not None and exc.rcvd.code == 1000:
+                err = _ws_end(exc, failure)
+                if err is None:
                     return
-                raise _ws_closed(exc) from None
+                raise err from None
             result = _ws_reply(text)
             credit.give(result)
             yield result

@@ -51,8 +51,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from lcd import checks
-from lcd.geometry import Intrinsics, rigid_inverse
-from lcd.localize import estimate_pose, sift_features
+from lcd.geometry import Intrinsics, project, rigid_inverse, transform
+from lcd.localize import estimate_pose, pose_error, sift_features
 from lcd.relocalize import MapData, MapLocalization
 
 STATES = ("relocalized", "tracking", "lost")
@@ -132,10 +132,6 @@ class LocalMap:
         return len(self.xyz)
 
 
-def _empty_map(centre: np.ndarray) -> LocalMap:
-    return LocalMap([], np.zeros((0, 3)), np.zeros((0, 128), np.float32), centre)
-
-
 def assemble(ids: list[str], load: Callable[[str], MapData], centre: np.ndarray, voxel: float) -> LocalMap:
     """The local map of submaps ``ids``: their lifted features, one per ``voxel`` (the first submap's first)."""
     xyz, desc = [], []
@@ -180,13 +176,10 @@ def near(records: dict[str, dict], T_wc: np.ndarray, radius: float, turn_weight:
     return [sid for d, sid in sorted(found) if d <= radius]
 
 
-def _angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 def pose_gap(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
-    """Camera-centre distance (m) and rotation angle (deg) between two camera-to-world poses."""
-    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])), _angle_deg(T_a[:3, :3].T @ T_b[:3, :3])
+    """Camera-centre distance (m) and rotation angle (deg) between two camera-to-world poses (:func:`lcd.localize.pose_error`)."""
+    rot, trans = pose_error(T_a, T_b)
+    return trans, rot
 
 
 def scale_motion(delta: np.ndarray, k: float) -> np.ndarray:
@@ -199,16 +192,10 @@ def scale_motion(delta: np.ndarray, k: float) -> np.ndarray:
 
 
 def project_points(T_wc: np.ndarray, xyz: np.ndarray, intr: Intrinsics, min_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """World points (N, 3) through camera ``T_wc``: pixels (N, 2) float64 and a mask (N,) of those in front
-    (depth > min_depth) whose pixel lies inside the image."""
-    T_cw = rigid_inverse(T_wc)
-    cam = xyz @ T_cw[:3, :3].T + T_cw[:3, 3]
-    z = cam[:, 2]
-    front = z > min_depth
-    uv = np.full((len(xyz), 2), -1.0)
-    uv[front, 0] = intr.fx * cam[front, 0] / z[front] + intr.cx
-    uv[front, 1] = intr.fy * cam[front, 1] / z[front] + intr.cy
-    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] <= intr.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= intr.height - 1)
+    """World points (N, 3) through camera ``T_wc``: pixels (N, 2) float64 (:func:`lcd.geometry.project`, NaN behind the
+    camera) and a mask (N,) of those in front (depth > min_depth) whose pixel lies inside the image."""
+    uv, z = project(transform(rigid_inverse(T_wc), xyz), intr)
+    inside = (z > min_depth) & (uv[:, 0] >= 0) & (uv[:, 0] <= intr.width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= intr.height - 1)
     return uv, inside
 
 
@@ -276,6 +263,7 @@ class Tracker:
         self._tracks_id = np.zeros(0, np.int64)
         self._poses: list[tuple[int, float | None, np.ndarray]] = []  # the last two (index, timestamp, pose)
         self._since_refresh = 0
+        self._why: str | None = None  # why tracking failed in this frame (said when relocalization fails too)
 
     # -- the motion prior ---------------------------------------------------------------
     def prior(self, index: int, timestamp: float | None) -> np.ndarray | None:
@@ -364,7 +352,7 @@ class Tracker:
         return TrackResult(index, "tracking", est.T_wc, est.num_inliers, len(uv), "ok", tracked=tracked, matched=matched)
 
     def _relocalize(self, encode, image, gray, intr: Intrinsics, prior: np.ndarray | None, index: int) -> TrackResult:
-        why_track = getattr(self, "_why", None)
+        why_track = self._why
         self._why = None
         loc = self.relocalize_fn(encode, image, intr)
         if not loc.success or loc.pose is None:

@@ -18,7 +18,8 @@ as it arrives and send what :meth:`TrackSession.replies` yields. A session owns
 The tracker's relocalization is the service's localization by retrieval
 (:func:`lcd.relocalize.relocalize` with the ``localize_*`` settings); its local map comes from
 the store: the lifted features of the relocalized submap and of the submaps of the same map
-(``metadata.map``, which ``lcd map build`` writes) whose ``bounds`` lie nearest the camera.
+(``metadata.map``, which ``lcd map build`` writes) that see what the camera sees (:func:`lcd.track.near`
+on their keyframe ``cameras``, or ``bounds``).
 """
 
 from __future__ import annotations
@@ -45,6 +46,7 @@ if TYPE_CHECKING:
     from .service import Service
 
 log = logging.getLogger("lcd.server")
+
 
 @dataclass
 class FrameIn:

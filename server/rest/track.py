@@ -32,7 +32,6 @@ from ..http_errors import error_body
 
 router = APIRouter()
 
-CONFIG_FIELDS = ("intrinsics", "method", "submaps", "candidates")
 FRAME_FIELDS = ("timestamp", "intrinsics")
 
 
