@@ -55,6 +55,7 @@ nav:
   - Guides:
       - Localize photos in a scanned room: guides/localize.md
       - Track a camera live: guides/track.md
+      - RGB-D frames in a map of clouds: guides/rgbd.md
       - Build training data from your scans: guides/datasets.md
       - Train and export: guides/training.md
       - Fit the model to your room: guides/adapt.md

@@ -89,7 +89,7 @@ def match(a, b, mutual, ratio, max_distance) -> Call:
 
 
 def localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px, method=None,
-             candidates=None) -> Call:  # fmt: skip
+             candidates=None, retrieval=None) -> Call:  # fmt: skip
     if submap_id is not None and cloud is not None:
         raise ValueError("localize takes at most one of submap_id= (a stored submap) or cloud= ((M, 6) array, PLY bytes or path); neither: retrieval")
     if intrinsics is None:
@@ -99,6 +99,7 @@ def localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_
         "axes": None if axes is None else np.asarray(axes, np.float64), "depth": _array_or_bytes(depth, "depth"), "depth_scale": _opt(depth_scale, float),
         "max_keypoints": _opt(max_keypoints, int), "patch_size": _opt(patch_size, int), "ratio": _opt(ratio, float),
         "reprojection_px": _opt(reprojection_px, float), "method": _opt(method, str), "candidates": _opt(candidates, int),
+        "retrieval": _opt(retrieval, str),
     })  # fmt: skip
 
 
@@ -218,7 +219,8 @@ class API:
 
     def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, axes=None, depth=None, depth_scale: float | None = None,
                  max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
-                 reprojection_px: float | None = None, method: str | None = None, candidates: int | None = None, timeout=None):  # fmt: skip
+                 reprojection_px: float | None = None, method: str | None = None, candidates: int | None = None, retrieval: str | None = None,
+                 timeout=None):  # fmt: skip
         """The camera pose of an image: in a stored submap, a given cloud, or (neither) the best submaps of the store.
 
         Args:
@@ -227,17 +229,21 @@ class API:
             submap_id: a stored submap; or
             cloud: (M, 6) float32 xyz metres + rgb in [0, 1], PLY bytes or a path, with its patch ``axes``;
                 neither: the ``candidates`` best submaps by retrieval are tried, the most inliers wins.
-            method: "auto" (server default: keyframe features where a submap has them, LCD elsewhere),
-                "features" or "lcd".
-            depth: optional (H, W) depth of the image (float metres / uint16 raw, or 16-bit PNG):
-                the 2D patch footprint from depth instead of a fixed patch_size (without depth the server
-                describes each keypoint at its ``LCD_LOCALIZE_SCALES`` multiples of the footprint).
+            method: "auto" (server default: keyframe features where a submap has them; elsewhere registration
+                when ``depth`` is given, LCD 2D-3D without), "features", "lcd" or "registration".
+            depth: optional (H, W) depth of the image, registered to it (float metres / uint16 raw with
+                ``depth_scale``, or 16-bit PNG): registration of the frame's depth cloud to submaps stored as clouds
+                (LCD 3D + FPFH hypotheses, colored ICP; the result's ``fitness``, ``inlier_rmse`` and
+                ``thresholds``), and the LCD 2D footprint instead of a fixed patch_size.
+            retrieval: with depth, candidates by "image", "cloud" (the depth cloud's LCD descriptors) or "fused"
+                (server default: cloud).
             max_keypoints, patch_size, ratio, reprojection_px, candidates: server defaults when None.
         Returns:
             :class:`~lcd.client.results.Localization` (``success=False`` with a ``reason`` when no pose is found;
             ``submap_id``, ``method`` and every ``candidates`` outcome).
         """
-        call = localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px, method, candidates)
+        call = localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px, method, candidates,
+                        retrieval)  # fmt: skip
         return self._call(call, timeout)
 
     def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None):
@@ -264,10 +270,11 @@ class API:
 
         Args:
             frames: an iterable (async clients: also an async iterable) of images ((H, W, 3) uint8 RGB, encoded
-                JPEG / PNG bytes, or paths), (image, timestamp) pairs, or dicts {image, timestamp, intrinsics}
-                (timestamps in seconds scale the motion prior; a frame's intrinsics replace the session's).
+                JPEG / PNG bytes, or paths), (image, timestamp) pairs, or dicts {image, timestamp, intrinsics, depth,
+                depth_scale} (timestamps in seconds scale the motion prior; a frame's intrinsics replace the session's;
+                a frame's depth, registered to its image, makes it tracked by colored ICP against the submaps' clouds).
             intrinsics: the camera's {fx, fy, cx, cy, width, height} (or an object with those attributes).
-            method: how frames are relocalized: "auto" (default), "features" or "lcd";
+            method: how frames are relocalized: "auto" (default), "features", "lcd" or "registration";
             submaps: track only in these submap ids; candidates: submaps tried at each relocalization.
             window: frames sent and not yet answered, at most (2: the server always has the next frame and drops
                 none); None: send as fast as ``frames`` yields (a live camera; the server drops the oldest waiting

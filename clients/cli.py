@@ -174,10 +174,12 @@ def localize(args: argparse.Namespace) -> None:
     with _client(args) as client:
         loc = client.localize(_image_arg(args.image), intrinsics, submap_id=args.submap, cloud=cloud, depth=args.depth, depth_scale=args.depth_scale,
                               max_keypoints=args.max_keypoints, patch_size=args.patch_size, ratio=args.ratio, reprojection_px=args.reprojection_px,
-                              method=args.method, candidates=args.candidates)  # fmt: skip
+                              method=args.method, candidates=args.candidates, retrieval=args.retrieval)  # fmt: skip
     summary = {"success": loc.success, "reason": loc.reason, "pose": None if loc.pose is None else loc.pose.tolist(), "submap_id": loc.submap_id,
                "method": loc.method, "num_inliers": loc.num_inliers, "num_matches": loc.num_matches, "num_keypoints": loc.num_keypoints,
                "num_points": loc.num_points, "candidates": list(loc.candidates)}  # fmt: skip
+    if loc.thresholds is not None:
+        summary.update(fitness=loc.fitness, inlier_rmse=loc.inlier_rmse, thresholds=loc.thresholds)
     result = {"uv": loc.uv, "xyz": loc.xyz, "inliers": loc.inliers}
     if loc.pose is not None:
         result = {"pose": loc.pose, **result}
@@ -239,12 +241,14 @@ def track(args: argparse.Namespace) -> None:
     scan = None
     if args.scan is not None:
         scan = open_scan(args.scan, args.layout)
-        numbers, intrinsics, items = scan_frames(scan, frames)
+        numbers, intrinsics, items = scan_frames(scan, frames, depth=args.depth)
         if args.intrinsics is not None:
             raise SystemExit("lcd track: --intrinsics goes with --video / --images; a scan has its own")
     else:
         if args.intrinsics is None:
             raise SystemExit("lcd track: --video and --images need --intrinsics (JSON {fx, fy, cx, cy, width, height} or a .json file)")
+        if args.depth:
+            raise SystemExit("lcd track: --depth goes with --scan (its depth frames)")
         intrinsics = _json_arg(args.intrinsics, "--intrinsics")
         if args.video is not None:
             numbers = []  # filled as the video is decoded
@@ -398,11 +402,14 @@ def register(commands) -> None:
     lo = sub.add_parser("localize", help="camera pose of an image: retrieval over the stored submaps, one submap, or a cloud, from a running server")
     lo.add_argument("image", type=Path, help="image (.png/.jpg) or (H, W, 3) uint8 .npy")
     lo.add_argument("--submap", default=None, help="id of a stored submap (default: the best submaps by retrieval)")
-    lo.add_argument("--method", choices=["auto", "features", "lcd"], default=None, help="auto (server default): keyframe features where a submap has them, LCD elsewhere")
+    lo.add_argument("--method", choices=["auto", "features", "lcd", "registration"], default=None,
+                    help="auto (server default): keyframe features where a submap has them; elsewhere registration with --depth, LCD without")
+    lo.add_argument("--retrieval", choices=["image", "cloud", "fused"], default=None, help="with --depth: candidates by the image, the depth cloud, or both (server default cloud)")
     lo.add_argument("--candidates", type=int, default=None, help="retrieval: submaps tried (server default 3)")
     lo.add_argument("--cloud", type=Path, default=None, help="the map as a .ply or (M, 6) .npy, instead of --submap")
     lo.add_argument("--intrinsics", required=True, help='JSON {"fx", "fy", "cx", "cy"} or a .json file')
-    lo.add_argument("--depth", type=Path, default=None, help="16-bit depth PNG of the image: 2D patch footprints from depth")
+    lo.add_argument("--depth", type=Path, default=None, help="16-bit depth PNG of the image, registered to it: the frame's cloud is registered to "
+                                                             "submaps stored as clouds (and sets the LCD 2D footprints)")
     lo.add_argument("--depth-scale", type=float, default=None, help="depth units per metre (server default 1000)")
     lo.add_argument("--max-keypoints", type=int, default=None, help="SIFT keypoints (server default 1024)")
     lo.add_argument("--patch-size", type=int, default=None, help="2D patch footprint in pixels (server default 64)")
@@ -413,7 +420,9 @@ def register(commands) -> None:
     lo.set_defaults(func=_run_client, client_command="localize")
 
     tr = sub.add_parser("track", help="a pose for every frame of a camera stream: stream a scan, a video or an image folder to a running server")
-    tr.add_argument("--scan", type=Path, default=None, help="an RGB-D scan folder: its colour frames and intrinsics (nothing else is sent)")
+    tr.add_argument("--scan", type=Path, default=None, help="an RGB-D scan folder: its colour frames and intrinsics (and with --depth its depth; "
+                                                            "never its poses)")
+    tr.add_argument("--depth", action="store_true", help="--scan: send each frame's depth too (tracked by colored ICP against the submaps' clouds)")
     tr.add_argument("--layout", default=None, help="the scan's layout (default: detected)")
     tr.add_argument("--video", type=Path, default=None, help="a video file (decoded with OpenCV), with --intrinsics")
     tr.add_argument("--images", type=Path, default=None, help="a folder of .png / .jpg frames in name order, with --intrinsics")
@@ -422,7 +431,7 @@ def register(commands) -> None:
     tr.add_argument("--fps", type=float, default=None, help="send at this rate, as a live camera (frames the server cannot keep up with are dropped); "
                                                              "default: as fast as the server answers")  # fmt: skip
     tr.add_argument("--window", type=int, default=2, help="without --fps: frames sent and not yet answered (default 2: none dropped)")
-    tr.add_argument("--method", choices=["auto", "features", "lcd"], default=None, help="how frames are relocalized (server default auto)")
+    tr.add_argument("--method", choices=["auto", "features", "lcd", "registration"], default=None, help="how frames are relocalized (server default auto)")
     tr.add_argument("--candidates", type=int, default=None, help="retrieval at relocalization: submaps tried (server default 3)")
     tr.add_argument("--out", type=Path, default=None, help="FILE.json: {frames: [{frame, state, pose, server_ms, round_trip_ms, received_at}], summary}")
     tr.add_argument("--tum", type=Path, default=None, help="also a TUM trajectory file (timestamp tx ty tz qx qy qz qw) of the frames with a pose")

@@ -112,10 +112,18 @@ def decode(call: Call, reply: Any) -> Any:
         return [{"id": h.id, "score": float(h.score), "metadata": from_struct(h.metadata)} for h in reply.hits]
     if op == "localize":
         fields = {f: getattr(reply, f) for f in ("success", "reason", "num_inliers", "num_matches", "num_keypoints", "num_points", "uv", "xyz", "inliers", "model")}
-        candidates = [{"submap_id": c.submap_id, "score": c.score if c.HasField("score") else None, "method": c.method, "success": c.success,
-                       "reason": c.reason, "num_matches": int(c.num_matches), "num_inliers": int(c.num_inliers)} for c in reply.candidates]  # fmt: skip
+        def opt(m, name):
+            return getattr(m, name) if m.HasField(name) else None
+
+        candidates = [{"submap_id": c.submap_id, "score": opt(c, "score"), "method": c.method, "success": c.success, "reason": c.reason,
+                       "num_matches": int(c.num_matches), "num_inliers": int(c.num_inliers), "fitness": opt(c, "fitness"),
+                       "inlier_rmse": opt(c, "inlier_rmse")} for c in reply.candidates]  # fmt: skip
+        th = reply.thresholds
+        thresholds = ({"min_fitness": th.min_fitness, "max_rmse": th.max_rmse, "max_free_space": th.max_free_space,
+                       "min_colour_correlation": th.min_colour_correlation} if reply.HasField("thresholds") else None)  # fmt: skip
         return localization({**fields, "pose": reply.pose if reply.HasField("pose") else None, "submap_id": reply.submap_id or None,
-                             "method": reply.method or None, "candidates": candidates}, from_tensor)  # fmt: skip
+                             "method": reply.method or None, "candidates": candidates, "fitness": opt(reply, "fitness"),
+                             "inlier_rmse": opt(reply, "inlier_rmse"), "thresholds": thresholds}, from_tensor)  # fmt: skip
     if op == "complete_depth":
         return from_tensor(reply.depth, "depth")
     if op == "model_card":

@@ -17,8 +17,10 @@ class Localization:
     inliers: (M,) bool, the matches RANSAC kept (``num_inliers`` of them).
     num_keypoints / num_points: the 2D and 3D descriptors that were matched.
     submap_id: the submap the pose is in (the one named, or the best candidate of a retrieval);
-    method: "features" or "lcd"; candidates: every submap tried, best first, as dicts
-    {submap_id, score, method, success, reason, num_matches, num_inliers}.
+    method: "features", "lcd" or "registration"; candidates: every submap tried, best first, as dicts
+    {submap_id, score, method, success, reason, num_matches, num_inliers, fitness, inlier_rmse}.
+    fitness / inlier_rmse / thresholds: a registration's ICP fitness, inlier RMSE (m) and the
+    {min_fitness, max_rmse} a pose needs (None for a PnP pose).
     """
 
     success: bool
@@ -35,6 +37,9 @@ class Localization:
     submap_id: str | None = None
     method: str | None = None
     candidates: tuple[dict, ...] = ()
+    fitness: float | None = None
+    inlier_rmse: float | None = None
+    thresholds: dict | None = None
 
 
 def localization(reply: Any, array: Callable[[Any], np.ndarray]) -> Localization:
@@ -47,6 +52,7 @@ def localization(reply: Any, array: Callable[[Any], np.ndarray]) -> Localization
         num_points=int(get("num_points")), uv=array(get("uv")), xyz=array(get("xyz")),
         inliers=np.asarray(array(get("inliers")), dtype=bool).reshape(-1), model=str(get("model", "")),
         submap_id=get("submap_id"), method=get("method"), candidates=tuple(dict(c) for c in (get("candidates") or ())),
+        fitness=get("fitness"), inlier_rmse=get("inlier_rmse"), thresholds=get("thresholds"),
     )  # fmt: skip
 
 
@@ -59,7 +65,8 @@ class TrackResult:
     "lost" (no pose; the next frame relocalizes) or "error" (the frame could not be read: ``reason`` and
     ``error_code`` say why; the stream goes on). pose: (4, 4) float64 camera-to-world, or None.
     server_ms: the server's time for the frame; dropped: indices of frames the server skipped (it was behind)
-    since the previous result; dropped_total: in the whole stream; session: the server's id of the stream.
+    since the previous result; dropped_total: in the whole stream; session: the server's id of the stream;
+    fitness: a frame sent with depth, colored ICP's fitness against the map (None otherwise).
     """
 
     index: int
@@ -75,6 +82,7 @@ class TrackResult:
     dropped_total: int = 0
     error_code: str | None = None
     session: str = ""
+    fitness: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -90,5 +98,5 @@ def track_result(reply: dict) -> TrackResult:
         num_inliers=int(reply.get("num_inliers", 0)), num_matches=int(reply.get("num_matches", 0)), reason=str(reply.get("reason", "")),
         submap_id=reply.get("submap_id") or None, server_ms=float(reply.get("server_ms", 0.0)), timestamp=reply.get("timestamp"),
         dropped=tuple(int(i) for i in reply.get("dropped") or ()), dropped_total=int(reply.get("dropped_total", 0)),
-        error_code=reply.get("error_code") or None, session=str(reply.get("session", "")),
+        error_code=reply.get("error_code") or None, session=str(reply.get("session", "")), fitness=reply.get("fitness"),
     )  # fmt: skip

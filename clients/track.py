@@ -35,21 +35,28 @@ def config(intrinsics: Any, method: str | None, submaps: Any, candidates: int | 
     return out
 
 
+FRAME_KEYS = ("image", "timestamp", "intrinsics", "depth", "depth_scale")
+
+
 def frame(item: Any) -> dict:
-    """One frame as a dict {image (encoded bytes or (H, W, 3) uint8), timestamp, intrinsics}; ``item`` is an
-    image (array, bytes, a path), a (image, timestamp) pair or such a dict."""
+    """One frame as a dict {image (encoded bytes or (H, W, 3) uint8), timestamp, intrinsics, depth (16-bit PNG bytes or
+    None), depth_scale}; ``item`` is an image (array, bytes, a path), a (image, timestamp) pair or such a dict (its
+    ``depth``: (H, W) float metres, uint16 raw units with ``depth_scale``, or 16-bit PNG bytes / a path)."""
+    depth, scale = None, None
     if isinstance(item, dict):
-        unknown = set(item) - {"image", "timestamp", "intrinsics"}
+        unknown = set(item) - set(FRAME_KEYS)
         if unknown:
-            raise ValueError(f"a frame dict has image, timestamp, intrinsics; not {sorted(unknown)}")
+            raise ValueError(f"a frame dict has {', '.join(FRAME_KEYS)}; not {sorted(unknown)}")
         image, timestamp, intr = item.get("image"), item.get("timestamp"), item.get("intrinsics")
+        if item.get("depth") is not None:
+            depth, scale = inputs.depth_png(item["depth"], item.get("depth_scale"))
     elif isinstance(item, tuple) and len(item) == 2:
         (image, timestamp), intr = item, None
     else:
         image, timestamp, intr = item, None, None
     data = inputs.read_bytes(image, "image")
     return {"image": data if data is not None else inputs.image_array(image), "timestamp": None if timestamp is None else float(timestamp),
-            "intrinsics": None if intr is None else intrinsics_dict(intr)}  # fmt: skip
+            "intrinsics": None if intr is None else intrinsics_dict(intr), "depth": depth, "depth_scale": scale}  # fmt: skip
 
 
 def _window(window: int | None) -> int | None:
@@ -105,6 +112,10 @@ def _grpc_request(kind: str, body: dict):
         f.timestamp = body["timestamp"]
     if body["intrinsics"] is not None:
         f.intrinsics.CopyFrom(lcd_pb2.Intrinsics(**body["intrinsics"]))
+    if body.get("depth") is not None:
+        f.depth_png = body["depth"]
+        if body.get("depth_scale") is not None:
+            f.depth_scale = body["depth_scale"]
     return lcd_pb2.TrackRequest(frame=f)
 
 
@@ -116,6 +127,7 @@ def _grpc_result(reply) -> TrackResult:
         "num_inliers": reply.num_inliers, "num_matches": reply.num_matches, "reason": reply.reason, "submap_id": reply.submap_id or None,
         "server_ms": reply.server_ms, "timestamp": reply.timestamp if reply.HasField("timestamp") else None, "dropped": list(reply.dropped),
         "dropped_total": reply.dropped_total, "error_code": reply.error_code or None, "session": reply.session,
+        "fitness": reply.fitness if reply.HasField("fitness") else None,
     })  # fmt: skip
 
 
@@ -192,13 +204,17 @@ def ws_url(base: str) -> str:
 
 
 def _ws_messages(body: dict) -> list[Any]:
-    """A frame as WebSocket messages: its fields as JSON text when it has any, then the encoded image."""
+    """A frame as WebSocket messages: its fields as JSON text when it has any, then the encoded image (and its depth PNG)."""
     out: list[Any] = []
-    meta = {k: body[k] for k in ("timestamp", "intrinsics") if body[k] is not None}
+    meta = {k: body[k] for k in ("timestamp", "intrinsics", "depth_scale") if body.get(k) is not None}
+    if body.get("depth") is not None:
+        meta["depth"] = True
     if meta:
         out.append(json.dumps(meta))
     image = body["image"]
     out.append(image if isinstance(image, bytes) else inputs.encode_png(image))
+    if body.get("depth") is not None:
+        out.append(body["depth"])
     return out
 
 
@@ -338,9 +354,10 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
 
 
 # ------------------------------------------------------------------------------ frame sources (lcd track)
-def scan_frames(scan, frames: slice | None = None) -> tuple[list[int], Any, Iterator[dict]]:
+def scan_frames(scan, frames: slice | None = None, depth: bool = False) -> tuple[list[int], Any, Iterator[dict]]:
     """A scan's frames as the stream sends them: (frame numbers, intrinsics, frames). A frame whose file already
-    has the scan's image size goes as the file's own bytes (no decoding here); others are decoded and resized."""
+    has the scan's image size goes as the file's own bytes (no decoding here); others are decoded and resized.
+    depth: each frame carries its depth too (a 16-bit PNG in millimetres)."""
     from lcd.codec import image_size
 
     numbers = list(range(len(scan)))[frames] if frames is not None else list(range(len(scan)))
@@ -351,10 +368,10 @@ def scan_frames(scan, frames: slice | None = None) -> tuple[list[int], Any, Iter
         for i in numbers:
             data = open(scan.color_paths[i], "rb").read()
             head = image_size(data)
-            if head is not None and head[1:] == size:
-                yield {"image": data, "timestamp": _stamp(scan, i), "intrinsics": None}
-            else:
-                yield {"image": scan.color(i), "timestamp": _stamp(scan, i), "intrinsics": None}
+            out = {"image": data if head is not None and head[1:] == size else scan.color(i), "timestamp": _stamp(scan, i), "intrinsics": None}
+            if depth:
+                out["depth"], out["depth_scale"] = inputs.depth_png(scan.depth(i), 1000.0)
+            yield out
 
     return numbers, intr, gen()
 

@@ -137,9 +137,12 @@ def _eval_localization(esub: argparse._SubParsersAction) -> None:
                                                   "(default: the service's, lcd.relocalize.DEFAULT_SCALES; 1: one footprint)")
     p.add_argument("--reprojection", type=float, default=8.0, help="RANSAC inlier threshold (px)")
     p.add_argument("--no-baselines", action="store_true", help="skip the sift-map and oracle baselines")
-    p.add_argument("--protocol", choices=["window", "retrieval"], default="window",
+    p.add_argument("--protocol", choices=["window", "retrieval", "rgbd-clouds"], default="window",
                    help="window: each query against a map of the frames around it; retrieval: the service's pipeline, a map of the whole scan "
-                        "minus the queries (lcd map build's submaps), each query localized by retrieval, methods auto / features / lcd")
+                        "minus the queries (lcd map build's submaps), each query localized by retrieval, methods auto / features / lcd; "
+                        "rgbd-clouds: RGB-D queries against bare-cloud submaps (no images), the 2D-3D route and registration by each retrieval")
+    p.add_argument("--also-scan", type=Path, action="append", default=None,
+                   help="rgbd-clouds: another room pooled into the same map, its queries scored too (repeatable)")
     p.add_argument("--submap-frames", type=int, default=30, help="retrieval: consecutive frames per submap (lcd map build's default)")
     p.add_argument("--overlap", type=int, default=10, help="retrieval: frames two neighbouring submaps share")
     p.add_argument("--keyframe-stride", type=int, default=3, help="retrieval: every n-th frame of a submap is a keyframe")
@@ -157,9 +160,11 @@ def _eval_tracking(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="model bundle folder (default: the shipped models/lcd-d256)")
     p.add_argument("--frames", required=True, help="the consecutive frames to track, e.g. 100:160; the map is the rest of the scan")
     p.add_argument("--exclude", type=int, default=0, help="frames on each side of the range also left out of the map")
-    p.add_argument("--method", choices=["auto", "features", "lcd"], default="auto", help="relocalization method (the service's default auto)")
+    p.add_argument("--method", choices=["auto", "features", "lcd", "registration"], default="auto", help="relocalization method (the service's default auto)")
     p.add_argument("--candidates", type=int, default=3, help="submaps tried at each relocalization (the service's default)")
     p.add_argument("--submap-voxel", type=float, default=None, help="the submaps' LCD keypoint grid (m; default 0.15, the service's)")
+    p.add_argument("--depth", action="store_true", help="each frame carries its depth: tracked by colored ICP against the submaps' clouds")
+    p.add_argument("--clouds-only", action="store_true", help="the submaps are bare clouds (no keyframes or features), as POST /submaps stores a cloud")
     p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for tracking.json")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--seed", type=int, default=0)

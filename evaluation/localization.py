@@ -417,6 +417,14 @@ def parse_scales(text: str) -> tuple[float, ...]:
 
 def main(args: argparse.Namespace) -> dict:
     """``lcd eval localization``: evaluate, print the table, write localization.json and localization_cdf.png."""
+    if getattr(args, "also_scan", None) and getattr(args, "protocol", "window") != "rgbd-clouds":
+        raise EvalError("--also-scan belongs to --protocol rgbd-clouds")
+    if getattr(args, "protocol", "window") == "rgbd-clouds":
+        if getattr(args, "query_frames", None):
+            raise EvalError("--query-frames belongs to the window protocol; --protocol rgbd-clouds draws its queries from --frames")
+        from lcd.evaluation import rgbd
+
+        return rgbd.main(args)
     if getattr(args, "protocol", "window") == "retrieval":
         if getattr(args, "query_frames", None):
             raise EvalError("--query-frames belongs to the window protocol; --protocol retrieval draws its queries from --frames")

@@ -32,7 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from lcd.maps import Keyframe, build_submap, confs as map_confs
-from lcd.relocalize import DEFAULT_SCALES, METHODS, MapData, localize_in_map, retrieve
+from lcd.patches import voxel_mean
+from lcd.rgbd import confs as rgbd_confs
+from lcd.relocalize import DEFAULT_SCALES, MapData, localize_in_map, retrieve
 from lcd.scans import open_scan, parse_frames, plan_submaps
 from lcd.vlad import fit_dictionary, vlad
 from lcd.evaluation.common import EvalError, settings, format_table, frames_str, load_encoders
@@ -68,6 +70,9 @@ confs = {
 }
 
 
+PHOTO_METHODS = ("auto", "features", "lcd")
+
+
 def _log(quiet: bool, msg: str) -> None:
     if not quiet:
         print(msg, file=sys.stderr, flush=True)
@@ -97,7 +102,8 @@ def build_maps(s, enc, plans: list[list[int]], conf: dict, seed: int = 0, quiet:
         sid = f"{s.name}-{k:03d}"
         if centers is None:  # the store's rule: a dictionary fitted once on the first submap
             centers = fit_dictionary(sub.descriptors, conf["clusters"], seed)
-        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features, sub.nominal_depth)
+        # the cloud an RGB-D query registers to, as the service stores it (submap_cloud_voxel)
+        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features, sub.nominal_depth, voxel_mean(sub.cloud, rgbd_confs["default"]["cloud_voxel"]).astype(np.float32))
         vlads.append(vlad(sub.descriptors, centers))
         xyz = sub.cloud[:, :3]
         info.append({"id": sid, "keyframes": keys, "points": len(sub.cloud), "descriptors": len(sub.descriptors), "features": len(sub.features),
@@ -141,7 +147,8 @@ def evaluate_relocalization(scan: str | Path, model: str | Path, *, frames: slic
         order = np.argsort(-scores, kind="stable")[:k]
         return [{"id": ids[i], "score": float(scores[i])} for i in order]
 
-    names = [*METHODS, *(f"{m} (oracle retrieval)" for m in ("features", "lcd"))]
+    # a photo's methods (a query with depth: --protocol rgbd-clouds, lcd.evaluation.rgbd)
+    names = [*PHOTO_METHODS, *(f"{m} (oracle retrieval)" for m in ("features", "lcd"))]
     rows: dict[str, list[dict]] = {n: [] for n in names}
     per_query, hit1, hitk = [], 0, 0
     pnp = {"iterations": conf["iterations"], "min_inliers": conf["min_inliers"], "reprojection_px": conf["reprojection_px"], "seed": seed}

@@ -27,6 +27,7 @@ import numpy as np
 
 from lcd.localize import pose_error
 from lcd.relocalize import relocalize
+from lcd.rgbd import MapCache
 from lcd.scans import open_scan, parse_frames, plan_submaps
 from lcd.track import Tracker, near, pose_gap
 from lcd.vlad import vlad
@@ -43,6 +44,10 @@ confs = {
         "method": "auto",
         "threshold": (0.10, 5.0),  # m, deg: a frame "within"
         "jump_m": 0.2,
+        "depth": False,  # each frame carries its depth: tracked by colored ICP against the submaps' clouds
+        "clouds_only": False,  # the submaps are bare clouds (no keyframes, no features), as POST /submaps with a cloud stores them
+        "retrieval": "cloud",  # the service's localize_retrieval (frames with depth)
+        "enough_fitness": 0.8,  # the service's localize_enough_fitness
         "tracker": {},  # overrides of lcd.track.confs["default"]
     },
 }
@@ -124,6 +129,11 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
     maps, info, vlads, centers = build_maps(s, enc, plans, conf, seed, quiet)
     t_map = time.perf_counter() - t
     ids, database = list(maps), np.stack(vlads)
+    if conf["clouds_only"]:  # what POST /submaps stores for a cloud: no features, no keyframe cameras (the box decides what is near)
+        for sid, data in maps.items():
+            data.features = None
+        for x in info:
+            x.pop("cameras", None)
     records = {x["id"]: x for x in info}
 
     def search(descriptors: np.ndarray, k: int) -> list[dict]:
@@ -133,19 +143,22 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
     options = {"method": conf["method"], "max_keypoints": conf["query_keypoints"], "patch_size": conf["patch_size"], "scales": conf["scales"],
                "ratio": conf["ratio"], "feature_ratio": conf["feature_ratio"], "reprojection_px": conf["reprojection_px"],
                "iterations": conf["iterations"], "min_inliers": conf["min_inliers"], "enough_inliers": conf["enough_inliers"],
-               "sift_scale": conf["sift_scale"], "seed": seed}  # fmt: skip
+               "sift_scale": conf["sift_scale"], "seed": seed, "enough_fitness": conf["enough_fitness"], "map_cache": MapCache(1 << 30)}  # fmt: skip
 
-    def reloc(encode, image, intrinsics):
+    def reloc(encode, image, intrinsics, depth=None):
         return relocalize(encode, enc.spec, image, intrinsics, search, maps.__getitem__, conf["candidates"], grid_step=conf["grid_step"],
-                          search_patch=conf["search_patch"], **options)  # fmt: skip
+                          search_patch=conf["search_patch"], depth=depth, retrieval=conf["retrieval"], **options)  # fmt: skip
 
-    tracker = Tracker(s.intrinsics, reloc, maps.__getitem__, lambda sid, T: near(records, T, tracker.conf["near_m"]), conf["tracker"])
+    tracker = Tracker(s.intrinsics, reloc, maps.__getitem__, lambda sid, T: near(records, T, tracker.conf["near_m"]), conf["tracker"],
+                      map_cache=options["map_cache"])  # fmt: skip
     rows, gt = [], {}
     t = time.perf_counter()
     for n, i in enumerate(tracked):
         gt[i] = s.poses[i]
-        r = tracker.step(s.color(i), encode=enc, index=i - tracked[0])
-        rows.append({"frame": i, "state": r.state, "pose": r.pose, "num_inliers": r.num_inliers, "reason": r.reason, "submap": r.submap_id, "ms": r.ms})
+        color, depth = s.color(i), s.depth(i) if conf["depth"] else None  # read before the clock: a camera hands frames over decoded
+        r = tracker.step(color, encode=enc, index=i - tracked[0], depth=depth)
+        rows.append({"frame": i, "state": r.state, "pose": r.pose, "num_inliers": r.num_inliers, "reason": r.reason, "submap": r.submap_id, "ms": r.ms,
+                     "fitness": r.fitness})  # fmt: skip
         if not quiet:
             print(f"frame {i} ({n + 1}/{len(tracked)}): {r.state}, {r.num_inliers} inliers, {r.ms:.0f} ms", file=sys.stderr, flush=True)
     t_track = time.perf_counter() - t
@@ -166,7 +179,8 @@ def table(result: dict) -> str:
 
 
 def main(args) -> None:
-    conf = {"exclude": args.exclude, "method": args.method, "candidates": args.candidates}
+    conf = {"exclude": args.exclude, "method": args.method, "candidates": args.candidates, "depth": bool(getattr(args, "depth", False)),
+            "clouds_only": bool(getattr(args, "clouds_only", False))}  # fmt: skip
     if args.submap_voxel is not None:
         conf["voxel_size"] = args.submap_voxel
     result = evaluate_tracking(args.scan, args.model, args.frames, conf=conf, seed=args.seed, quiet=args.quiet)

@@ -181,6 +181,7 @@ def depth_input(depth: Any, height: int, width: int, depth_scale: float | None =
     """Depth as a request sends it: an array (float metres, or uint16 raw units / ``depth_scale``) or 16-bit PNG
     bytes (raw units); ``depth_scale`` defaults to :data:`lcd.DEPTH_SCALE`. Returns (height, width) float32 metres."""
     scale = DEPTH_SCALE if depth_scale is None else depth_scale
+    depth_metres(np.zeros(0, np.uint16), scale)  # a depth_scale that is not a number > 0 is refused whatever the depth's type
     if isinstance(depth, ENCODED):
         depth = decode_depth_png(bytes(depth), scale, "depth", max_pixels)
     depth = checks.array(depth, "depth", dtype=None)

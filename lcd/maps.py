@@ -33,6 +33,7 @@ from lcd.bundle import ModelSpec
 from lcd.errors import InvalidInput
 from lcd.describe import Encode, describe_map
 from lcd.geometry import Intrinsics, backproject, backproject_pixels, transform
+from lcd.patches import voxel_mean
 
 FEATURE_KINDS = ("sift",)
 
@@ -217,6 +218,27 @@ def build_submap(
     axes = map_axes(keyframes, spec.point_axes)
     descriptors, keypoints = describe_map(encode, spec, cloud, voxel_size, max_keypoints, axes=axes, seed=seed, max_patch_points=max_patch_points)
     return Submap(cloud, descriptors, keypoints, axes, lift_features(keyframes, conf) if features else None, nominal_depth(keyframes, conf))
+
+
+def stored_fields(cloud: np.ndarray, keyframes: list[Keyframe] | None = None, nominal: float | None = None, axes: np.ndarray | None = None,
+                  cloud_voxel: float = 0.01) -> tuple[dict, np.ndarray | None]:
+    """What a store keeps of a submap beside its descriptors, from its (M, 6) world cloud: the record's fields
+    (``keyframes`` count and ``cameras`` [x, y, z, dx, dy, dz] of each, where it looked from, for a tracking session's
+    local map; ``nominal_depth``; ``axes`` its patches were cut in; ``bounds`` its box) and the cloud an RGB-D query
+    registers to (:mod:`lcd.rgbd`), thinned to ``cloud_voxel`` metres (0: none, None returned)."""
+    extra: dict = {}
+    if keyframes is not None:
+        extra["keyframes"] = len(keyframes)
+        extra["cameras"] = [np.round(np.r_[kf.pose[:3, 3], kf.pose[:3, 2]].astype(np.float64), 3).tolist() for kf in keyframes]
+    if nominal is not None:
+        extra["nominal_depth"] = round(float(nominal), 4)
+    if axes is not None:
+        extra["axes"] = np.asarray(axes).tolist()
+    xyz = np.asarray(cloud)[:, :3]
+    if len(xyz):
+        extra["bounds"] = [np.round(xyz.min(0).astype(np.float64), 3).tolist(), np.round(xyz.max(0).astype(np.float64), 3).tolist()]
+    registration = voxel_mean(cloud, cloud_voxel).astype(np.float32) if cloud_voxel > 0 and len(xyz) else None
+    return extra, registration
 
 
 def nominal_depth(keyframes: list[Keyframe], conf: dict | None = None) -> float | None:

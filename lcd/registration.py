@@ -455,7 +455,8 @@ def ransac(
         if counts[k] > best[0] or (counts[k] == best[0] and rmse[k] < best[1]):
             best = (int(counts[k]), float(rmse[k]), (R[k], t[k]))
             w = best[0] / N
-            needed = drawn if w >= 1 else int(np.ceil(np.log(1 - confidence) / np.log(max(1 - w**3, 1e-300))))
+            miss = np.log1p(-(w**3)) if w < 1 else -np.inf  # log(1 - w^3): 0 when w^3 is below float precision
+            needed = drawn if w >= 1 else (max_iterations if miss == 0 else int(min(np.ceil(np.log(1 - confidence) / miss), max_iterations)))
     if best[2] is None:
         return RansacResult(np.eye(4), np.zeros(N, bool), drawn, valid_total)
     T = np.eye(4)

@@ -9,11 +9,19 @@ Hierarchical localization (the design of hloc, Sarlin et al. 2019) over a store 
    photo's SIFT keypoints and descriptors are matched to the candidate's lifted keyframe
    features (:class:`lcd.maps.LiftedFeatures`; mutual nearest neighbours with Lowe's
    ``feature_ratio``); with ``"lcd"`` its LCD 2D descriptors are matched to the candidate's
-   LCD 3D descriptors (the image-less case: LiDAR scans, meshes, fused clouds); ``"auto"``
-   takes features where the candidate has them and LCD elsewhere. Then PnP + RANSAC
-   (:func:`lcd.localize.estimate_pose`);
-3. the answer is the candidate pose with the most inliers; every candidate's outcome is
-   reported, so a client can see why a photo failed.
+   LCD 3D descriptors (the image-less case: LiDAR scans, meshes, fused clouds). Then PnP +
+   RANSAC (:func:`lcd.localize.estimate_pose`). With ``"registration"`` (a query with depth)
+   the frame's own depth cloud is registered to the candidate's stored cloud: LCD 3D and
+   FPFH hypotheses, then colored ICP, verified (fitness, inlier RMSE, free space, colour; :mod:`lcd.rgbd`).
+   ``"auto"`` takes features where the candidate has them; elsewhere registration when the
+   query has depth and the candidate a cloud, else LCD;
+3. the answer is the best candidate: a success before a failure, PnP poses (by inliers)
+   before registrations (by fitness); every candidate's outcome is reported, so a client
+   can see why a photo failed.
+
+A query with depth can also be retrieved by its cloud (``retrieval="cloud"``: the VLAD of its
+LCD 3D descriptors, the same domain as the submaps') or by both (``"fused"``: reciprocal-rank
+fusion of the two rankings).
 
 The query's SIFT and LCD descriptors are computed once, for all candidates. The service
 (``POST /localize``) and ``lcd eval localization`` run these functions; only where the
@@ -34,8 +42,12 @@ from lcd.geometry import Intrinsics
 from lcd.localize import ImageLocalization, detect_keypoints, localize, sift_features
 from lcd.maps import LiftedFeatures
 from lcd.patches import footprint_px
+from lcd.rgbd import MapCache, MapCloud, Registration, RGBDQuery, prepare_map, register
+from lcd.rgbd import confs as rgbd_confs
 
-METHODS = ("auto", "features", "lcd")
+METHODS = ("auto", "features", "lcd", "registration")
+RETRIEVALS = ("image", "cloud", "fused")
+RRF_K = 10  # reciprocal-rank fusion: score 1 / (RRF_K + rank) summed over the two rankings
 DEFAULT_PATCH_PX = 64  # the LCD footprint of a query without depth against a map of unknown depth
 # A query without depth is described at these multiples of its footprint, all matched at once (mutual nearest
 # neighbours pick the scale per map point): the real depth of a keypoint is not the map's nominal one.
@@ -52,6 +64,14 @@ class MapData:
     xyz: np.ndarray
     features: LiftedFeatures | None = None
     nominal_depth: float | None = None  # metres (keyframe submaps): the LCD footprint of a query without depth
+    cloud: np.ndarray | None = field(default=None, repr=False)  # (N, 6) world cloud for registration (None: not stored)
+    prepared: MapCloud | None = field(default=None, repr=False)  # its registration side, when a cache holds it
+
+    def registration(self, conf: dict | None = None, cache: MapCache | None = None) -> MapCloud | None:
+        """The :class:`lcd.rgbd.MapCloud` of the stored cloud, prepared on first use or taken from ``cache`` (None without a cloud)."""
+        if self.prepared is None and self.cloud is not None and len(self.cloud):
+            self.prepared = cache.prepare(self.cloud, conf) if cache is not None else prepare_map(self.cloud, conf)
+        return self.prepared
 
 
 @dataclass
@@ -67,20 +87,27 @@ class Candidate:
     num_matches: int
     num_inliers: int
     pose: np.ndarray | None = field(default=None, repr=False)
+    fitness: float | None = None  # registration: ICP fitness and inlier RMSE (metres) of the best hypothesis
+    inlier_rmse: float | None = None
 
     def as_dict(self) -> dict:
         return {"submap_id": self.submap_id, "score": self.score, "method": self.method, "success": self.success, "reason": self.reason,
-                "num_matches": self.num_matches, "num_inliers": self.num_inliers}  # fmt: skip
+                "num_matches": self.num_matches, "num_inliers": self.num_inliers, "fitness": self.fitness, "inlier_rmse": self.inlier_rmse}  # fmt: skip
 
 
 @dataclass
 class MapLocalization(ImageLocalization):
     """:class:`lcd.localize.ImageLocalization` of the chosen candidate, plus ``submap_id`` and ``method`` (that
-    candidate's, None when no candidate could be tried) and every candidate's outcome, best first by inliers."""
+    candidate's, None when no candidate could be tried) and every candidate's outcome, best first. A registration
+    also gives its ``fitness``, ``inlier_rmse`` and the ``thresholds`` it was judged by ({min_fitness, max_rmse,
+    max_free_space, min_colour_correlation})."""
 
     submap_id: str | None = None
     method: str | None = None
     candidates: list[Candidate] = field(default_factory=list)
+    fitness: float | None = None
+    inlier_rmse: float | None = None
+    thresholds: dict | None = None
 
 
 def retrieve(encode: Encode, spec: ModelSpec, image: np.ndarray, search: Callable[[np.ndarray, int], list[dict]], k: int,
@@ -103,6 +130,19 @@ class _Query:
         self.scales = tuple(scales)
         self._sift: tuple[np.ndarray, np.ndarray] | None = None
         self._lcd: dict[int | None, tuple[np.ndarray, np.ndarray]] = {}
+        self._rgbd: RGBDQuery | None = None
+        self.registration: dict | None = None
+        self.cache: MapCache | None = None
+        self.seed = 0
+
+    @property
+    def rgbd(self) -> RGBDQuery:
+        """The depth frame's registration side (:class:`lcd.rgbd.RGBDQuery`); InvalidInput without usable depth."""
+        if self._rgbd is None:
+            if self.depth is None:
+                raise checks.InvalidInput("method registration needs the query's depth (with its intrinsics)")
+            self._rgbd = RGBDQuery(self.encode, self.spec, self.image, self.depth, self.intrinsics, self.registration, self.seed)
+        return self._rgbd
 
     @property
     def sift(self) -> tuple[np.ndarray, np.ndarray]:
@@ -205,10 +245,49 @@ def lcd_query(encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: In
     return uv[valid], desc[valid]
 
 
-def _method_for(method: str, data: MapData) -> str:
+def _method_for(method: str, data: MapData, has_depth: bool) -> str:
     if method == "auto":
-        return "features" if data.features is not None and len(data.features) else "lcd"
+        if data.features is not None and len(data.features):
+            return "features"
+        return "registration" if has_depth and data.cloud is not None and len(data.cloud) else "lcd"
     return method
+
+
+def _rank(outcomes: list[tuple[Candidate, ImageLocalization | None]]) -> list[int]:
+    """Best first: a success before a failure, PnP poses (more inliers first) before registrations (higher fitness
+    first); ties keep retrieval order."""
+    def key(i):
+        c = outcomes[i][0]
+        reg = c.method == "registration"
+        return (not c.success, reg, -(c.fitness or 0.0) if reg else -c.num_inliers, i)
+
+    return sorted(range(len(outcomes)), key=key)
+
+
+def _enough(c: Candidate, enough_inliers: int | None, enough_fitness: float | None) -> str | None:
+    if not c.success:
+        return None
+    if c.method == "registration":
+        if enough_fitness is not None and c.fitness is not None and c.fitness >= enough_fitness:
+            return f"a registration with fitness {c.fitness:.3f} >= enough_fitness {enough_fitness}"
+    elif enough_inliers is not None and c.num_inliers >= enough_inliers:
+        return f"a pose with {c.num_inliers} >= enough_inliers {enough_inliers} inliers"
+    return None
+
+
+def _registered(query: "_Query", submap_id: str, score: float | None, data: MapData) -> tuple[Candidate, ImageLocalization | None]:
+    """One candidate by registration of the query's depth cloud to the submap's stored cloud."""
+    prepared = data.registration(query.registration, query.cache)
+    if prepared is None:
+        why = "the submap stores no cloud to register to (stored before registration existed: add it again)"
+        return Candidate(submap_id, score, "registration", False, why, 0, 0), None
+    reg: Registration = register(query.rgbd, data.descriptors, data.xyz, prepared, query.seed)
+    pose = np.asarray(reg.pose, np.float64) if reg.success else None
+    cand = Candidate(submap_id, score, "registration", reg.success, reg.reason, reg.num_matches, reg.num_inliers, pose, round(reg.fitness, 4),
+                     None if reg.inlier_rmse is None else round(reg.inlier_rmse, 5))  # fmt: skip
+    loc = ImageLocalization(reg.success, reg.reason, pose, int(len(query.rgbd.lcd[0])), int(len(data.descriptors)), reg.num_matches, reg.num_inliers,
+                            np.zeros((0, 2), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, bool))  # fmt: skip
+    return cand, loc
 
 
 def localize_in_map(
@@ -217,7 +296,8 @@ def localize_in_map(
     depth: np.ndarray | None = None, ratio: float | None = None, feature_ratio: float | None = 0.9, reprojection_px: float = 8.0,
     iterations: int = 2000, min_inliers: int = 12, seed: int = 0, check: Callable[[str], None] | None = None,
     fallback_patch_px: int = DEFAULT_PATCH_PX, scales: tuple[float, ...] = DEFAULT_SCALES, enough_inliers: int | None = None,
-    sift_scale: float = 1.0,
+    sift_scale: float = 1.0, registration: dict | None = None, enough_fitness: float | None = None, rgbd: RGBDQuery | None = None,
+    map_cache: MapCache | None = None,
 ) -> MapLocalization:  # fmt: skip
     """The pose of a photo against each candidate submap; the one with the most inliers wins.
 
@@ -229,7 +309,11 @@ def localize_in_map(
     ratio: Lowe's ratio of LCD matches (None: mutual nearest neighbours only);
     feature_ratio: that of feature matches; enough_inliers: a candidate whose pose has this many inliers ends the
     search (the later candidates are listed as not tried; None: every candidate is tried); sift_scale: the query's SIFT
-    runs on the photo resized by this (:func:`lcd.localize.sift_features`); check(what): called before each candidate (default:
+    runs on the photo resized by this (:func:`lcd.localize.sift_features`); registration: overrides of
+    :data:`lcd.rgbd.confs` for method "registration" (depth needed), whose verified fitness of ``enough_fitness`` or more
+    ends the search; rgbd: the query's :class:`lcd.rgbd.RGBDQuery` when the caller has made it (cloud retrieval);
+    map_cache: where prepared submap clouds are kept between queries (:class:`lcd.rgbd.MapCache`);
+    check(what): called before each candidate (default:
     ``encode.check`` when it has one: the service's deadline and cancellation). A photo that no candidate localizes is
     ``success=False`` with every candidate's reason, not an error.
     """
@@ -237,17 +321,24 @@ def localize_in_map(
         raise checks.InvalidInput(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     check = check if check is not None else getattr(encode, "check", None)  # the service's encode bridge has one
     query = _Query(encode, spec, image, intrinsics, max_keypoints, patch_size, depth, fallback_patch_px, check_scales(scales), sift_scale)
+    query.registration, query.seed, query._rgbd, query.cache = registration, int(seed), rgbd, map_cache
+    if method == "registration":
+        query.rgbd  # noqa: B018 -- a query without usable depth is refused before any candidate
     pnp = {"reprojection_px": reprojection_px, "iterations": iterations, "min_inliers": min_inliers, "seed": seed}
     outcomes: list[tuple[Candidate, ImageLocalization | None]] = []
     for n, (submap_id, score) in enumerate(candidates):
-        if enough_inliers is not None and outcomes and outcomes[-1][0].success and outcomes[-1][0].num_inliers >= enough_inliers:
-            why = f"not tried: submap {outcomes[-1][0].submap_id!r} gave a pose with {outcomes[-1][0].num_inliers} >= enough_inliers {enough_inliers} inliers"
+        enough = _enough(outcomes[-1][0], enough_inliers, enough_fitness) if outcomes else None
+        if enough is not None:
+            why = f"not tried: submap {outcomes[-1][0].submap_id!r} gave {enough}"
             outcomes += [(Candidate(sid, sc, method, False, why, 0, 0), None) for sid, sc in candidates[n:]]
             break
         if check is not None:
             check(f"before localizing in submap {submap_id!r}")
         data = load(submap_id)
-        used = _method_for(method, data)
+        used = _method_for(method, data, depth is not None)
+        if used == "registration":
+            outcomes.append(_registered(query, submap_id, score, data))
+            continue
         if used == "features" and (data.features is None or not len(data.features)):
             why = "the submap has no keyframe features (it was added as a cloud): use method lcd or auto"
             outcomes.append((Candidate(submap_id, score, used, False, why, 0, 0), None))
@@ -260,8 +351,7 @@ def localize_in_map(
             desc3d, xyz, r = data.descriptors, data.xyz, ratio
         loc = _pose(uv, desc2d, desc3d, xyz, intrinsics, r, used, pnp)
         outcomes.append((Candidate(submap_id, score, used, loc.success, loc.reason, loc.num_matches, loc.num_inliers, loc.pose), loc))
-    # best first: a success before any failure, then by inliers; ties keep retrieval order
-    order = sorted(range(len(outcomes)), key=lambda i: (not outcomes[i][0].success, -outcomes[i][0].num_inliers, i))
+    order = _rank(outcomes)
     ranked = [outcomes[i][0] for i in order]
     tried = [outcomes[i] for i in order if outcomes[i][1] is not None]
     if not tried:
@@ -273,7 +363,12 @@ def localize_in_map(
     reason = loc.reason
     if not best.success and len(ranked) > 1:
         reason = "no candidate submap gave a pose: " + "; ".join(f"{c.submap_id} ({c.method}): {c.reason}" for c in ranked)
-    return MapLocalization(**{**vars(loc), "reason": reason}, submap_id=best.submap_id, method=best.method, candidates=ranked)
+    reg = {}
+    if best.method == "registration":
+        c = {**rgbd_confs["default"], **(registration or {})}
+        reg = {"fitness": best.fitness, "inlier_rmse": best.inlier_rmse,
+               "thresholds": {k: c[k] for k in ("min_fitness", "max_rmse", "max_free_space", "min_colour_correlation")}}
+    return MapLocalization(**{**vars(loc), "reason": reason}, submap_id=best.submap_id, method=best.method, candidates=ranked, **reg)
 
 
 def _pose(uv, desc2d, desc3d, xyz, intrinsics, ratio, used: str, pnp: dict) -> ImageLocalization:
@@ -297,13 +392,40 @@ def _pose(uv, desc2d, desc3d, xyz, intrinsics, ratio, used: str, pnp: dict) -> I
 
 def relocalize(
     encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, search: Callable[[np.ndarray, int], list[dict]],
-    load: Callable[[str], MapData], k: int, *, grid_step: int = 32, search_patch: int = 64, **kwargs,
+    load: Callable[[str], MapData], k: int, *, grid_step: int = 32, search_patch: int = 64, retrieval: str = "image", **kwargs,
 ) -> MapLocalization:  # fmt: skip
-    """Where was this photo taken: the ``k`` submaps most like it (:func:`retrieve`), then a pose in each
-    (:func:`localize_in_map`, ``kwargs`` are its options). The service's ``POST /localize`` without a map, a
-    tracking session's relocalization, and ``lcd eval`` run it."""
+    """Where was this photo taken: the ``k`` submaps most like it (:func:`retrieve`, or with depth and ``retrieval``
+    "cloud" / "fused" :func:`retrieve_rgbd`), then a pose in each (:func:`localize_in_map`, ``kwargs`` are its options).
+    The service's ``POST /localize`` without a map, a tracking session's relocalization, and ``lcd eval`` run it."""
     check = getattr(encode, "check", None)
     if check is not None:
         check("before retrieval")
-    candidates = retrieve(encode, spec, image, search, k, grid_step, search_patch)
+    if retrieval not in RETRIEVALS:
+        raise checks.InvalidInput(f"retrieval must be one of {', '.join(RETRIEVALS)}, got {retrieval!r}")
+    if retrieval == "image" or kwargs.get("depth") is None:
+        candidates = retrieve(encode, spec, image, search, k, grid_step, search_patch)
+    else:
+        rgbd = RGBDQuery(encode, spec, image, kwargs["depth"], intrinsics, kwargs.get("registration"), kwargs.get("seed", 0))
+        kwargs["rgbd"] = rgbd
+        candidates = retrieve_rgbd(encode, spec, image, rgbd, search, k, retrieval, grid_step, search_patch)
     return localize_in_map(encode, spec, image, intrinsics, candidates, load, **kwargs)
+
+
+def fuse_rankings(rankings: list[list[tuple[str, float]]], k: int) -> list[tuple[str, float]]:
+    """Reciprocal-rank fusion (Cormack et al. 2009): each id scores sum 1 / (RRF_K + rank) over the rankings; the top k."""
+    scores: dict[str, float] = {}
+    for ranking in rankings:
+        for rank, (sid, _) in enumerate(ranking):
+            scores[sid] = scores.get(sid, 0.0) + 1.0 / (RRF_K + rank + 1)
+    return sorted(scores.items(), key=lambda x: -x[1])[:k]
+
+
+def retrieve_rgbd(encode: Encode, spec: ModelSpec, image: np.ndarray, rgbd: RGBDQuery, search: Callable[[np.ndarray, int], list[dict]], k: int,
+                  retrieval: str = "fused", grid_step: int = 32, patch_size: int = 64) -> list[tuple[str, float]]:  # fmt: skip
+    """Candidates of a depth query: by the VLAD of its cloud's LCD 3D descriptors ("cloud"), or that ranking and the
+    image's (:func:`retrieve`) fused (:func:`fuse_rankings`; "fused"). Returns ``[(submap_id, score)]``, best first."""
+    _, desc = rgbd.lcd
+    by_cloud = [(str(h["id"]), float(h["score"])) for h in search(desc, k)] if len(desc) else []
+    if retrieval == "cloud":
+        return by_cloud
+    return fuse_rankings([retrieve(encode, spec, image, search, k, grid_step, patch_size), by_cloud], k)

@@ -36,6 +36,15 @@ Submaps without lifted features (bare clouds) have no window-matching step: thei
 tracked by optical flow from the LCD inliers of the last relocalization, and relocalized when
 that fails.
 
+**A frame with depth** (registered to the colour camera), where the local map's submaps store
+their clouds, is tracked frame to model instead: its depth cloud (every ``depth_stride``-th
+pixel) is aligned by colored ICP (:mod:`lcd.icp`, at the ``track_scales`` of the submaps' prepared
+clouds) starting from the motion prior; the pose is kept when
+ICP's fitness reaches ``icp_min_fitness``, its inlier RMSE stays within ``icp_max_rmse`` and it
+does not jump from the prior. Otherwise the frame is relocalized, with its depth: registration
+against the retrieved submaps (:mod:`lcd.rgbd`), whose pose far from a prior needs
+``strong_fitness``.
+
 Conventions of :mod:`lcd.geometry`: pixels (u, v), OpenCV camera axes, poses camera-to-world.
 Numpy, SciPy and OpenCV only; the service and ``lcd eval tracking`` run the same class.
 """
@@ -50,10 +59,11 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from lcd import checks
+from lcd import checks, icp
 from lcd.geometry import Intrinsics, project, rigid_inverse, transform
 from lcd.localize import estimate_pose, pose_error, sift_features
 from lcd.relocalize import MapData, MapLocalization
+from lcd.rgbd import MapCache, check_depth, depth_cloud
 
 STATES = ("relocalized", "tracking", "lost")
 
@@ -85,6 +95,15 @@ confs = {
         "map_voxel": 0.01,  # m; one local-map point per voxel (overlapping submaps share their frames)
         "min_depth": 0.05,  # m; map points nearer the camera are not projected
         "near_m": 3.0,  # submaps whose box lies farther than this from the camera are not part of its local map
+        # frames with depth: colored ICP against the local map's clouds (frame to model)
+        "depth_stride": 4,  # every 4th depth row and column of the frame (a 640x480 frame: ~19k points before thinning)
+        "track_scales": (1, 2),  # which scales of a prepared submap cloud (lcd.icp confs: 4, 2, 1 cm) ICP runs at
+        "icp_iterations": (8, 4),  # at most, per scale; a step that changes fitness and RMSE by < 1e-4 ends it
+        "icp_max_source": 1000,  # frame points a step pairs up (a seeded subset): SUN3D frames 29 ms, as accurate as 1500 at 42 ms
+        "icp_relative_change": 1e-4,
+        "icp_min_fitness": 0.5,  # a tracked pose needs this share of the frame's cloud within 1.5 voxels of the map ...
+        "icp_max_rmse": 0.01,  # ... and at most this inlier RMSE (m)
+        "strong_fitness": 0.8,  # a relocalization by registration far from the prior needs this fitness
     },
 }
 
@@ -109,11 +128,12 @@ class TrackResult:
     tracked: int = 0
     matched: int = 0
     ms: float = 0.0
+    fitness: float | None = None  # a frame with depth: ICP's (tracked) or the registration's (relocalized) fitness
 
     def as_dict(self) -> dict:
         return {"index": self.index, "state": self.state, "pose": None if self.pose is None else self.pose.tolist(),
                 "num_inliers": self.num_inliers, "num_matches": self.num_matches, "reason": self.reason, "submap_id": self.submap_id,
-                "tracked": self.tracked, "matched": self.matched, "ms": round(self.ms, 3)}  # fmt: skip
+                "tracked": self.tracked, "matched": self.matched, "ms": round(self.ms, 3), "fitness": self.fitness}  # fmt: skip
 
 
 @dataclass
@@ -238,15 +258,18 @@ class Tracker:
     Args:
         intrinsics: the camera's (None: every frame brings its own to :meth:`step`).
         relocalize: ``(encode, image, intrinsics) -> MapLocalization``: retrieval and a pose (the service binds its
-            store and settings; :func:`lcd.relocalize.relocalize`).
-        load: submap id -> :class:`~lcd.relocalize.MapData` (its lifted features make the local map).
+            store and settings; :func:`lcd.relocalize.relocalize`); for a frame with depth it is called with
+            ``depth=`` (H, W) metres too.
+        load: submap id -> :class:`~lcd.relocalize.MapData` (its lifted features make the local map; its cloud, when
+            stored, the map frames with depth are tracked against).
         nearby: ``(submap_id, T_wc (4, 4)) -> ids`` of the submaps of the same map that see what a camera there sees,
             best first (:func:`near`; None: the relocalized submap alone).
         conf: overrides of ``confs["default"]``.
+        map_cache: where the submaps' prepared clouds are kept (:class:`lcd.rgbd.MapCache`; None: a cache of its own).
     """
 
     def __init__(self, intrinsics: Intrinsics | None, relocalize: Relocalize, load: Callable[[str], MapData], nearby: Nearby | None = None,
-                 conf: dict | None = None):  # fmt: skip
+                 conf: dict | None = None, map_cache: MapCache | None = None):  # fmt: skip
         unknown = set(conf or {}) - set(confs["default"])
         if unknown:
             raise ValueError(f"unknown tracking settings {sorted(unknown)}; known: {sorted(confs['default'])}")
@@ -264,6 +287,9 @@ class Tracker:
         self._poses: list[tuple[int, float | None, np.ndarray]] = []  # the last two (index, timestamp, pose)
         self._since_refresh = 0
         self._why: str | None = None  # why tracking failed in this frame (said when relocalization fails too)
+        self.map_cache = map_cache if map_cache is not None else MapCache(256 << 20)
+        self._cloud_ids: tuple[str, ...] | None = None  # the local map's submaps whose clouds make _cloud_targets
+        self._cloud_targets: list[icp.Target] | None = None
 
     # -- the motion prior ---------------------------------------------------------------
     def prior(self, index: int, timestamp: float | None) -> np.ndarray | None:
@@ -288,11 +314,12 @@ class Tracker:
 
     # -- one frame ----------------------------------------------------------------------
     def step(self, image: np.ndarray, timestamp: float | None = None, encode: Any = None, intrinsics: Intrinsics | None = None,
-             index: int | None = None) -> TrackResult:  # fmt: skip
+             index: int | None = None, depth: np.ndarray | None = None) -> TrackResult:  # fmt: skip
         """Track one frame: image (H, W, 3) uint8 RGB at ``timestamp`` seconds (optional); ``encode`` is passed to
         ``relocalize``; ``index`` is the frame's place in the stream (default: the last one + 1; frames dropped
-        before this one make a gap). Returns a :class:`TrackResult`; a frame that cannot be tracked is state
-        ``lost``, not an error. Raises InvalidInput on a malformed image or intrinsics that do not fit it."""
+        before this one make a gap); ``depth`` (H, W) metres registered to the image, optional. Returns a
+        :class:`TrackResult`; a frame that cannot be tracked is state ``lost``, not an error. Raises InvalidInput on a
+        malformed image or depth, or intrinsics that do not fit the image."""
         t_start = time.perf_counter()
         image = checks.image(image)
         intr = intrinsics or self.intrinsics
@@ -301,6 +328,8 @@ class Tracker:
             raise checks.InvalidInput("the frame needs intrinsics (the tracker was made without any)")
         if (intr.width, intr.height) != (w, h):
             raise checks.InvalidInput(f"the intrinsics are for a {intr.width}x{intr.height} image, the frame is {w}x{h}")
+        if depth is not None:
+            depth = check_depth(checks.array(depth, "depth", (h, w), dtype=None, finite=False))
         index = self.index + 1 if index is None else int(index)
         if index <= self.index:
             raise checks.InvalidInput(f"frame index {index} is not after the last one, {self.index}")
@@ -310,10 +339,13 @@ class Tracker:
             self._lose()
         prior = self.prior(index, timestamp)
         result = None
-        if prior is not None and self._gray is not None and self.state != "lost":
-            result = self._track(image, gray, intr, prior, index)
+        if prior is not None and self.state != "lost":
+            if depth is not None and self._clouds(prior):
+                result = self._track_depth(image, depth, intr, prior, index)
+            elif self._gray is not None:
+                result = self._track(image, gray, intr, prior, index)
         if result is None:
-            result = self._relocalize(encode, image, gray, intr, prior, index)
+            result = self._relocalize(encode, image, gray, intr, prior, index, depth)
         if result.pose is not None:
             self._poses = (self._poses + [(index, timestamp, result.pose)])[-2:]
             if result.state == "relocalized":
@@ -351,21 +383,62 @@ class Tracker:
         self._keep(uv, xyz, ids, est.inliers)
         return TrackResult(index, "tracking", est.T_wc, est.num_inliers, len(uv), "ok", tracked=tracked, matched=matched)
 
-    def _relocalize(self, encode, image, gray, intr: Intrinsics, prior: np.ndarray | None, index: int) -> TrackResult:
+    def _track_depth(self, image, depth, intr: Intrinsics, prior: np.ndarray, index: int) -> TrackResult | None:
+        """A pose by colored ICP of the frame's depth cloud against the local map's clouds from the prior; None when
+        the frame must be relocalized."""
+        c = self.conf
+        try:
+            cloud = depth_cloud(image, depth, intr, {"depth_stride": c["depth_stride"]})
+        except checks.InvalidInput as exc:
+            self._why = str(exc)
+            return None
+        r = icp.icp(cloud, self._cloud_targets, prior, {"iterations": c["icp_iterations"], "max_source": c["icp_max_source"],
+                                                        "relative_change": c["icp_relative_change"]})  # fmt: skip
+        dt, dr = pose_gap(r.transform, prior)
+        if r.fitness < c["icp_min_fitness"] or not r.inlier_rmse <= c["icp_max_rmse"]:
+            self._why = f"ICP fitness {r.fitness:.3f} (min {c['icp_min_fitness']}), inlier RMSE {r.inlier_rmse:.4f} m (max {c['icp_max_rmse']})"
+            return None
+        if dt > c["max_jump_m"] or dr > c["max_jump_deg"]:
+            self._why = f"ICP moved {dt:.2f} m / {dr:.1f} deg from the motion prior"
+            return None
+        self._keep(np.zeros((0, 2), np.float32), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, bool))  # 2D tracks are stale now
+        return TrackResult(index, "tracking", r.transform, r.correspondences, int(min(len(cloud), c["icp_max_source"])), "ok", fitness=round(r.fitness, 4))
+
+    def _clouds(self, T_wc: np.ndarray) -> bool:
+        """Whether the local map near ``T_wc`` has clouds to track against (assembling it, and its ICP targets, as needed)."""
+        self._update_map(T_wc)
+        if self.local is None:
+            return False
+        ids = tuple(self.local.ids)
+        if ids != self._cloud_ids:
+            prepared = []
+            for sid in ids:
+                cloud = self.load(sid).cloud
+                if cloud is not None and len(cloud):
+                    prepared.append(self.map_cache.prepare(cloud))
+            scales = self.conf["track_scales"]
+            self._cloud_targets = [icp.concat_targets([p.targets[k] for p in prepared]) for k in scales] if prepared else None
+            self._cloud_ids = ids
+        return self._cloud_targets is not None
+
+    def _relocalize(self, encode, image, gray, intr: Intrinsics, prior: np.ndarray | None, index: int, depth: np.ndarray | None = None) -> TrackResult:
         why_track = self._why
         self._why = None
-        loc = self.relocalize_fn(encode, image, intr)
+        loc = self.relocalize_fn(encode, image, intr) if depth is None else self.relocalize_fn(encode, image, intr, depth=depth)
         if not loc.success or loc.pose is None:
             self._lose()
             reason = loc.reason if why_track is None else f"tracking: {why_track}; relocalization: {loc.reason}"
-            return TrackResult(index, "lost", None, int(loc.num_inliers), int(loc.num_matches), reason)
+            return TrackResult(index, "lost", None, int(loc.num_inliers), int(loc.num_matches), reason, fitness=getattr(loc, "fitness", None))
+        registered = getattr(loc, "method", None) == "registration"
         if prior is not None:
             dt, dr = pose_gap(loc.pose, prior)
-            if (dt > self.conf["max_jump_m"] or dr > self.conf["max_jump_deg"]) and loc.num_inliers < self.conf["strong_inliers"]:
+            strong = (loc.fitness or 0.0) >= self.conf["strong_fitness"] if registered else loc.num_inliers >= self.conf["strong_inliers"]
+            if (dt > self.conf["max_jump_m"] or dr > self.conf["max_jump_deg"]) and not strong:
                 self._lose()
+                support = (f"fitness {loc.fitness} (< strong_fitness {self.conf['strong_fitness']})" if registered
+                           else f"only {loc.num_inliers} inliers (< strong_inliers {self.conf['strong_inliers']})")  # fmt: skip
                 return TrackResult(index, "lost", None, int(loc.num_inliers), int(loc.num_matches),
-                                   f"relocalized {dt:.2f} m / {dr:.1f} deg from the motion prior with only {loc.num_inliers} inliers "
-                                   f"(< strong_inliers {self.conf['strong_inliers']})")  # fmt: skip
+                                   f"relocalized {dt:.2f} m / {dr:.1f} deg from the motion prior with {support}")  # fmt: skip
         self.submap_id = loc.submap_id
         self.local = None
         self._update_map(loc.pose)
@@ -375,7 +448,8 @@ class Tracker:
         ids = self._map_ids(xyz)
         self._keep(uv, xyz, ids, np.ones(len(uv), bool))
         self._since_refresh = 0
-        return TrackResult(index, "relocalized", np.asarray(loc.pose, np.float64), int(loc.num_inliers), int(loc.num_matches), "ok")
+        return TrackResult(index, "relocalized", np.asarray(loc.pose, np.float64), int(loc.num_inliers), int(loc.num_matches), "ok",
+                           fitness=loc.fitness if registered else None)  # fmt: skip
 
     def _lose(self) -> None:
         self._gray = None

@@ -10,7 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from lcd import checks
-from lcd.relocalize import METHODS
+from lcd.relocalize import METHODS, RETRIEVALS
 
 from .settings import Settings
 
@@ -34,8 +34,18 @@ def localize(s: Settings, *, max_keypoints: Any = None, ratio: Any = None, repro
         "scales": tuple(s.localize_scales),
         # a fixed footprint; without one each candidate's own (its nominal depth), or localize_patch_px
         "patch_size": None if patch_size is None else checks.integer(patch_size, "patch_size", 1, s.max_patch_px),
+        "registration": {"min_fitness": s.localize_min_fitness, "max_rmse": s.localize_max_rmse, "max_free_space": s.localize_max_free_space,
+                         "min_colour_correlation": s.localize_min_colour_correlation,
+                         "lcd_keypoints": s.localize_registration_keypoints,
+                         "cloud_voxel": s.submap_cloud_voxel or 0.01},
+        "enough_fitness": s.localize_enough_fitness,
     }
     return out
+
+
+def retrieval(s: Settings, value: Any = None) -> str:
+    """How a query with depth is retrieved: ``localize_retrieval`` unless the request says (image, cloud, fused)."""
+    return checks.one_of(s.localize_retrieval if value is None else value, "retrieval", RETRIEVALS)
 
 
 def candidates(s: Settings, k: Any = None) -> int:

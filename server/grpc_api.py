@@ -114,7 +114,8 @@ def _track_frame(message: Any) -> FrameIn:
             raise InvalidInput("every Track message after the first (the TrackConfig) must be a TrackFrame")
         frame = message.frame
         return FrameIn(_image(frame, "image_input", "a TrackFrame"), _optional(frame, "timestamp"),
-                       _intrinsics(frame.intrinsics) if frame.HasField("intrinsics") else None)  # fmt: skip
+                       _intrinsics(frame.intrinsics) if frame.HasField("intrinsics") else None, depth=_depth(frame),
+                       depth_scale=_optional(frame, "depth_scale"))  # fmt: skip
     except ServiceError as err:
         return FrameIn(error=err)
 
@@ -129,6 +130,8 @@ def _track_reply(reply: dict) -> lcd_pb2.TrackReply:
         out.pose.CopyFrom(to_tensor(np.asarray(reply["pose"], np.float64)))
     if reply["timestamp"] is not None:
         out.timestamp = reply["timestamp"]
+    if reply.get("fitness") is not None:
+        out.fitness = reply["fitness"]
     return out
 
 
@@ -307,13 +310,17 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
             max_keypoints=_optional(request, "max_keypoints"), patch_size=_optional(request, "patch_size"), ratio=_optional(request, "ratio"),
             reprojection_px=_optional(request, "reprojection_px"), depth=_depth(request), depth_scale=_optional(request, "depth_scale"),
             method=_optional(request, "method"), candidates=_optional(request, "candidates"), deadline=rpc.deadline(context),
+            retrieval=_optional(request, "retrieval"),
         )  # fmt: skip
         reply = lcd_pb2.LocalizeReply(
             model=self._model, success=loc.success, reason=loc.reason, num_keypoints=loc.num_keypoints, num_points=loc.num_points,
             num_matches=loc.num_matches, num_inliers=loc.num_inliers, uv=to_tensor(loc.uv), xyz=to_tensor(loc.xyz), inliers=to_tensor(loc.inliers),
             submap_id=loc.submap_id or "", method=loc.method or "",
-            candidates=[lcd_pb2.LocalizeCandidate(**c.as_dict()) for c in loc.candidates],
+            candidates=[lcd_pb2.LocalizeCandidate(**{k: v for k, v in c.as_dict().items() if v is not None}) for c in loc.candidates],
+            fitness=loc.fitness, inlier_rmse=loc.inlier_rmse,
         )  # fmt: skip
+        if loc.thresholds is not None:
+            reply.thresholds.CopyFrom(lcd_pb2.RegistrationThresholds(**loc.thresholds))
         if loc.pose is not None:
             reply.pose.CopyFrom(to_tensor(loc.pose))
         return reply

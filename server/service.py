@@ -46,9 +46,11 @@ from lcd.bundle import Bundle, ModelSpec, load_bundle
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
 from lcd.depth import check_samples, complete_depth
 from lcd.errors import DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
-from lcd.maps import Keyframe, build_submap, decode_keyframes
+from lcd.maps import Keyframe, build_submap, decode_keyframes, stored_fields
 from lcd.matching import match_descriptors
+from lcd.patches import voxel_mean
 from lcd.relocalize import MapData, MapLocalization, check_map_source, localize_in_map, relocalize
+from lcd.rgbd import MapCache, check_depth
 
 from . import defaults
 from .batcher import Batcher
@@ -88,6 +90,7 @@ class Service:
         self._prep_jobs = 0
         self._store_lock: asyncio.Lock | None = None
         self.track_sessions: set = set()  # open tracking sessions (lcd.server.tracking)
+        self.map_cache = MapCache(settings.registration_cache_mb << 20)  # prepared submap clouds of RGB-D registration
         self.in_flight = 0  # requests the transports are serving (see track)
         self._idle: asyncio.Event | None = None
 
@@ -424,35 +427,30 @@ class Service:
         extra = {"voxel_size": s.submap_voxel_size}
         if writer is not None:
             extra["written_by"] = writer
-        features = None
+        features, frames, nominal = None, None, None
         if keyframes is not None:
             frames = await self._keyframes(keyframes)
             built = await self._pipeline(d, build_submap, frames, s.submap_voxel_size, s.submap_max_keypoints, {"features_per_keyframe": s.submap_features_per_keyframe, "feature_voxel": s.submap_feature_voxel},
                                          seed=s.seed, max_patch_points=s.max_patch_points, max_points=s.max_cloud_points, features=s.submap_features)  # fmt: skip
-            descriptors, keypoints, num_points, axes, features = built.descriptors, built.keypoints, len(built.cloud), built.axes, built.features
-            xyz = built.cloud[:, :3]
-            extra["keyframes"] = len(frames)
-            # where its keyframes looked from: a tracking session's local map takes the submaps that see what the camera sees
-            extra["cameras"] = [np.round(np.r_[kf.pose[:3, 3], kf.pose[:3, 2]].astype(np.float64), 3).tolist() for kf in frames]
-            if built.nominal_depth is not None:
-                extra["nominal_depth"] = round(built.nominal_depth, 4)
+            descriptors, keypoints, cloud, axes, features, nominal = built.descriptors, built.keypoints, built.cloud, built.axes, built.features, built.nominal_depth
         else:
             cloud = await self._cloud(cloud)
             descriptors, keypoints = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
-            num_points, xyz = len(cloud), cloud[:, :3]
         if len(descriptors) == 0:
             raise InvalidInput(f"submap {id!r}: no voxel of the cloud has enough points for a {self.spec.radius} m patch")
-        if axes is not None:
-            extra["axes"] = axes.tolist()
-        if len(xyz):  # where it lies: a tracking session's local map takes the submaps near the camera
-            extra["bounds"] = [np.round(xyz.min(0).astype(np.float64), 3).tolist(), np.round(xyz.max(0).astype(np.float64), 3).tolist()]
+        more, reg_cloud = await self._prep_run(stored_fields, cloud, frames, nominal, axes, s.submap_cloud_voxel)
+        extra.update(more)
+        num_points = len(cloud)
         async with self._store_lock:
             if time.monotonic() >= d:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")
             # one writer, on the store's own thread: its fsyncs or database round trips never hold up inference
-            return await asyncio.get_running_loop().run_in_executor(
-                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, num_points, extra, features)
+            record = await asyncio.get_running_loop().run_in_executor(
+                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, num_points, extra, features, reg_cloud)
             )
+        if reg_cloud is not None:  # its registration side (normals, gradients, FPFH) prepared now, not by the first RGB-D query
+            self._prep.submit(self.map_cache.prepare, reg_cloud, defaults.localize(s)["registration"])
+        return record
 
     async def _keyframes(self, keyframes: Any) -> list[Keyframe]:
         """:func:`lcd.maps.decode_keyframes` on a prep thread, within the submap_max_keyframe* settings."""
@@ -507,22 +505,27 @@ class Service:
         self, image: Image, intrinsics: Any, submap_id: str | None = None, cloud: np.ndarray | bytes | None = None, axes: Any = None,
         max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None, reprojection_px: float | None = None,
         depth: np.ndarray | bytes | None = None, depth_scale: float | None = None, method: str | None = None, candidates: int | None = None,
-        deadline: float | None = None,
+        deadline: float | None = None, retrieval: str | None = None,
     ) -> MapLocalization:  # fmt: skip
         """The camera pose of an image (:func:`lcd.relocalize.localize_in_map`): in a stored submap, a given cloud,
         or, with neither, the top ``candidates`` submaps of the store by VLAD (:func:`lcd.relocalize.retrieve`).
 
-        method: "auto" (keyframe features where a submap has them, LCD elsewhere), "features" or
-        "lcd". A cloud is described on the submap voxel grid in ``axes`` (as :meth:`add_submap`
-        does) and matched on LCD. The 2D footprint of LCD: a fixed ``patch_size`` or the cube at
-        each keypoint's ``depth``. A pose that cannot be found is success=False with a reason
-        (and every candidate's outcome), not an error; an empty store is NotFound.
+        method: "auto" (keyframe features where a submap has them; elsewhere registration for a query with depth, LCD
+        without), "features", "lcd" or "registration" (the depth cloud registered to the submap's stored cloud,
+        :mod:`lcd.rgbd`). A cloud is described on the submap voxel grid in ``axes`` (as :meth:`add_submap`
+        does) and matched on LCD, or registered to. The 2D footprint of LCD: a fixed ``patch_size`` or the cube at
+        each keypoint's ``depth``. retrieval: how a query with depth finds its candidates ("image", "cloud", "fused").
+        A pose that cannot be found is success=False with a reason (and every candidate's outcome), not an error; an
+        empty store is NotFound.
         """
         d = self._begin(deadline)
         s = self.settings
         options = defaults.localize(s, max_keypoints=max_keypoints, ratio=ratio, reprojection_px=reprojection_px, patch_size=patch_size, method=method)
         source = check_map_source(submap_id, cloud, axes, candidates, options["method"], depth, patch_size)
         k = defaults.candidates(s, candidates)
+        retrieval = defaults.retrieval(s, retrieval)
+        if options["method"] == "registration" and depth is None:
+            raise InvalidInput("method registration needs the query's depth (with its intrinsics)")
         if source == "submap":
             self.store.get(check_id(submap_id))  # an unknown id is 404 before the image is described
         elif source == "retrieve" and len(self.store) == 0:
@@ -532,18 +535,22 @@ class Service:
         h, w = image.shape[:2]
         intr = codec.image_intrinsics(intrinsics, w, h)
         if depth is not None:
-            depth = await self._depth(depth, h, w, depth_scale)
+            depth = check_depth(await self._depth(depth, h, w, depth_scale))
+        options["map_cache"] = self.map_cache
         if cloud is not None:
             cloud = await self._cloud(cloud)
             desc3d, xyz = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
-            options["method"] = "lcd"
-            loc = await self._pipeline(d, localize_in_map, image, intr, [("cloud", None)], lambda _: MapData(desc3d, xyz), depth=depth, **options)
+            reg_cloud = voxel_mean(cloud, s.submap_cloud_voxel or 0.01).astype(np.float32) if depth is not None else None
+            if options["method"] in ("auto", "features"):
+                options["method"] = "registration" if depth is not None else "lcd"
+            loc = await self._pipeline(d, localize_in_map, image, intr, [("cloud", None)], lambda _: MapData(desc3d, xyz, cloud=reg_cloud), depth=depth, **options)
             loc.submap_id, loc.candidates = None, []  # not a stored submap: nothing to name
             return loc
+        load = partial(self.store.map_data, with_cloud=depth is not None)
         if submap_id is not None:
-            return await self._pipeline(d, localize_in_map, image, intr, [(submap_id, None)], self.store.map_data, depth=depth, **options)
-        return await self._pipeline(d, relocalize, image, intr, self._search, self.store.map_data, k, grid_step=s.search_grid_step_px,
-                                    search_patch=s.search_patch_px, depth=depth, **options)  # fmt: skip
+            return await self._pipeline(d, localize_in_map, image, intr, [(submap_id, None)], load, depth=depth, **options)
+        return await self._pipeline(d, relocalize, image, intr, self._search, load, k, grid_step=s.search_grid_step_px,
+                                    search_patch=s.search_patch_px, depth=depth, retrieval=retrieval, **options)  # fmt: skip
 
     def _search(self, descriptors: np.ndarray, k: int) -> list[dict]:
         """The store's search from a prep thread, run on a compute thread (FAISS never runs beside ONNX)."""

@@ -17,6 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 from lcd import maps as lcd_maps
+from lcd import rgbd as lcd_rgbd
 from lcd.bundle import GRAPHS
 from lcd.relocalize import DEFAULT_SCALES, check_scales
 
@@ -143,6 +144,8 @@ class Settings(BaseSettings):
     submap_features: bool = Field(True, description="store the keyframes' SIFT features lifted to 3D (feature localization)")
     submap_features_per_keyframe: int = Field(lcd_maps.confs["default"]["features_per_keyframe"], ge=1, description="SIFT keypoints detected per keyframe")
     submap_feature_voxel: float = Field(lcd_maps.confs["default"]["feature_voxel"], ge=0.0, description="metres: one lifted feature per voxel (0: every one)")
+    submap_cloud_voxel: float = Field(lcd_rgbd.confs["default"]["cloud_voxel"], ge=0.0,
+                                      description="metres: the cloud an RGB-D query registers to is stored thinned to this (0: none is stored)")
     search_grid_step_px: int = Field(32, ge=1, description="pixels between a search image's grid patches")
     search_patch_px: int = Field(64, ge=4, description="side in pixels of a search image's grid patches")
     search_k: int = Field(5, ge=1, description="hits of a submap search unless the request says")
@@ -168,7 +171,22 @@ class Settings(BaseSettings):
     # a photo with neither submap_id nor cloud: the top localize_candidates submaps by VLAD, a pose in each, the most inliers wins
     localize_candidates: int = Field(3, ge=1, description="submaps retrieved and tried for a photo given no submap_id or cloud")
     localize_max_candidates: int = Field(20, ge=1, description="the most candidates a request may ask for")
-    localize_method: Literal["auto", "features", "lcd"] = Field("auto", description="auto: keyframe features where a submap has them, LCD elsewhere")
+    localize_method: Literal["auto", "features", "lcd", "registration"] = Field(
+        "auto", description="auto: keyframe features where a submap has them; else registration for a query with depth, LCD 2D-3D without")
+    # an RGB-D query against a submap's stored cloud (lcd.rgbd): LCD 3D + FPFH hypotheses, colored ICP, a verified fitness
+    localize_retrieval: Literal["image", "cloud", "fused"] = Field(
+        "cloud", description="candidates of a query with depth: by the image's VLAD, its depth cloud's (LCD 3D descriptors), or both fused")
+    localize_min_fitness: float = Field(lcd_rgbd.confs["default"]["min_fitness"], gt=0.0, le=1.0,
+                                        description="registration: the share of the query cloud within 1.5 cm of the map a pose needs")
+    localize_max_rmse: float = Field(lcd_rgbd.confs["default"]["max_rmse"], gt=0.0, description="registration: the inlier RMSE (m) a pose may have at most")
+    localize_max_free_space: float = Field(lcd_rgbd.confs["default"]["max_free_space"], gt=0.0, le=1.0,
+                                           description="registration: the most of the map in view that may lie in front of the measured depth")
+    localize_min_colour_correlation: float = Field(lcd_rgbd.confs["default"]["min_colour_correlation"], ge=-1.0, le=1.0,
+                                                   description="registration: how well the paired points' intensities must correlate (Pearson's r)")
+    localize_enough_fitness: float = Field(0.8, gt=0.0, le=1.0, description="retrieval: a registration this good ends the search")
+    localize_registration_keypoints: int = Field(lcd_rgbd.confs["default"]["lcd_keypoints"], ge=3, le=4096,
+                                                 description="registration: LCD 3D patches described of the query's depth cloud")
+    registration_cache_mb: int = Field(256, ge=0, description="prepared submap clouds (normals, FPFH) kept in memory for registration")
     localize_feature_ratio: float = Field(0.9, gt=0.0, le=1.0, description="Lowe's ratio of the feature matches (1.0: off)")
     # tracking (gRPC Track, the /track WebSocket; lcd.track): a pose for every frame of a camera stream
     track_max_sessions: int = Field(16, ge=1, description="tracking sessions open at once; more are refused (503 / UNAVAILABLE)")

@@ -19,7 +19,8 @@ The tracker's relocalization is the service's localization by retrieval
 (:func:`lcd.relocalize.relocalize` with the ``localize_*`` settings); its local map comes from
 the store: the lifted features of the relocalized submap and of the submaps of the same map
 (``metadata.map``, which ``lcd map build`` writes) that see what the camera sees (:func:`lcd.track.near`
-on their keyframe ``cameras``, or ``bounds``).
+on their keyframe ``cameras``, or ``bounds``). A frame may carry its depth (registered to the colour camera): it is
+then tracked by colored ICP against those submaps' stored clouds and relocalized by registration (:mod:`lcd.rgbd`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ import logging
 import time
 import uuid
 from collections import deque
+from functools import partial
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, AsyncIterator
 
@@ -57,6 +59,8 @@ class FrameIn:
     timestamp: float | None = None
     intrinsics: Any = None
     error: ServiceError | None = None
+    depth: Any = None  # encoded 16-bit PNG bytes, (H, W) uint16 raw or float32 metres; None: no depth
+    depth_scale: float | None = None
 
 
 class TrackSession:
@@ -148,12 +152,13 @@ class TrackSession:
             metrics.track_frames.labels("error").inc()
             return {"index": index, "state": "error", "pose": None, "num_inliers": 0, "num_matches": 0, "reason": err.message,
                     "error_code": err.grpc_code, "submap_id": self.tracker.submap_id, "server_ms": 1000.0 * (time.monotonic() - t0),
-                    "timestamp": frame.timestamp}  # fmt: skip
+                    "timestamp": frame.timestamp, "fitness": None}  # fmt: skip
         ms = 1000.0 * (time.monotonic() - t0)
         metrics.track_frames.labels(result.state).inc()
         metrics.track_latency.observe(ms / 1000.0)
         return {"index": index, "state": result.state, "pose": result.pose, "num_inliers": result.num_inliers, "num_matches": result.num_matches,
-                "reason": result.reason, "error_code": "", "submap_id": result.submap_id, "server_ms": ms, "timestamp": frame.timestamp}  # fmt: skip
+                "reason": result.reason, "error_code": "", "submap_id": result.submap_id, "server_ms": ms, "timestamp": frame.timestamp,
+                "fitness": result.fitness}  # fmt: skip
 
     def _step(self, job, spec, index: int, frame: FrameIn):
         """On a prep thread: decode the frame, check its camera, step the tracker."""
@@ -163,8 +168,11 @@ class TrackSession:
         intr = codec.image_intrinsics(self.intrinsics if frame.intrinsics is None else frame.intrinsics, w, h)
         if frame.timestamp is not None:
             checks.number(frame.timestamp, "timestamp")
+        depth = None
+        if frame.depth is not None:
+            depth = codec.depth_input(frame.depth, h, w, frame.depth_scale, s.max_image_pixels)
         job.check("before tracking the frame")
-        return self.tracker.step(image, frame.timestamp, encode=job, intrinsics=intr, index=index)
+        return self.tracker.step(image, frame.timestamp, encode=job, intrinsics=intr, index=index, depth=depth)
 
     # -- the store's side -------------------------------------------------------------------
     def nearby(self, submap_id: str, T_wc: np.ndarray) -> list[str]:
@@ -220,12 +228,17 @@ def open_session(service: "Service", config: dict) -> TrackSession:
         hits = [h for h in hits if h["id"] in allowed][:count]
         return hits or [{"id": sid, "score": 0.0} for sid in itertools.islice(sorted(allowed), count)]
 
-    def reloc(encode, image, intrinsics):
-        return relocalize(encode, spec, image, intrinsics, search, store.map_data, k, grid_step=s.search_grid_step_px,
-                          search_patch=s.search_patch_px, **options)  # fmt: skip
+    retrieval = defaults.retrieval(s)
+    options["map_cache"] = service.map_cache
+    with_cloud = partial(store.map_data, with_cloud=True)
+
+    def reloc(encode, image, intrinsics, depth=None):
+        load = store.map_data if depth is None else with_cloud
+        return relocalize(encode, spec, image, intrinsics, search, load, k, grid_step=s.search_grid_step_px,
+                          search_patch=s.search_patch_px, depth=depth, retrieval=retrieval, **options)  # fmt: skip
 
     session = TrackSession(service, None, allowed, config["intrinsics"])  # type: ignore[arg-type]
-    session.tracker = Tracker(None, reloc, store.map_data, session.nearby)
+    session.tracker = Tracker(None, reloc, with_cloud, session.nearby, map_cache=service.map_cache)
     service.track_sessions.add(session)
     service.metrics.track_sessions.set(len(service.track_sessions))
     return session

@@ -212,6 +212,12 @@ class TestRansac:
         np.testing.assert_array_equal(r.inliers, inlier)
         assert r.iterations < 100_000  # the confidence criterion stopped it early
 
+    def test_no_inlier_at_all(self, problem):
+        """A best hypothesis without a single inlier (noise above the threshold) runs the budget out, no overflow."""
+        src, dst, _, _ = problem
+        r = ransac(src, dst + 1.0, threshold=1e-12, max_iterations=3000, seed=0)
+        assert not r.success and r.iterations == 3000
+
     def test_deterministic_for_seed(self, problem):
         src, dst, _, _ = problem
         a, b = ransac(src, dst, 0.05, seed=7), ransac(src, dst, 0.05, seed=7)

@@ -207,3 +207,107 @@ def test_a_resized_stream_relocalizes_instead_of_following_flow(room):
     assert r.state == "relocalized"
     rot, trans = pose_error(r.pose, scene.frame(17).pose)
     assert trans < 0.05 and rot < 2.0
+
+
+# -- frames with depth: colored ICP against the submaps' clouds -----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cloud_room(room):
+    """The same room's submap with its cloud stored too (the map frames fused at 1 cm, as the service stores it): frames
+    with depth track against the cloud; relocalization ("auto") takes the keyframe features first."""
+    from lcdtest.helpers import fake_encode
+
+    from lcd.bundle import ModelSpec
+    from lcd.describe import describe_map
+    from lcd.patches import cloud_from_frame, voxel_mean
+
+    scene, maps = room
+    keys = [i for i in range(40) if i not in TRACKED][::3]
+    cloud = np.concatenate([cloud_from_frame(scene.frame(i), stride=2) for i in keys])
+    desc, xyz = describe_map(fake_encode, ModelSpec(descriptor_dim=4, point_axes="camera"), cloud, 0.15, 1024)
+    return scene, {"room": MapData(desc, xyz, maps["room"].features, None, voxel_mean(cloud, 0.01).astype(np.float32))}
+
+
+@pytest.fixture(scope="module")
+def bare_room(room):
+    """Frames 10-14 fused into a bare cloud (no features): relocalization by registration of the depth frame."""
+    from lcdtest.helpers import fake_encode
+
+    from lcd.bundle import ModelSpec
+    from lcd.describe import describe_map
+    from lcd.patches import cloud_from_frame, voxel_mean
+
+    scene, _ = room
+    cloud = np.concatenate([cloud_from_frame(scene.frame(i), stride=2) for i in (10, 12, 13, 14)])
+    desc, xyz = describe_map(fake_encode, ModelSpec(descriptor_dim=4, point_axes="camera"), cloud, 0.15, 1024)
+    return scene, {"near": MapData(desc, xyz, None, None, voxel_mean(cloud, 0.01).astype(np.float32))}
+
+
+def registration_relocalize(maps, calls=None):
+    from lcdtest.helpers import fake_encode
+
+    from lcd.bundle import ModelSpec
+
+    spec = ModelSpec(descriptor_dim=4, point_axes="camera")
+
+    def relocalize(encode, image, intr, depth=None):
+        if calls is not None:
+            calls.append(depth is not None)
+        return localize_in_map(fake_encode, spec, image, intr, [(sid, None) for sid in maps], maps.__getitem__, "auto", depth=depth)
+
+    return relocalize
+
+
+def test_frames_with_depth_are_tracked_by_icp_against_the_cloud(cloud_room):
+    scene, maps = cloud_room
+    calls = []
+    tracker = Tracker(scene.intrinsics, registration_relocalize(maps, calls), maps.__getitem__)
+    results = [tracker.step(scene.frame(i).color, depth=scene.frame(i).depth) for i in TRACKED]
+    assert results[0].state == "relocalized" and results[0].fitness is None  # by the keyframe features
+    assert [r.state for r in results[1:]] == ["tracking"] * (len(TRACKED) - 1)
+    assert calls == [True]  # one relocalization, given the depth
+    for r, i in zip(results, TRACKED):
+        rot, trans = pose_error(r.pose, scene.frame(i).pose)
+        assert trans < 0.03 and rot < 1.0, (i, rot, trans)
+    assert all(r.fitness >= 0.5 and r.num_inliers > 100 for r in results[1:])  # ICP's
+
+
+def test_icp_that_loses_the_map_falls_back_to_relocalization(cloud_room):
+    """A frame whose depth belongs elsewhere (another frame's, shifted 0.5 m): ICP's fitness drops, the frame relocalizes."""
+    scene, maps = cloud_room
+    calls = []
+    tracker = Tracker(scene.intrinsics, registration_relocalize(maps, calls), maps.__getitem__)
+    tracker.step(scene.frame(15).color, depth=scene.frame(15).depth)
+    assert tracker.step(scene.frame(16).color, depth=scene.frame(16).depth).state == "tracking"
+    wrong = np.full_like(scene.frame(17).depth, 0.4)  # a flat wall 0.4 m ahead: nothing of the map is there
+    r = tracker.step(scene.frame(17).color, depth=wrong)
+    assert len(calls) == 2 and r.state == "relocalized"  # the features find the frame again; the wrong depth is not used for a pose
+    assert pose_error(r.pose, scene.frame(17).pose)[1] < 0.05
+
+
+def test_a_bare_cloud_relocalizes_by_registration(bare_room):
+    scene, maps = bare_room
+    tracker = Tracker(scene.intrinsics, registration_relocalize(maps), maps.__getitem__)
+    frames = range(15, 21)
+    results = [tracker.step(scene.frame(i).color, depth=scene.frame(i).depth) for i in frames]
+    states = [r.state for r in results]
+    first = states.index("relocalized")
+    assert first <= 1 and results[first].fitness >= 0.5 and results[first].submap_id == "near"
+    assert states[first + 1 :] == ["tracking"] * (len(states) - first - 1)
+    if first:  # frame 15 registers slid 0.3 m along the walls (fitness 0.80): the colour check refuses it
+        assert states[0] == "lost" and results[0].pose is None and "colour correlation" in results[0].reason
+    for r, i in zip(results[first:], frames[first:]):
+        rot, trans = pose_error(r.pose, scene.frame(i).pose)
+        assert trans < 0.03 and rot < 1.0, (i, rot, trans)
+
+
+def test_bad_depth_is_refused(cloud_room):
+    scene, maps = cloud_room
+    tracker = Tracker(scene.intrinsics, registration_relocalize(maps), maps.__getitem__)
+    with pytest.raises(InvalidInput, match="depth must have shape"):
+        tracker.step(scene.frame(15).color, depth=np.ones((10, 10), np.float32))
+    with pytest.raises(InvalidInput, match="no pixel > 0"):
+        tracker.step(scene.frame(15).color, depth=np.zeros((240, 320), np.float32))
+    with pytest.raises(InvalidInput, match="NaN"):
+        tracker.step(scene.frame(15).color, depth=np.full((240, 320), np.nan, np.float32))

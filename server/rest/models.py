@@ -166,6 +166,7 @@ class Submap(Reply):
     keyframes: int | None = Field(None, description="keyframes the submap was built from (none for a cloud)")
     nominal_depth: float | None = Field(None, description="metres: the median depth of its keyframes (a query's LCD footprint)")
     features: dict[str, Any] | None = Field(None, description="the stored lifted features: kind, count, dim")
+    cloud: dict[str, Any] | None = Field(None, description="the stored cloud an RGB-D query registers to: count (points, on LCD_SUBMAP_CLOUD_VOXEL)")
     written_by: str | None = Field(None, description="fingerprint (sha256:...) of the API key that wrote it last; none without keys")
     axes: list[list[float]] | None = Field(None, description="the patch axes its descriptors were cut in (3x3), when not the cloud's own")
     bounds: list[list[float]] | None = Field(None, description="[[min x, y, z], [max x, y, z]] metres: the box of its cloud")
@@ -205,10 +206,15 @@ class LocalizeRequest(Request):
     intrinsics: Intrinsics = Field(description="{fx, fy, cx, cy}, [fx, fy, cx, cy] or 3x3")
     submap_id: str | None = Field(None, description="a stored submap to localize in (default: retrieval over the store)")
     cloud: ArrayOrFile | None = Field(None, description="(M, 6) xyz metres + rgb in [0, 1] or a PLY file part, instead of submap_id")
-    method: Literal["auto", "features", "lcd"] | None = Field(None, description="auto (default): keyframe features where a submap has them, LCD 2D-3D elsewhere")
+    method: Literal["auto", "features", "lcd", "registration"] | None = Field(
+        None, description="auto (default): keyframe features where a submap has them; elsewhere registration of the depth cloud "
+                          "when depth is given, LCD 2D-3D without")
     candidates: int | None = Field(None, description="retrieval: submaps tried (default 3)")
+    retrieval: Literal["image", "cloud", "fused"] | None = Field(None, description="with depth: candidates by the image's VLAD, the depth cloud's, "
+                                                                                 "or both fused (default LCD_LOCALIZE_RETRIEVAL, cloud)")
     axes: NDArray | None = Field(None, description="with cloud: the patch axes in the cloud's frame, (3, 3) rotation or (4, 4) pose")
-    depth: ArrayOrFile | None = Field(None, description="(H, W) float32 metres or uint16 raw units, or a 16-bit PNG: the 2D footprint from depth")
+    depth: ArrayOrFile | None = Field(None, description="(H, W) float32 metres or uint16 raw units, or a 16-bit PNG: the query's depth cloud "
+                                                          "(registration) and the LCD 2D footprint")
     depth_scale: float | None = Field(None, description="raw depth units per metre (default 1000)")
     max_keypoints: int | None = Field(None, description="SIFT keypoints of the image (default 1024)")
     patch_size: int | None = Field(None, description="LCD 2D patch footprint in pixels (default: each submap's training footprint at its nominal depth, else 64); "
@@ -225,6 +231,15 @@ class Candidate(Reply):
     reason: str
     num_matches: int
     num_inliers: int
+    fitness: float | None = Field(None, description="registration: ICP fitness of the best hypothesis (share of the query cloud on the map)")
+    inlier_rmse: float | None = Field(None, description="registration: metres")
+
+
+class RegistrationThresholds(Reply):
+    min_fitness: float
+    max_rmse: float = Field(description="metres")
+    max_free_space: float = Field(description="the most of the map in view that may lie in front of the measured depth")
+    min_colour_correlation: float = Field(description="of the paired points' intensities (Pearson's r)")
 
 
 class LocalizeResponse(Reply):
@@ -242,8 +257,11 @@ class LocalizeResponse(Reply):
     xyz: NDArray = Field(description="(M, 3) float32 map point of each match")
     inliers: list[bool] = Field(description="(M,) RANSAC inlier flag of each match")
     submap_id: str | None = Field(None, description="the submap the pose is in (the given one, or the best candidate)")
-    method: str | None = Field(None, description="how that pose was found: features or lcd")
+    method: str | None = Field(None, description="how that pose was found: features, lcd or registration")
     candidates: list[Candidate] = Field(default_factory=list, description="every submap tried, best first")
+    fitness: float | None = Field(None, description="registration: the chosen pose's ICP fitness")
+    inlier_rmse: float | None = Field(None, description="registration: its inlier RMSE (m)")
+    thresholds: RegistrationThresholds | None = Field(None, description="registration: what a pose needs (LCD_LOCALIZE_MIN_FITNESS, _MAX_RMSE, _MAX_FREE_SPACE)")
 
 
 class DepthCompleteRequest(Request):

@@ -174,11 +174,13 @@ async def search_submaps(req: m.SearchRequest = body(m.SearchRequest), service=S
 @_post(applications, "/localize", m.LocalizeRequest, m.LocalizeResponse, statuses=(400, 404, 413, 503, 504))
 async def localize(req: m.LocalizeRequest = body(m.LocalizeRequest), service=Service, deadline=Deadline):
     """Camera pose of an image: in a stored submap, a given cloud, or (neither) the best submaps by retrieval.
-    Keyframe features or LCD 2D descriptors -> matches -> PnP + RANSAC; the most inliers wins.
-    No pose found is ``success: false`` with a reason and every candidate's outcome (200)."""
+    Keyframe features or LCD 2D descriptors -> matches -> PnP + RANSAC; with depth against a bare cloud, the depth
+    cloud registered (LCD 3D + FPFH, colored ICP, a verified fitness). No pose found is ``success: false`` with a
+    reason and every candidate's outcome (200)."""
     loc = await service.localize(
         req.image, req.intrinsics, req.submap_id, req.cloud, req.axes, req.max_keypoints, req.patch_size, req.ratio,
         req.reprojection_px, req.depth, req.depth_scale, method=req.method, candidates=req.candidates, deadline=deadline,
+        retrieval=req.retrieval,
     )  # fmt: skip
     body = {**vars(loc), "model": service.model_name, "pose": None if loc.pose is None else loc.pose.tolist(), "inliers": loc.inliers.tolist(),
             "candidates": [c.as_dict() for c in loc.candidates]}  # fmt: skip

@@ -6,7 +6,8 @@ Messages (client -> server):
    "candidates"?, "api_key"?}`` (``api_key`` where the client cannot send an ``Authorization`` header, as
    browsers cannot on a WebSocket);
 2. per frame, one binary message: the JPEG or PNG bytes; a text message before it,
-   ``{"timestamp": s, "intrinsics": {...}}``, applies to the next frame only;
+   ``{"timestamp": s, "intrinsics": {...}, "depth": true, "depth_scale": 1000}``, applies to the next frame only
+   (with ``"depth": true`` the frame is two binary messages: the image, then its depth as a 16-bit PNG);
 3. ``{"end": true}`` (or closing the socket): no more frames; the waiting ones are still answered.
 
 Server -> client: one text message per processed frame, the JSON of a ``TrackReply`` (``pose`` a 4x4 list or
@@ -32,7 +33,7 @@ from ..http_errors import error_body
 
 router = APIRouter()
 
-FRAME_FIELDS = ("timestamp", "intrinsics")
+FRAME_FIELDS = ("timestamp", "intrinsics", "depth", "depth_scale")
 
 
 def close_code(err: ServiceError) -> int:
@@ -51,7 +52,9 @@ def _frame_meta(text: str) -> tuple[dict | None, ServiceError | None, bool]:
         return None, None, True
     unknown = set(data) - set(FRAME_FIELDS)
     if unknown:
-        return None, InvalidInput(f"unknown frame fields {sorted(unknown)}; known: timestamp, intrinsics (the image is the next binary message)"), False
+        return None, InvalidInput(f"unknown frame fields {sorted(unknown)}; known: {', '.join(FRAME_FIELDS)} (the image is the next binary message)"), False
+    if "depth" in data and not isinstance(data["depth"], bool):
+        return None, InvalidInput("depth must be true (the image's depth PNG follows it) or false"), False
     return data, None, False
 
 
@@ -86,20 +89,32 @@ async def track(websocket: WebSocket) -> None:
 
     async def read() -> None:
         meta: dict | None = None
+        image: tuple[bytes, dict] | None = None  # a frame's image waiting for its depth message
         try:
             while True:
                 message = await websocket.receive()
                 if message["type"] == "websocket.disconnect":
                     raise WebSocketDisconnect(message.get("code", 1000))
                 if message.get("bytes") is not None:
-                    meta, fields = None, meta or {}
                     data = message["bytes"]
-                    if len(data) > limit:
-                        service.metrics.limit_rejections.labels("max_request_bytes").inc()
-                        session.put(FrameIn(error=TooLarge(f"a frame of {len(data)} bytes is over the limit of {limit} (setting max_request_bytes)")))
+                    if image is not None:  # the depth of the frame before
+                        (color, fields), image = image, None
                     else:
-                        session.put(FrameIn(data, fields.get("timestamp"), fields.get("intrinsics")))
+                        meta, fields, color = None, meta or {}, data
+                        if fields.get("depth"):  # wait for its depth (also when over the limit: the depth message is that frame's)
+                            image = (data, fields)
+                            continue
+                    size = len(color) + (len(data) if color is not data else 0)
+                    if size > limit:
+                        service.metrics.limit_rejections.labels("max_request_bytes").inc()
+                        session.put(FrameIn(error=TooLarge(f"a frame of {size} bytes is over the limit of {limit} (setting max_request_bytes)")))
+                    else:
+                        depth = data if color is not data else None
+                        session.put(FrameIn(color, fields.get("timestamp"), fields.get("intrinsics"), depth=depth, depth_scale=fields.get("depth_scale")))
                     continue
+                if image is not None:
+                    image = None
+                    session.put(FrameIn(error=InvalidInput("a frame sent with depth: true needs its depth PNG as the next binary message, got text")))
                 fields, err, end = _frame_meta(message.get("text") or "")
                 if end:
                     break

@@ -160,19 +160,22 @@ class FolderStore(SubmapStore):
 
     # -- API ---------------------------------------------------------------------------
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
-            features: LiftedFeatures | None = None) -> dict:  # fmt: skip
+            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
         self._check_descriptors(submap_id, descriptors)
         self._check_features(submap_id, features)
+        cloud = self._check_cloud(submap_id, cloud)
         if self.centers is None:
             centers = self._fit_dictionary(submap_id, descriptors)
             atomic_write(self.root / "dictionary.npy", lambda f: np.save(f, centers))
             self.centers = centers
             log.info("submaps: fitted the %d-word dictionary on %r (%d descriptors)", self.clusters, submap_id, len(descriptors))
-        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features)
+        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features, cloud)
         payload = np.frombuffer(json.dumps(record).encode(), dtype=np.uint8)
         vector = vlad(descriptors, self.centers)
         version = time.time_ns()
         more = {} if features is None else {"feature_xyz": features.xyz.astype(np.float32), "feature_descriptors": features.descriptors.astype(np.float32)}
+        if cloud is not None:
+            more["cloud"] = cloud
 
         def write(f):
             np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload, vlad=vector,
@@ -206,6 +209,14 @@ class FolderStore(SubmapStore):
                 if "feature_xyz" not in z.files:
                     return None
                 return LiftedFeatures(record["features"]["kind"], z["feature_xyz"].astype(np.float32), z["feature_descriptors"].astype(np.float32))
+        except (FileNotFoundError, KeyError):  # deleted since get()
+            raise NotFound(f"no submap with id {submap_id!r}") from None
+
+    def cloud(self, submap_id: str) -> np.ndarray | None:
+        self.get(submap_id)
+        try:
+            with np.load(self._files[submap_id], allow_pickle=False) as z:
+                return z["cloud"].astype(np.float32) if "cloud" in z.files else None
         except (FileNotFoundError, KeyError):  # deleted since get()
             raise NotFound(f"no submap with id {submap_id!r}") from None
 

@@ -11,8 +11,9 @@ if missing (under an advisory lock, so replicas that start together do not race)
                  descriptors (bytea, K*D float32), keypoints (bytea, K*3 float32),
                  num_descriptors (int), version (bigint); for a submap built from
                  keyframes also feature_xyz (bytea, F*3 float32), feature_descriptors
-                 (bytea, F*Df float32) and feature_dim (int), NULL otherwise (columns
-                 added to an older table at start-up)
+                 (bytea, F*Df float32) and feature_dim (int), NULL otherwise; cloud
+                 (bytea, N*6 float32: the registration cloud of an RGB-D query), NULL
+                 for a submap stored without one (columns added to an older table at start-up)
 
 Writes, one transaction each: lock the ``lcd_store`` row (``SELECT ... FOR UPDATE``:
 the writers of every replica take turns, so versions follow commit order, and a store
@@ -79,6 +80,7 @@ CREATE SEQUENCE IF NOT EXISTS lcd_submap_version;
 ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_xyz bytea;
 ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_descriptors bytea;
 ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_dim integer;
+ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS cloud bytea;
 """
 
 
@@ -290,12 +292,13 @@ class PostgresStore(SubmapStore):
 
     # -- API ---------------------------------------------------------------------------
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
-            features: LiftedFeatures | None = None) -> dict:  # fmt: skip
+            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
         from psycopg.types.json import Jsonb
 
         self._check_descriptors(submap_id, descriptors)
         self._check_features(submap_id, features)
-        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features)
+        cloud = self._check_cloud(submap_id, cloud)
+        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features, cloud)
         blobs = (_blob(descriptors), _blob(keypoints))
         fblobs = (None, None, None) if features is None else (_blob(features.xyz), _blob(features.descriptors), int(features.descriptors.shape[1]))
 
@@ -313,12 +316,12 @@ class PostgresStore(SubmapStore):
                 vector = vlad(descriptors, centers)
                 version = conn.execute("SELECT nextval('lcd_submap_version')").fetchone()[0]
                 conn.execute(
-                    "INSERT INTO lcd_submaps (id, record, vlad, descriptors, keypoints, num_descriptors, version, feature_xyz, feature_descriptors, feature_dim) "
-                    "VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT (id) DO UPDATE SET record = EXCLUDED.record, "
+                    "INSERT INTO lcd_submaps (id, record, vlad, descriptors, keypoints, num_descriptors, version, feature_xyz, feature_descriptors, feature_dim, cloud) "
+                    "VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT (id) DO UPDATE SET record = EXCLUDED.record, "
                     "vlad = EXCLUDED.vlad, descriptors = EXCLUDED.descriptors, keypoints = EXCLUDED.keypoints, "
                     "num_descriptors = EXCLUDED.num_descriptors, version = EXCLUDED.version, feature_xyz = EXCLUDED.feature_xyz, "
-                    "feature_descriptors = EXCLUDED.feature_descriptors, feature_dim = EXCLUDED.feature_dim",
-                    (submap_id, Jsonb(record), _blob(vector), *blobs, len(descriptors), version, *fblobs),
+                    "feature_descriptors = EXCLUDED.feature_descriptors, feature_dim = EXCLUDED.feature_dim, cloud = EXCLUDED.cloud",
+                    (submap_id, Jsonb(record), _blob(vector), *blobs, len(descriptors), version, *fblobs, None if cloud is None else _blob(cloud)),
                 )  # fmt: skip
                 conn.execute("UPDATE lcd_store SET version = %s", (version,))
                 conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, f"put {version} {submap_id}"))
@@ -347,43 +350,40 @@ class PostgresStore(SubmapStore):
         if not existed:
             raise NotFound(f"no submap with id {submap_id!r}")
 
+    def _row(self, submap_id: str, columns: str, what: str) -> tuple:
+        """One row's ``columns`` of a submap (the names are ours, never a request's). Raises NotFound."""
+
+        def read(conn):
+            return conn.execute(f"SELECT {columns} FROM lcd_submaps WHERE id = %s", (submap_id,)).fetchone()
+
+        row = self._run("read", read, f"read {what} of submap {submap_id!r}")
+        if row is None:  # deleted elsewhere since get()
+            raise NotFound(f"no submap with id {submap_id!r}")
+        return row
+
     def arrays(self, submap_id: str) -> tuple[np.ndarray, np.ndarray]:
         self.get(submap_id)
-
-        def read(conn):
-            return conn.execute("SELECT descriptors, keypoints FROM lcd_submaps WHERE id = %s", (submap_id,)).fetchone()
-
-        row = self._run("read", read, f"read submap {submap_id!r}")
-        if row is None:  # deleted elsewhere since get()
-            raise NotFound(f"no submap with id {submap_id!r}")
+        row = self._row(submap_id, "descriptors, keypoints", "the descriptors")
         return _array(row[0], self.dim), _array(row[1], 3)
 
-    def map_data(self, submap_id: str) -> MapData:
-        """One row read: the descriptors, keypoints and features of the same write."""
+    def map_data(self, submap_id: str, with_cloud: bool = False) -> MapData:
+        """One row read: the descriptors, keypoints and features (and with_cloud the cloud) of the same write."""
         record = self.get(submap_id)
-
-        def read(conn):
-            return conn.execute(
-                "SELECT descriptors, keypoints, feature_xyz, feature_descriptors, feature_dim FROM lcd_submaps WHERE id = %s", (submap_id,)
-            ).fetchone()
-
-        row = self._run("read", read, f"read submap {submap_id!r}")
-        if row is None:  # deleted elsewhere since get()
-            raise NotFound(f"no submap with id {submap_id!r}")
+        row = self._row(submap_id, "descriptors, keypoints, feature_xyz, feature_descriptors, feature_dim, " + ("cloud" if with_cloud else "NULL"), "the arrays")
         features = None
         if row[2] is not None:
             features = LiftedFeatures(record.get("features", {}).get("kind", "sift"), _array(row[2], 3), _array(row[3], int(row[4])))
-        return MapData(_array(row[0], self.dim), _array(row[1], 3), features, record.get("nominal_depth"))
+        cloud = None if row[5] is None else _array(row[5], 6)
+        return MapData(_array(row[0], self.dim), _array(row[1], 3), features, record.get("nominal_depth"), cloud)
+
+    def cloud(self, submap_id: str) -> np.ndarray | None:
+        self.get(submap_id)
+        row = self._row(submap_id, "cloud", "the cloud")
+        return None if row[0] is None else _array(row[0], 6)
 
     def features(self, submap_id: str) -> LiftedFeatures | None:
         record = self.get(submap_id)
-
-        def read(conn):
-            return conn.execute("SELECT feature_xyz, feature_descriptors, feature_dim FROM lcd_submaps WHERE id = %s", (submap_id,)).fetchone()
-
-        row = self._run("read", read, f"read the features of submap {submap_id!r}")
-        if row is None:  # deleted elsewhere since get()
-            raise NotFound(f"no submap with id {submap_id!r}")
+        row = self._row(submap_id, "feature_xyz, feature_descriptors, feature_dim", "the features")
         if row[0] is None:
             return None
         return LiftedFeatures(record.get("features", {}).get("kind", "sift"), _array(row[0], 3), _array(row[1], int(row[2])))

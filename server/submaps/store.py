@@ -181,7 +181,7 @@ class SubmapStore:
 
     # -- what the subclasses do --------------------------------------------------------
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
-            features: LiftedFeatures | None = None) -> dict:  # fmt: skip
+            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
         """Store (or replace) a submap and index its VLAD; returns the record once the write is durable.
 
         Args:
@@ -191,6 +191,8 @@ class SubmapStore:
             metadata: JSON object, stored as given.
             features: the keyframes' lifted local features (:class:`lcd.maps.LiftedFeatures`),
                 written in the same atomic write; the record says their kind and count.
+            cloud: (N, 6) float32 world cloud an RGB-D query registers to (:mod:`lcd.rgbd`), in the same write;
+                the record says its point count.
         Returns:
             the stored record: id, metadata, num_points, num_descriptors, created, ...
         """
@@ -209,11 +211,18 @@ class SubmapStore:
         """The stored lifted features of a submap, None when it has none (added as a cloud). Raises NotFound."""
         raise NotImplementedError
 
-    def map_data(self, submap_id: str) -> MapData:
-        """What localization needs of a submap (:class:`lcd.relocalize.MapData`), read from the stored copy. Raises NotFound."""
+    def map_data(self, submap_id: str, with_cloud: bool = False) -> MapData:
+        """What localization needs of a submap (:class:`lcd.relocalize.MapData`), read from the stored copy; with_cloud: its
+        registration cloud too (an RGB-D query). Raises NotFound."""
         descriptors, keypoints = self.arrays(submap_id)
         record = self.get(submap_id)
-        return MapData(descriptors, keypoints, self.features(submap_id) if record.get("features") else None, record.get("nominal_depth"))
+        features = self.features(submap_id) if record.get("features") else None
+        cloud = self.cloud(submap_id) if with_cloud and record.get("cloud") else None
+        return MapData(descriptors, keypoints, features, record.get("nominal_depth"), cloud)
+
+    def cloud(self, submap_id: str) -> np.ndarray | None:
+        """The stored registration cloud (N, 6) float32 of a submap, None when it has none. Raises NotFound."""
+        raise NotImplementedError
 
     def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
         raise NotImplementedError
@@ -234,7 +243,7 @@ class SubmapStore:
         return train_dictionary(descriptors, self.clusters, self.seed)
 
     def _record(self, submap_id: str, metadata: dict, num_points: int, num_descriptors: int, extra: dict | None,
-                features: LiftedFeatures | None = None) -> dict:  # fmt: skip
+                features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
         record = {
             "id": submap_id,
             "metadata": metadata,
@@ -245,7 +254,18 @@ class SubmapStore:
         }
         if features is not None:
             record["features"] = {"kind": features.kind, "count": len(features), "dim": int(features.descriptors.shape[1])}
+        if cloud is not None:
+            record["cloud"] = {"count": int(len(cloud))}
         return record
+
+    @staticmethod
+    def _check_cloud(submap_id: str, cloud: np.ndarray | None) -> np.ndarray | None:
+        if cloud is None:
+            return None
+        cloud = np.asarray(cloud, np.float32)
+        if cloud.ndim != 2 or cloud.shape[1] != 6:
+            raise InvalidInput(f"submap {submap_id!r}: the registration cloud must be (N, 6), got {cloud.shape}")
+        return cloud
 
     @staticmethod
     def _check_features(submap_id: str, features: LiftedFeatures | None) -> None:

@@ -193,13 +193,18 @@ class TestCli:
             cli_main(["eval", "localization", "--scan", str(tmp_path / "missing"), "--model", str(DEFAULT_BASELINE), "--out", str(tmp_path)])
 
 
+def run_protocol(protocol: str, scan, out, result: str) -> dict:
+    """``lcd eval localization --protocol ...`` on the synthetic scan: 2 queries +-1 frame, submaps of 6 frames."""
+    cli_main(["eval", "localization", "--protocol", protocol, "--scan", str(scan), "--model", str(DEFAULT_BASELINE), "--out", str(out),
+              "--queries", "2", "--exclude", "1", "--submap-frames", "6", "--overlap", "2", "--keyframe-stride", "2", "--candidates", "2",
+              "--submap-voxel", "0.4", "--quiet"])  # fmt: skip
+    return json.loads((out / result).read_text())
+
+
 class TestRetrievalProtocol:
     def test_the_services_pipeline_localizes_held_out_frames(self, synthetic_scan, tmp_path):
         out = tmp_path / "eval"
-        cli_main(["eval", "localization", "--protocol", "retrieval", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE),
-                  "--out", str(out), "--queries", "2", "--exclude", "1", "--submap-frames", "6", "--overlap", "2", "--keyframe-stride", "2",
-                  "--candidates", "2", "--submap-voxel", "0.4", "--quiet"])  # fmt: skip
-        r = json.loads((out / "relocalization.json").read_text())
+        r = run_protocol("retrieval", synthetic_scan, out, "relocalization.json")
         assert r["order"] == ["auto", "features", "lcd", "features (oracle retrieval)", "lcd (oracle retrieval)"]
         held = {f for q in r["queries"] for f in range(q["frame"] - 1, q["frame"] + 2)}
         assert not held & {f for s in r["submaps"] for f in s["keyframes"]} and len(r["submaps"]) >= 2
@@ -216,6 +221,26 @@ class TestRetrievalProtocol:
             evaluate_relocalization(synthetic_scan, DEFAULT_BASELINE, conf={"queries": 2, "exclude": 10})
         with pytest.raises(EvalError, match="unknown settings"):
             evaluate_relocalization(synthetic_scan, DEFAULT_BASELINE, conf={"voxel": 0.1})
+
+
+class TestRGBDCloudsProtocol:
+    def test_depth_frames_against_bare_clouds(self, synthetic_scan, tmp_path):
+        r = run_protocol("rgbd-clouds", synthetic_scan, tmp_path / "eval", "rgbd_clouds.json")
+        assert r["order"][0] == "lcd" and "registration (cloud retrieval)" in r["order"] and "registration, fpfh only (oracle)" in r["order"]
+        assert len(r["submaps"]) >= 2 and all(s["points"] > 1000 for s in r["submaps"])
+        assert set(r["retrieval"]) == {"image", "cloud", "fused"} and all(0.0 <= v["recall@1"] <= 1.0 for v in r["retrieval"].values())
+        for q in r["queries"]:
+            for name, row in q["methods"].items():
+                # every reported pose passed the verification, so a pose far from the truth would be a false positive
+                if row["success"]:
+                    assert row["translation_m"] < 0.1 and row["rotation_deg"] < 5.0, (q["frame"], name, row)
+                    assert name == "lcd" or row["fitness"] >= 0.5
+        assert r["methods"]["registration (oracle retrieval)"]["localized"]["0.1m_5deg"] >= 0.5
+
+    def test_also_scan_belongs_to_it(self, synthetic_scan, tmp_path):
+        with pytest.raises(SystemExit, match="--also-scan belongs to --protocol rgbd-clouds"):
+            cli_main(["eval", "localization", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE), "--out", str(tmp_path),
+                      "--also-scan", str(synthetic_scan)])  # fmt: skip
 
 
 class TestMapAxes:

@@ -26,6 +26,29 @@ def test_the_held_out_run_is_tracked_and_scored(synthetic_scan, tmp_path):
     assert s["ate_rmse_m"] < 0.02 and s["ms_p50"] > 0 and s["fps"] > 0
 
 
+def run(synthetic_scan, out, *flags) -> dict:
+    cli_main(["eval", "tracking", "--scan", str(synthetic_scan), "--model", str(DEFAULT_BASELINE), "--frames", "6:14", "--exclude", "1",
+              "--submap-voxel", "0.4", "--out", str(out), "--quiet", *flags])  # fmt: skip
+    return json.loads((out / "tracking.json").read_text())
+
+
+def test_frames_with_depth_are_tracked_by_icp(synthetic_scan, tmp_path):
+    """Keyframe submaps keep their clouds: the first frame relocalizes on features, the rest track by colored ICP."""
+    r = run(synthetic_scan, tmp_path / "kf", "--depth")
+    assert r["conf"]["depth"] and not r["conf"]["clouds_only"]
+    assert r["rows"][0]["state"] == "relocalized" and all(row["state"] == "tracking" and row["fitness"] >= 0.5 for row in r["rows"][1:])
+    assert r["summary"]["within_0.1m_5deg"] == 1.0 and r["summary"]["jumps"] == 0
+
+
+def test_bare_clouds_report_no_wrong_pose(synthetic_scan, tmp_path):
+    """Bare clouds and an untrained model on a room of planes: registration may find nothing, but never a wrong pose."""
+    r = run(synthetic_scan, tmp_path / "bare", "--depth", "--clouds-only")
+    assert r["conf"]["clouds_only"] and not any("cameras" in s for s in r["submaps"])
+    s = r["summary"]
+    assert s["within_0.1m_5deg"] == s["with_pose"] / s["frames"]  # every pose reported is a right one
+    assert all(row["reason"] != "ok" for row in r["rows"] if row["pose"] is None)
+
+
 def test_exception(synthetic_scan):
     with pytest.raises(EvalError, match="consecutive frames"):
         evaluate_tracking(synthetic_scan, DEFAULT_BASELINE, "5:6")

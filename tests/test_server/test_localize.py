@@ -161,13 +161,14 @@ class TestLocalize:
 
     def test_depth_sets_the_footprint(self, client, sdk_grpc, scene, intr, submap):
         image, depth = scene.colors[1], scene.depths[1]
-        r = client.post("/localize", json={"image": enc(image), "intrinsics": intr, "submap_id": SUBMAP, "depth": enc(depth), **OPTS})
+        lcd = {**OPTS, "method": "lcd"}  # the 2D-3D route (auto registers a depth query to a bare cloud)
+        r = client.post("/localize", json={"image": enc(image), "intrinsics": intr, "submap_id": SUBMAP, "depth": enc(depth), **lcd})
         assert r.status_code == 200, r.text
         got = _from_rest(r.json())
         assert_contract(got, image, submap["num_descriptors"])
         # no fixed footprint: keypoints are not held off the border, every one has a depth
         assert got["num_keypoints"] > len(detect_keypoints(image, 1024, margin_px=32))
-        assert_same(got, _from_sdk(sdk_grpc.localize(image, intr, submap_id=SUBMAP, depth=depth, **OPTS)))
+        assert_same(got, _from_sdk(sdk_grpc.localize(image, intr, submap_id=SUBMAP, depth=depth, **lcd)))
 
     def test_options_are_applied(self, client, scene, intr, submap):
         r = client.post("/localize", json={"image": enc(scene.colors[1]), "intrinsics": intr, "submap_id": SUBMAP, "max_keypoints": 5, "patch_size": 16, **OPTS})

@@ -105,6 +105,24 @@ class TestOneStore:
         finally:
             b.close()
 
+    def test_the_registration_cloud_is_stored_in_the_same_row(self, pg_url, views):
+        cloud = np.c_[np.random.default_rng(3).random((400, 6))].astype(np.float32)
+        a = pg(pg_url)
+        try:
+            record = a.add("c", views["room-0"], np.zeros((len(views["room-0"]), 3), np.float32), {}, num_points=400, cloud=cloud)
+            assert record["cloud"] == {"count": 400}
+        finally:
+            a.close()
+        b = pg(pg_url)  # another replica: the table holds it
+        try:
+            np.testing.assert_array_equal(b.cloud("c"), cloud)
+            np.testing.assert_array_equal(b.map_data("c", with_cloud=True).cloud, cloud)
+            assert b.map_data("c").cloud is None and b.get("c")["cloud"] == {"count": 400}
+            add(b, "c", views["room-1"])  # replaced without one: the cloud goes with the old row
+            assert b.cloud("c") is None
+        finally:
+            b.close()
+
     def test_who_wrote_a_submap_last_is_stored(self, pg_url, views):
         """The service passes the writing key's fingerprint (lcd.server.auth) as written_by; the row's record keeps it."""
         a = pg(pg_url)

@@ -142,6 +142,23 @@ class TestFeatures:
         data = again.map_data("kf")
         assert data.descriptors.shape == (60, D) and len(data.features) == 30
 
+    def test_the_registration_cloud_is_stored_and_read_on_request(self, tmp_path):
+        rng = np.random.default_rng(8)
+        s = store(tmp_path)
+        cloud = np.c_[rng.random((500, 3)), rng.random((500, 3))].astype(np.float32)
+        record = s.add("c", unit(rng, 60), np.zeros((60, 3), np.float32), {}, num_points=500, cloud=cloud)
+        add(s, "old", unit(rng, 60))  # a submap stored without one (an older release)
+        assert record["cloud"] == {"count": 500} and "cloud" not in s.get("old")
+        again = store(tmp_path)
+        np.testing.assert_array_equal(again.cloud("c"), cloud)
+        assert again.map_data("c").cloud is None  # read only when asked for: a photo query does not need it
+        np.testing.assert_array_equal(again.map_data("c", with_cloud=True).cloud, cloud)
+        assert again.cloud("old") is None and again.map_data("old", with_cloud=True).cloud is None
+        with pytest.raises(InvalidInput, match=r"registration cloud must be \(N, 6\)"):
+            s.add("bad", unit(rng, 60), np.zeros((60, 3), np.float32), {}, num_points=1, cloud=cloud[:, :3])
+        with pytest.raises(NotFound):
+            s.cloud("missing")
+
     def test_replace_without_features_drops_them(self, tmp_path):
         from lcd.maps import LiftedFeatures
 

@@ -109,6 +109,24 @@ class TestTrack:
             check_poses(asyncio.run(run(make)), room[0], TRACKED[:6])
 
     @pytest.mark.parametrize("transport", ["grpc", "ws"])
+    def test_frames_with_depth_are_tracked_by_icp(self, srv, room, intr, transport):
+        """Each frame with its depth: the keyframe submaps store their clouds too, so frames after the first are tracked
+        by colored ICP (a fitness in every reply); a frame whose depth is unreadable is that frame's error."""
+        scene = room[0]
+        sent = [{"image": scene.frame(i).color, "depth": scene.frame(i).depth} for i in TRACKED[:8]]
+        sent.insert(3, {"image": scene.frame(TRACKED[2]).color, "depth": np.zeros((240, 320), np.uint16)})
+        client = LCDGrpcClient(grpc_url(srv), api_key=READER) if transport == "grpc" else LCDClient(srv.url, api_key=READER)
+        with client as c:
+            results = list(c.track(sent, intr))
+        bad = results.pop(3)
+        assert bad.state == "error" and bad.error_code == "INVALID_ARGUMENT" and "no pixel > 0" in bad.reason
+        assert results[0].state == "relocalized" and [r.state for r in results[1:]] == ["tracking"] * 7
+        for r, i in zip(results, TRACKED[:8]):
+            rot, trans = pose_error(r.pose, scene.frame(i).pose)
+            assert trans < 0.05 and rot < 2.0, (i, r.state, rot, trans)
+        assert all(r.fitness is not None and r.fitness >= 0.5 for r in results[1:])
+
+    @pytest.mark.parametrize("transport", ["grpc", "ws"])
     def test_a_bad_frame_gets_an_error_reply_and_the_stream_goes_on(self, srv, room, frames, intr, transport):
         small = np.zeros((50, 60, 3), np.uint8)
         sent = [frames[0], b"not an image", frames[1], small, {"image": frames[2], "intrinsics": {**intr, "fx": float("nan")}}, frames[3]]

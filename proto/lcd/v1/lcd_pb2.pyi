@@ -254,7 +254,7 @@ class ModelCard(_message.Message):
     def __init__(self, name: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., trained: _Optional[bool] = ..., card: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px", "axes", "method", "candidates")
+    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px", "axes", "method", "candidates", "retrieval")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
@@ -271,6 +271,7 @@ class LocalizeRequest(_message.Message):
     AXES_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    RETRIEVAL_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     image_array: Tensor
     intrinsics: Intrinsics
@@ -287,10 +288,11 @@ class LocalizeRequest(_message.Message):
     axes: Tensor
     method: str
     candidates: int
-    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., method: _Optional[str] = ..., candidates: _Optional[int] = ...) -> None: ...
+    retrieval: str
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., method: _Optional[str] = ..., candidates: _Optional[int] = ..., retrieval: _Optional[str] = ...) -> None: ...
 
 class LocalizeCandidate(_message.Message):
-    __slots__ = ("submap_id", "score", "method", "success", "reason", "num_matches", "num_inliers")
+    __slots__ = ("submap_id", "score", "method", "success", "reason", "num_matches", "num_inliers", "fitness", "inlier_rmse")
     SUBMAP_ID_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
@@ -298,6 +300,8 @@ class LocalizeCandidate(_message.Message):
     REASON_FIELD_NUMBER: _ClassVar[int]
     NUM_MATCHES_FIELD_NUMBER: _ClassVar[int]
     NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
+    FITNESS_FIELD_NUMBER: _ClassVar[int]
+    INLIER_RMSE_FIELD_NUMBER: _ClassVar[int]
     submap_id: str
     score: float
     method: str
@@ -305,10 +309,24 @@ class LocalizeCandidate(_message.Message):
     reason: str
     num_matches: int
     num_inliers: int
-    def __init__(self, submap_id: _Optional[str] = ..., score: _Optional[float] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ...) -> None: ...
+    fitness: float
+    inlier_rmse: float
+    def __init__(self, submap_id: _Optional[str] = ..., score: _Optional[float] = ..., method: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ..., fitness: _Optional[float] = ..., inlier_rmse: _Optional[float] = ...) -> None: ...
+
+class RegistrationThresholds(_message.Message):
+    __slots__ = ("min_fitness", "max_rmse", "max_free_space", "min_colour_correlation")
+    MIN_FITNESS_FIELD_NUMBER: _ClassVar[int]
+    MAX_RMSE_FIELD_NUMBER: _ClassVar[int]
+    MAX_FREE_SPACE_FIELD_NUMBER: _ClassVar[int]
+    MIN_COLOUR_CORRELATION_FIELD_NUMBER: _ClassVar[int]
+    min_fitness: float
+    max_rmse: float
+    max_free_space: float
+    min_colour_correlation: float
+    def __init__(self, min_fitness: _Optional[float] = ..., max_rmse: _Optional[float] = ..., max_free_space: _Optional[float] = ..., min_colour_correlation: _Optional[float] = ...) -> None: ...
 
 class LocalizeReply(_message.Message):
-    __slots__ = ("model", "success", "reason", "pose", "num_keypoints", "num_points", "num_matches", "num_inliers", "uv", "xyz", "inliers", "submap_id", "method", "candidates")
+    __slots__ = ("model", "success", "reason", "pose", "num_keypoints", "num_points", "num_matches", "num_inliers", "uv", "xyz", "inliers", "submap_id", "method", "candidates", "fitness", "inlier_rmse", "thresholds")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     SUCCESS_FIELD_NUMBER: _ClassVar[int]
     REASON_FIELD_NUMBER: _ClassVar[int]
@@ -323,6 +341,9 @@ class LocalizeReply(_message.Message):
     SUBMAP_ID_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    FITNESS_FIELD_NUMBER: _ClassVar[int]
+    INLIER_RMSE_FIELD_NUMBER: _ClassVar[int]
+    THRESHOLDS_FIELD_NUMBER: _ClassVar[int]
     model: str
     success: bool
     reason: str
@@ -337,7 +358,10 @@ class LocalizeReply(_message.Message):
     submap_id: str
     method: str
     candidates: _containers.RepeatedCompositeFieldContainer[LocalizeCandidate]
-    def __init__(self, model: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_keypoints: _Optional[int] = ..., num_points: _Optional[int] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ..., uv: _Optional[_Union[Tensor, _Mapping]] = ..., xyz: _Optional[_Union[Tensor, _Mapping]] = ..., inliers: _Optional[_Union[Tensor, _Mapping]] = ..., submap_id: _Optional[str] = ..., method: _Optional[str] = ..., candidates: _Optional[_Iterable[_Union[LocalizeCandidate, _Mapping]]] = ...) -> None: ...
+    fitness: float
+    inlier_rmse: float
+    thresholds: RegistrationThresholds
+    def __init__(self, model: _Optional[str] = ..., success: _Optional[bool] = ..., reason: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_keypoints: _Optional[int] = ..., num_points: _Optional[int] = ..., num_matches: _Optional[int] = ..., num_inliers: _Optional[int] = ..., uv: _Optional[_Union[Tensor, _Mapping]] = ..., xyz: _Optional[_Union[Tensor, _Mapping]] = ..., inliers: _Optional[_Union[Tensor, _Mapping]] = ..., submap_id: _Optional[str] = ..., method: _Optional[str] = ..., candidates: _Optional[_Iterable[_Union[LocalizeCandidate, _Mapping]]] = ..., fitness: _Optional[float] = ..., inlier_rmse: _Optional[float] = ..., thresholds: _Optional[_Union[RegistrationThresholds, _Mapping]] = ...) -> None: ...
 
 class CompleteDepthRequest(_message.Message):
     __slots__ = ("image", "image_array", "sparse_uv", "sparse_z", "intrinsics", "grid", "pose")
@@ -378,16 +402,22 @@ class TrackConfig(_message.Message):
     def __init__(self, intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., method: _Optional[str] = ..., submaps: _Optional[_Iterable[str]] = ..., candidates: _Optional[int] = ...) -> None: ...
 
 class TrackFrame(_message.Message):
-    __slots__ = ("image", "image_array", "timestamp", "intrinsics")
+    __slots__ = ("image", "image_array", "timestamp", "intrinsics", "depth_png", "depth", "depth_scale")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_PNG_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     image_array: Tensor
     timestamp: float
     intrinsics: Intrinsics
-    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., timestamp: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ...) -> None: ...
+    depth_png: bytes
+    depth: Tensor
+    depth_scale: float
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., timestamp: _Optional[float] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ...) -> None: ...
 
 class TrackRequest(_message.Message):
     __slots__ = ("config", "frame")
@@ -398,7 +428,7 @@ class TrackRequest(_message.Message):
     def __init__(self, config: _Optional[_Union[TrackConfig, _Mapping]] = ..., frame: _Optional[_Union[TrackFrame, _Mapping]] = ...) -> None: ...
 
 class TrackReply(_message.Message):
-    __slots__ = ("index", "state", "pose", "num_inliers", "num_matches", "reason", "submap_id", "server_ms", "timestamp", "dropped", "dropped_total", "error_code", "session")
+    __slots__ = ("index", "state", "pose", "num_inliers", "num_matches", "reason", "submap_id", "server_ms", "timestamp", "dropped", "dropped_total", "error_code", "session", "fitness")
     INDEX_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
     POSE_FIELD_NUMBER: _ClassVar[int]
@@ -412,6 +442,7 @@ class TrackReply(_message.Message):
     DROPPED_TOTAL_FIELD_NUMBER: _ClassVar[int]
     ERROR_CODE_FIELD_NUMBER: _ClassVar[int]
     SESSION_FIELD_NUMBER: _ClassVar[int]
+    FITNESS_FIELD_NUMBER: _ClassVar[int]
     index: int
     state: str
     pose: Tensor
@@ -425,4 +456,5 @@ class TrackReply(_message.Message):
     dropped_total: int
     error_code: str
     session: str
-    def __init__(self, index: _Optional[int] = ..., state: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_inliers: _Optional[int] = ..., num_matches: _Optional[int] = ..., reason: _Optional[str] = ..., submap_id: _Optional[str] = ..., server_ms: _Optional[float] = ..., timestamp: _Optional[float] = ..., dropped: _Optional[_Iterable[int]] = ..., dropped_total: _Optional[int] = ..., error_code: _Optional[str] = ..., session: _Optional[str] = ...) -> None: ...
+    fitness: float
+    def __init__(self, index: _Optional[int] = ..., state: _Optional[str] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., num_inliers: _Optional[int] = ..., num_matches: _Optional[int] = ..., reason: _Optional[str] = ..., submap_id: _Optional[str] = ..., server_ms: _Optional[float] = ..., timestamp: _Optional[float] = ..., dropped: _Optional[_Iterable[int]] = ..., dropped_total: _Optional[int] = ..., error_code: _Optional[str] = ..., session: _Optional[str] = ..., fitness: _Optional[float] = ...) -> None: ...
