@@ -302,7 +302,7 @@ class MapCache:
         self._items: "OrderedDict[bytes, MapCloud]" = OrderedDict()
         self._bytes = 0
         self._lock = threading.Lock()
-        self.hits = self.misses = 0
+        self.hits = self.misses = self.evictions = 0
 
     def prepare(self, cloud: np.ndarray, conf: dict | None = None) -> MapCloud:
         import hashlib
@@ -325,6 +325,7 @@ class MapCache:
                 while self._bytes > self.max_bytes and self._items:
                     _, old = self._items.popitem(last=False)
                     self._bytes -= old.nbytes
+                    self.evictions += 1
         return prepared
 
     def __len__(self) -> int:

@@ -110,9 +110,30 @@ class Service:
             b.start()
             self.batchers[name] = b
         self.metrics.submaps.set_function(lambda: len(self.store))  # replicas see each other's writes
+        self.metrics.registration_cache.set_function(lambda: len(self.map_cache))
         self.ready = True
         self.metrics.ready.set(1)
         log.info("service: %s ready in %.1f s (D=%d, %d submaps)", self.bundle.name, time.monotonic() - t0, self.bundle.descriptor_dim, len(self.store))
+        if s.registration_warm and s.registration_cache_mb > 0:
+            self._prep.submit(self._warm_clouds)
+
+    def _warm_clouds(self) -> None:
+        """On a prep thread after start: the stored submaps' registration sides prepared into the cache, newest first,
+        until it is full, so that the first RGB-D query against a submap does not pay for it (1-5 s for a large one)."""
+        t0, done = time.monotonic(), 0
+        conf = defaults.localize(self.settings)["registration"]
+        for record in sorted(self.store.list(), key=lambda r: r.get("created", ""), reverse=True):
+            if self.draining or self.map_cache.evictions:
+                break
+            try:
+                cloud = self.store.cloud(record["id"]) if record.get("cloud") else None
+            except (NotFound, ServiceError):  # deleted since, or the database is away: a query will prepare it
+                continue
+            if cloud is not None:
+                self.map_cache.prepare(cloud, conf)
+                done += 1
+        if done:
+            log.info("service: prepared %d submap clouds for registration in %.1f s", done, time.monotonic() - t0)
 
     def _load(self) -> tuple[Bundle, Engine, SubmapStore]:
         s = self.settings

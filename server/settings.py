@@ -187,6 +187,7 @@ class Settings(BaseSettings):
     localize_registration_keypoints: int = Field(lcd_rgbd.confs["default"]["lcd_keypoints"], ge=3, le=4096,
                                                  description="registration: LCD 3D patches described of the query's depth cloud")
     registration_cache_mb: int = Field(256, ge=0, description="prepared submap clouds (normals, FPFH) kept in memory for registration")
+    registration_warm: bool = Field(True, description="after start, prepare the stored submaps' clouds in the background, newest first, until the cache is full")
     localize_feature_ratio: float = Field(0.9, gt=0.0, le=1.0, description="Lowe's ratio of the feature matches (1.0: off)")
     # tracking (gRPC Track, the /track WebSocket; lcd.track): a pose for every frame of a camera stream
     track_max_sessions: int = Field(16, ge=1, description="tracking sessions open at once; more are refused (503 / UNAVAILABLE)")

@@ -41,6 +41,7 @@ class Metrics:
         self.rejections = Counter("lcd_rejected_requests", "requests refused or dropped by a batcher", ["model", "reason"], registry=r)
         self.ready = Gauge("lcd_ready", "1 once models are loaded and warmed up", registry=r)
         self.submaps = Gauge("lcd_submaps", "submaps in the index", registry=r)
+        self.registration_cache = Gauge("lcd_registration_cache_submaps", "submap clouds prepared for RGB-D registration, held in memory", registry=r)
         self.prep_queue = Gauge("lcd_prep_queue_depth", "preparation jobs (patch extraction, decoding, matching) queued or running", registry=r)
         self.limit_rejections = Counter("lcd_limit_rejections", "requests refused by a work limit before any work", ["limit"], registry=r)
         self.auth_requests = Counter("lcd_auth_requests", "API key checks by the key's role (none: no valid key) and outcome", ["role", "outcome"], registry=r)

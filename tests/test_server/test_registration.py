@@ -157,3 +157,23 @@ class TestBadDepth:
     def test_no_500_was_served(self, client, submap):
         text = client.get("/metrics").text
         assert not [line for line in text.splitlines() if 'route="/localize"' in line and 'status="500"' in line]
+
+
+def test_a_restarted_server_prepares_the_stored_clouds(bundle_dir, room, tmp_path):
+    """The registration sides of stored submaps are prepared in the background after start, not by the first query."""
+    from lcd.client import LCDClient
+    from lcdtest.helpers import metric, wait_for
+    from lcdtest.servers import ServerProcess
+
+    data, env = tmp_path / "data", {"LCD_SUBMAP_VOXEL_SIZE": "0.3"}
+    first = ServerProcess(bundle_dir, data, tmp_path / "one.log", env).wait_ready()
+    try:
+        with LCDClient(first.url, timeout=120) as c:
+            c.add_submap("warm", cloud=cloud_from_frame(room.frame(8), stride=2))
+    finally:
+        assert first.stop() == 0
+    again = ServerProcess(bundle_dir, data, tmp_path / "two.log", env).wait_ready()
+    try:
+        wait_for(lambda: metric(again.url, "lcd_registration_cache_submaps") == 1, timeout=60, what="the background preparation")
+    finally:
+        assert again.stop() == 0, again.log()
