@@ -90,25 +90,33 @@ def oracle_submap(pose: np.ndarray, plans: list[list[int]], poses: np.ndarray) -
     return best
 
 
-def build_maps(s, enc, plans: list[list[int]], conf: dict, seed: int = 0, quiet: bool = True):
+def build_maps(s, enc, plans: list[list[int]], conf: dict, seed: int = 0, quiet: bool = True, *, features: bool = True,
+               centers: np.ndarray | None = None, prefix: str | None = None):  # fmt: skip
     """The submaps of ``plans`` (keyframe lists of scan ``s``) as the service builds uploaded ones: (maps {id: MapData},
-    info [{"id", "keyframes", "points", "descriptors", "features", "bounds"}], VLADs (S, D), the VLAD dictionary)."""
+    info [{"id", "keyframes", "points", "descriptors", "features", "bounds", "cameras"}], VLADs (S, D), the VLAD dictionary).
+
+    features: lift the keyframes' SIFT (False: bare clouds, as ``POST /submaps`` stores a cloud); centers: the VLAD
+    dictionary of maps built before (None: the bundle's, else fitted on the first submap, the store's rule); prefix: of
+    the ids (default the scan's name). Each submap keeps its cloud at ``conf["cloud_voxel"]`` (the service's 1 cm)."""
     maps: dict[str, MapData] = {}
     info, vlads = [], []
-    centers = enc.bundle.vocabulary
+    centers = enc.bundle.vocabulary if centers is None else centers
+    voxel = conf.get("cloud_voxel", rgbd_confs["default"]["cloud_voxel"])
     for k, keys in enumerate(plans):
         kfs = [Keyframe(s.color(i), s.depth(i), s.poses[i], s.intrinsics) for i in keys]
-        sub = build_submap(enc, enc.spec, kfs, conf["voxel_size"], conf["max_keypoints"], seed=seed, max_patch_points=conf["max_patch_points"])
-        sid = f"{s.name}-{k:03d}"
+        sub = build_submap(enc, enc.spec, kfs, conf["voxel_size"], conf["max_keypoints"], seed=seed, max_patch_points=conf["max_patch_points"],
+                           features=features)  # fmt: skip
+        sid = f"{prefix or s.name}-{k:03d}"
         if centers is None:  # the store's rule: a dictionary fitted once on the first submap
             centers = fit_dictionary(sub.descriptors, conf["clusters"], seed)
         # the cloud an RGB-D query registers to, as the service stores it (submap_cloud_voxel)
-        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features, sub.nominal_depth, voxel_mean(sub.cloud, rgbd_confs["default"]["cloud_voxel"]).astype(np.float32))
+        maps[sid] = MapData(sub.descriptors, sub.keypoints, sub.features, sub.nominal_depth, voxel_mean(sub.cloud, voxel).astype(np.float32))
         vlads.append(vlad(sub.descriptors, centers))
         xyz = sub.cloud[:, :3]
-        info.append({"id": sid, "keyframes": keys, "points": len(sub.cloud), "descriptors": len(sub.descriptors), "features": len(sub.features),
+        n_features = len(sub.features) if sub.features is not None else 0
+        info.append({"id": sid, "keyframes": keys, "points": len(sub.cloud), "descriptors": len(sub.descriptors), "features": n_features,
                      "bounds": [xyz.min(0).tolist(), xyz.max(0).tolist()], "cameras": [np.r_[s.poses[i][:3, 3], s.poses[i][:3, 2]].tolist() for i in keys]})  # fmt: skip
-        _log(quiet, f"submap {k + 1}/{len(plans)}: frames {keys[0]}..{keys[-1]}, {len(sub.descriptors)} descriptors, {len(sub.features)} features")
+        _log(quiet, f"{s.name}: submap {k + 1}/{len(plans)}, frames {keys[0]}..{keys[-1]}, {len(sub.descriptors)} descriptors, {n_features} features")
     return maps, info, vlads, centers
 
 

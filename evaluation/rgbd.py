@@ -29,15 +29,14 @@ from pathlib import Path
 import numpy as np
 
 from lcd.localize import pose_error
-from lcd.maps import Keyframe, build_submap, confs as map_confs
-from lcd.patches import voxel_mean
-from lcd.relocalize import MapData, RGBDQuery, localize_in_map, retrieve, retrieve_rgbd
+from lcd.maps import confs as map_confs
+from lcd.relocalize import RGBDQuery, localize_in_map, retrieve, retrieve_rgbd
 from lcd.rgbd import confs as rgbd_confs
 from lcd.scans import open_scan, parse_frames, plan_submaps
-from lcd.vlad import fit_dictionary, vlad
+from lcd.vlad import vlad
 from lcd.evaluation.common import EvalError, format_table, frames_str, load_encoders, settings
 from lcd.evaluation.localization import query_frames, summarize
-from lcd.evaluation.relocalization import oracle_submap
+from lcd.evaluation.relocalization import build_maps, oracle_submap
 
 confs = {
     "default": {
@@ -72,25 +71,17 @@ def cloud_maps(scans: list, enc, conf: dict, held: list[set[int]], seed: int = 0
     """Bare-cloud submaps of every scan minus its held frames: ({id: MapData}, {id: room index}, per room its plans and
     ids, VLADs (S, D), the dictionary)."""
     maps, room_of, plans_of, vlads = {}, {}, [], []
-    centers = enc.bundle.vocabulary
+    centers = None
     for r, s in enumerate(scans):
         usable = [i for i in range(len(s)) if s.valid[i] and i not in held[r]]
         if not usable:
             raise EvalError(f"{s.name}: no frame is left for the map; ask for fewer --queries or a smaller --exclude")
         plans = plan_submaps(usable, conf["submap_frames"], conf["overlap"], conf["keyframe_stride"])
-        ids = []
-        for k, keys in enumerate(plans):
-            kfs = [Keyframe(s.color(i), s.depth(i), s.poses[i], s.intrinsics) for i in keys]
-            sub = build_submap(enc, enc.spec, kfs, conf["voxel_size"], conf["max_keypoints"], seed=seed, max_patch_points=conf["max_patch_points"],
-                               features=False)  # fmt: skip
-            sid = f"{r}-{s.name}-{k:03d}"
-            if centers is None:
-                centers = fit_dictionary(sub.descriptors, conf["clusters"], seed)
-            maps[sid] = MapData(sub.descriptors, sub.keypoints, None, None, voxel_mean(sub.cloud, conf["cloud_voxel"]).astype(np.float32))
-            room_of[sid] = r
-            ids.append(sid)
-            vlads.append(vlad(sub.descriptors, centers))
-            _log(quiet, f"{s.name}: submap {k + 1}/{len(plans)}, frames {keys[0]}..{keys[-1]}, {len(maps[sid].cloud)} cloud points")
+        room, _, room_vlads, centers = build_maps(s, enc, plans, conf, seed, quiet, features=False, centers=centers, prefix=f"{r}-{s.name}")
+        ids = list(room)
+        maps.update(room)
+        room_of.update({sid: r for sid in ids})
+        vlads += room_vlads
         plans_of.append((plans, ids))
     return maps, room_of, plans_of, np.stack(vlads), centers
 

@@ -126,12 +126,10 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
     enc = load_encoders(model, threads=threads)
     plans = plan_submaps(usable, conf["submap_frames"], conf["overlap"], conf["keyframe_stride"])
     t = time.perf_counter()
-    maps, info, vlads, centers = build_maps(s, enc, plans, conf, seed, quiet)
+    maps, info, vlads, centers = build_maps(s, enc, plans, conf, seed, quiet, features=not conf["clouds_only"])
     t_map = time.perf_counter() - t
     ids, database = list(maps), np.stack(vlads)
     if conf["clouds_only"]:  # what POST /submaps stores for a cloud: no features, no keyframe cameras (the box decides what is near)
-        for sid, data in maps.items():
-            data.features = None
         for x in info:
             x.pop("cameras", None)
     records = {x["id"]: x for x in info}

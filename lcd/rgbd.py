@@ -26,6 +26,9 @@ Numpy and scipy only.
 
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -295,9 +298,6 @@ class MapCache:
     content (a replaced submap prepares afresh). Thread-safe; ``max_bytes`` 0 keeps nothing."""
 
     def __init__(self, max_bytes: int):
-        import threading
-        from collections import OrderedDict
-
         self.max_bytes = int(max_bytes)
         self._items: "OrderedDict[bytes, MapCloud]" = OrderedDict()
         self._bytes = 0
@@ -305,8 +305,6 @@ class MapCache:
         self.hits = self.misses = self.evictions = 0
 
     def prepare(self, cloud: np.ndarray, conf: dict | None = None) -> MapCloud:
-        import hashlib
-
         c = _conf(conf)
         key = hashlib.blake2b(np.ascontiguousarray(cloud).tobytes(), digest_size=16,
                               person=repr((c["icp"]["scales"], c["keypoint_voxel"], c["fpfh_radius"], c["normal_radius"])).encode()[:16]).digest()  # fmt: skip
