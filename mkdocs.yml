@@ -53,6 +53,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Guides:
+      - From your phone scan to a live pose: guides/captures.md
       - Localize photos in a scanned room: guides/localize.md
       - Track a camera live: guides/track.md
       - RGB-D frames in a map of clouds: guides/rgbd.md

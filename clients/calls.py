@@ -207,6 +207,18 @@ class API:
         """The record of one submap."""
         return self._call(Call("get_submap", {"id": str(id)}), timeout)
 
+    def submap_cloud(self, id: str, max_points: int | None = None, timeout=None):
+        """The stored coloured cloud of a submap, what a viewer draws: (N, 6) float32 xyz metres + rgb in [0, 1], at most
+        ``max_points`` (server default ``LCD_SUBMAP_CLOUD_POINTS``, at most ``LCD_SUBMAP_CLOUD_MAX_POINTS``), a uniform seeded
+        subset of the points stored (the descriptor points in grey for a submap stored without its cloud)."""
+        return self._call(Call("submap_cloud", {"id": str(id), "max_points": _opt(max_points, int)}), timeout)
+
+    def submap_keyframes(self, id: str, timeout=None):
+        """The keyframes of a submap as a viewer shows them, in order: [{"pose": (4, 4) float64 camera-to-world (OpenCV camera
+        axes), "intrinsics": {fx, fy, cx, cy, width, height} of the thumbnail, "thumbnail": JPEG bytes}]; [] for a cloud submap
+        or one stored before thumbnails were kept (its record's ``cameras`` still say where its keyframes were)."""
+        return self._call(Call("submap_keyframes", {"id": str(id)}), timeout)
+
     def delete_submap(self, id: str, timeout=None):
         """Delete a submap."""
         return self._call(Call("delete_submap", {"id": str(id)}), timeout)
@@ -300,7 +312,7 @@ class SyncAPI(API):
         """Build a map of an RGB-D scan: its submaps of consecutive frames, uploaded with their keyframes.
 
         Args:
-            scan: a scan folder (3DMatch, Redwood or TUM layout) with depth and poses.
+            scan: a scan folder or capture file in any format of :mod:`lcd.scans` (or an opened Scan) with depth and poses.
             name: the submaps' id prefix and ``metadata.map`` (default: the folder's name); a map
                 built again under its name replaces its submaps (stale ones are deleted at the end).
             frames: a frame range 'a:b'; exclude: frames left out ('90:111,200'), e.g. held-out queries.

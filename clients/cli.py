@@ -8,10 +8,13 @@
     lcd submaps add room-1 room1.ply --metadata '{"floor": 1}'   |   list   |   get ID   |   delete ID
     lcd submaps search query.png --k 5
     lcd map build --scan scans/my-room --submap-frames 30 --overlap 10     # submaps of an RGB-D scan, with keyframes
+    lcd map view --port 8080 --results where.json --follow live.jsonl    # the map, keyframes and poses in a 3D web view
     lcd localize query.png --intrinsics '{"fx": 525, "fy": 525, "cx": 319.5, "cy": 239.5}' --out pose.npz   # retrieval, then pose
     lcd localize query.png --submap room-1 --intrinsics K.json       # in one stored submap
+    lcd localize query.png --intrinsics K.json --plot where.png --gt-pose T.txt   # a picture: matches + top view (viewer extra)
     lcd track --scan scans/my-room --frames 100:200 --out track.json --tum track.txt   # a pose per frame, streamed
     lcd track --video walk.mp4 --intrinsics K.json --fps 30 --server grpc://127.0.0.1:50051
+    lcd track --scan scans/my-walk --plot track.png                 # the trajectory by state over the map (and the scan's truth)
     lcd complete-depth query.png --samples samples.npz --intrinsics K.json --grid 50 --out depth.png
 
 ``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC (``grpcs://`` and
@@ -66,6 +69,33 @@ def _json_arg(value: str | None, name: str) -> Any:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise SystemExit(f"lcd: {name} is not valid JSON ({exc})") from None
+
+
+def _pose_arg(value: str | None, name: str) -> np.ndarray | None:
+    """A (4, 4) pose: a .txt of 16 numbers (4 rows of 4), a .npy, a .json file or inline JSON."""
+    if value is None:
+        return None
+    path = Path(value)
+    try:
+        T = np.loadtxt(path, ndmin=1) if path.suffix == ".txt" else np.load(path) if path.suffix == ".npy" else np.asarray(_json_arg(value, name), float)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"lcd: {name} {value}: {exc}") from None
+    if np.size(T) != 16 or not np.isfinite(T).all():
+        raise SystemExit(f"lcd: {name} must be a 4x4 camera-to-world pose (16 finite numbers), got shape {np.shape(T)}")
+    return np.asarray(T, np.float64).reshape(4, 4)
+
+
+def _plots(args: argparse.Namespace):
+    """:mod:`lcd.client.plots` when ``--plot`` is asked for (checked before any work: matplotlib is the viewer extra), else None."""
+    if getattr(args, "plot", None) is None:
+        return None
+    from lcd.client import plots
+
+    try:
+        plots.require()
+    except ImportError as exc:
+        raise SystemExit(f"lcd {args.client_command} --plot: {exc}") from None
+    return plots
 
 
 def _write(out: Path | None, arrays: dict[str, np.ndarray], summary: dict) -> None:
@@ -152,7 +182,9 @@ def _image_arg(path: Path) -> Any:
 
 
 def map_build(args: argparse.Namespace) -> None:
-    """``lcd map build --scan DIR``: cut an RGB-D scan into submaps and upload them with their keyframes."""
+    """``lcd map build --scan DIR``: cut an RGB-D scan into submaps and upload them with their keyframes (``lcd map view``: :func:`map_view`)."""
+    if args.map_command == "view":
+        return map_view(args)
     with _client(args) as client:
         records = client.build_map(
             args.scan, args.name, frames=args.frames, exclude=args.exclude, submap_frames=args.submap_frames, overlap=args.overlap,
@@ -163,6 +195,28 @@ def map_build(args: argparse.Namespace) -> None:
                       "features": sum(int((r.get("features") or {}).get("count", 0)) for r in records)}))  # fmt: skip
 
 
+def map_view(args: argparse.Namespace) -> None:
+    """``lcd map view``: the stored map, keyframes and result poses in a 3D web view (:mod:`lcd.client.view`), until Ctrl-C."""
+    from lcd.client import view
+
+    view._viser()  # the clear message before connecting, when the viewer extra is missing
+    missing = [str(p) for p in args.results if not p.is_file()]  # --follow may not exist yet: lcd track makes it
+    if missing:
+        raise SystemExit(f"lcd map view: no results file {', '.join(missing)}")
+    with _client(args) as client:
+        view.run(client, args.host, args.port, args.max_points, args.results, args.follow, map_name=args.map, interval=args.interval)
+
+
+def _live(path: Path | None):
+    """``lcd track --live FILE``: the file each result is appended to as one JSON line, flushed (a null context without)."""
+    import contextlib
+
+    if path is None:
+        return contextlib.nullcontext()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return open(path, "w", buffering=1)
+
+
 def localize(args: argparse.Namespace) -> None:
     """``lcd localize IMAGE --intrinsics K [--submap ID | --cloud C]``: the camera pose of an image in a map."""
     if args.submap is not None and args.cloud is not None:
@@ -171,15 +225,32 @@ def localize(args: argparse.Namespace) -> None:
     if args.out is not None and Path(args.out).suffix != ".npz":
         raise SystemExit("lcd localize: --out must be a .npz (pose when found, uv, xyz, inliers)")
     cloud = None if args.cloud is None else (np.load(args.cloud) if Path(args.cloud).suffix == ".npy" else Path(args.cloud))
+    plots, gt_pose = _plots(args), _pose_arg(args.gt_pose, "--gt-pose")
     with _client(args) as client:
         loc = client.localize(_image_arg(args.image), intrinsics, submap_id=args.submap, cloud=cloud, depth=args.depth, depth_scale=args.depth_scale,
                               max_keypoints=args.max_keypoints, patch_size=args.patch_size, ratio=args.ratio, reprojection_px=args.reprojection_px,
                               method=args.method, candidates=args.candidates, retrieval=args.retrieval)  # fmt: skip
+        if plots is not None:
+            from lcd.codec import decode_ply, intrinsics_dict
+
+            try:
+                K = intrinsics_dict(intrinsics)
+            except (TypeError, ValueError):  # a 3x3 matrix: the frusta then take a 60 degree view
+                K = None
+            given = None if cloud is None else cloud if isinstance(cloud, np.ndarray) else decode_ply(Path(cloud).read_bytes())
+            plot = plots.write_localization_png(args.plot, args.image, loc, client=client, intrinsics=K, gt_pose=gt_pose, cloud=given)
     summary = {"success": loc.success, "reason": loc.reason, "pose": None if loc.pose is None else loc.pose.tolist(), "submap_id": loc.submap_id,
                "method": loc.method, "num_inliers": loc.num_inliers, "num_matches": loc.num_matches, "num_keypoints": loc.num_keypoints,
                "num_points": loc.num_points, "candidates": list(loc.candidates)}  # fmt: skip
     if loc.thresholds is not None:
         summary.update(fitness=loc.fitness, inlier_rmse=loc.inlier_rmse, thresholds=loc.thresholds)
+    if gt_pose is not None and loc.pose is not None:
+        from lcd.client.plots import pose_error  # numpy only (lcd.localize's needs OpenCV, which the SDK does not)
+
+        rot, trans = pose_error(loc.pose, gt_pose)
+        summary.update(rotation_error_deg=round(rot, 4), translation_error_m=round(trans, 5))
+    if plots is not None:
+        summary["plot"] = str(plot)
     result = {"uv": loc.uv, "xyz": loc.xyz, "inliers": loc.inliers}
     if loc.pose is not None:
         result = {"pose": loc.pose, **result}
@@ -235,6 +306,7 @@ def track(args: argparse.Namespace) -> None:
     from lcd.scans import open_scan, parse_frames
 
     sources = [x for x in (args.scan, args.video, args.images) if x is not None]
+    plots = _plots(args)
     if len(sources) != 1:
         raise SystemExit("lcd track: give one of --scan DIR (an RGB-D scan), --video FILE or --images DIR (with --intrinsics)")
     frames = parse_frames(args.frames)
@@ -279,8 +351,8 @@ def track(args: argparse.Namespace) -> None:
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    session = None
-    with _client(args) as client, tqdm(total=total, unit="frame", disable=args.quiet, file=sys.stderr) as bar:
+    session, used = None, []
+    with _client(args) as client, tqdm(total=total, unit="frame", disable=args.quiet, file=sys.stderr) as bar, _live(args.live) as live:
         for r in client.track(paced(), intrinsics, method=args.method, candidates=args.candidates, window=None if args.fps else args.window,
                               timeout=args.timeout):  # fmt: skip
             now = time.perf_counter()
@@ -291,8 +363,19 @@ def track(args: argparse.Namespace) -> None:
                              "reason": r.reason, "server_ms": round(r.server_ms, 2), "round_trip_ms": round(1000.0 * (now - sent[r.index]), 2),
                              "received_at": time.time()}  # fmt: skip
             bar.update(1 + len(r.dropped))
+            for i in (*r.dropped, r.index) if live is not None else ():  # lcd map view --follow reads them as they come
+                live.write(json.dumps({"index": i, **rows[i]}) + "\n")
             bar.set_postfix(state=r.state, refresh=False)
-    wall = time.perf_counter() - t0
+            if r.submap_id and r.submap_id not in used:
+                used.append(r.submap_id)
+        wall = time.perf_counter() - t0
+        if plots is not None:  # the map drawn: the submaps the poses were in, fetched while the client is open
+            gt = None
+            if scan is not None:
+                gt = np.asarray(scan.poses, np.float64)[[rows[i]["frame"] for i in sorted(rows)]]
+                gt[~np.asarray(scan.valid, bool)[[rows[i]["frame"] for i in sorted(rows)]]] = np.nan
+            plot = plots.write_track_png(args.plot, [rows[i] for i in sorted(rows)], client=client, submaps=used, gt_poses=gt,
+                                         title=f"lcd track {scan.name if scan is not None else Path(sources[0]).name} ({scan.layout if scan is not None else 'frames'})")  # fmt: skip
     out = [rows[i] for i in sorted(rows)]
     states = [r["state"] for r in out]
     served = [r["server_ms"] for r in out if r["server_ms"] is not None]
@@ -312,11 +395,14 @@ def track(args: argparse.Namespace) -> None:
         for r in out:
             if r["pose"] is not None:
                 T = np.asarray(r["pose"])
-                stamp = float(scan.frame_names[r["frame"]]) if scan is not None and scan.layout == "tum" else float(r["frame"])
+                stamp = scan.timestamp(r["frame"]) if scan is not None else None
+                stamp = float(r["frame"]) if stamp is None else stamp
                 lines.append(" ".join(f"{v:.6f}" for v in [stamp, *T[:3, 3], *matrix_to_quaternion(T[:3, :3])]))
         args.tum.parent.mkdir(parents=True, exist_ok=True)
         args.tum.write_text("# timestamp tx ty tz qx qy qz qw (camera-to-world)\n" + "\n".join(lines) + ("\n" if lines else ""))
         summary["tum"] = str(args.tum)
+    if plots is not None:
+        summary["plot"] = str(plot)
     print(json.dumps(summary))
 
 
@@ -386,7 +472,7 @@ def register(commands) -> None:
 
     mp = sub.add_parser("map", help="maps of RGB-D scans on a running server")
     msub = mp.add_subparsers(dest="map_command", required=True)
-    mb = msub.add_parser("build", help="cut an RGB-D scan (3DMatch, Redwood or TUM layout) into submaps and upload them with their keyframes")
+    mb = msub.add_parser("build", help="cut an RGB-D scan or capture (any format of lcd.scans: research layouts, Stray, Record3D, nerfstudio, ScanNet, ARKitScenes) into submaps and upload them with their keyframes")
     mb.add_argument("--scan", required=True, type=Path, help="scan folder with colour, depth and poses")
     mb.add_argument("--name", default=None, help="map name: the submap id prefix (default: the scan folder's name); a rebuild under it replaces its submaps")
     mb.add_argument("--frames", default=None, help="frame range to map, e.g. 0:200")
@@ -397,6 +483,17 @@ def register(commands) -> None:
     mb.add_argument("--metadata", default=None, help="JSON object (or a .json file) stored with every submap")
     mb.add_argument("--quiet", action="store_true", help="no progress bar")
     common(mb)
+    mv = msub.add_parser("view", help="the stored map in a 3D web view (viser, offline; the viewer extra): submap clouds, keyframes with their "
+                                      "thumbnails, and the poses of lcd localize / lcd track results")
+    mv.add_argument("--host", default="127.0.0.1", help="address the web view listens on (default 127.0.0.1)")
+    mv.add_argument("--port", type=int, default=8080, help="port of the web view (default 8080)")
+    mv.add_argument("--max-points", type=int, default=200_000, help="points of all submap clouds together, split over the submaps (default 200000)")
+    mv.add_argument("--map", default=None, help="only the submaps of this map (its lcd map build --name)")
+    mv.add_argument("--results", type=Path, nargs="+", action="extend", default=[], metavar="FILE",
+                    help="results to draw: lcd localize's JSON (its stdout) or --out .npz, lcd track --out JSON or --live JSON lines")
+    mv.add_argument("--follow", type=Path, default=None, metavar="FILE", help="a growing lcd track --live FILE (or --out FILE), re-read every --interval s and drawn live")
+    mv.add_argument("--interval", type=float, default=1.0, help="seconds between reads of --follow (default 1)")
+    common(mv)
     mp.set_defaults(func=_run_client, client_command="map")
 
     lo = sub.add_parser("localize", help="camera pose of an image: retrieval over the stored submaps, one submap, or a cloud, from a running server")
@@ -416,6 +513,10 @@ def register(commands) -> None:
     lo.add_argument("--ratio", type=float, default=None, help="Lowe's ratio of the matches (server default 1.0: off)")
     lo.add_argument("--reprojection-px", type=float, default=None, help="RANSAC inlier threshold (server default 8)")
     lo.add_argument("--out", type=Path, default=None, help=".npz: pose (when found), uv, xyz, inliers")
+    lo.add_argument("--plot", type=Path, default=None, help="FILE.png: the photo with its matches (inliers green, outliers red) beside a top view of the "
+                                                            "map with the camera (needs matplotlib: pip install 'lcd-service[viewer]')")
+    lo.add_argument("--gt-pose", default=None, help="the true (4, 4) camera-to-world pose (.txt, .npy, .json or inline JSON): drawn with --plot, "
+                                                    "its error reported")
     common(lo)
     lo.set_defaults(func=_run_client, client_command="localize")
 
@@ -423,7 +524,6 @@ def register(commands) -> None:
     tr.add_argument("--scan", type=Path, default=None, help="an RGB-D scan folder: its colour frames and intrinsics (and with --depth its depth; "
                                                             "never its poses)")
     tr.add_argument("--depth", action="store_true", help="--scan: send each frame's depth too (tracked by colored ICP against the submaps' clouds)")
-    tr.add_argument("--layout", default=None, help="the scan's layout (default: detected)")
     tr.add_argument("--video", type=Path, default=None, help="a video file (decoded with OpenCV), with --intrinsics")
     tr.add_argument("--images", type=Path, default=None, help="a folder of .png / .jpg frames in name order, with --intrinsics")
     tr.add_argument("--intrinsics", default=None, help='--video / --images: JSON {"fx", "fy", "cx", "cy", "width", "height"} or a .json file')
@@ -434,7 +534,11 @@ def register(commands) -> None:
     tr.add_argument("--method", choices=["auto", "features", "lcd", "registration"], default=None, help="how frames are relocalized (server default auto)")
     tr.add_argument("--candidates", type=int, default=None, help="retrieval at relocalization: submaps tried (server default 3)")
     tr.add_argument("--out", type=Path, default=None, help="FILE.json: {frames: [{frame, state, pose, server_ms, round_trip_ms, received_at}], summary}")
+    tr.add_argument("--live", type=Path, default=None, help="FILE.jsonl: one JSON line per result ({index, frame, state, pose, ...}) as it arrives "
+                                                           "(lcd map view --follow FILE draws them live; --out is written at the end)")
     tr.add_argument("--tum", type=Path, default=None, help="also a TUM trajectory file (timestamp tx ty tz qx qy qz qw) of the frames with a pose")
+    tr.add_argument("--plot", type=Path, default=None, help="FILE.png: the trajectory by state over a top view of the map; with --scan its true "
+                                                            "trajectory and the per-frame position error (needs matplotlib: pip install 'lcd-service[viewer]')")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     common(tr)
     tr.set_defaults(func=_run_client, client_command="track")

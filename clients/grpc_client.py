@@ -48,6 +48,8 @@ _RPC = {
     "add_submap": ("AddSubmap", lcd_pb2.AddSubmapRequest),
     "list_submaps": ("ListSubmaps", lcd_pb2.ListSubmapsRequest),
     "get_submap": ("GetSubmap", lcd_pb2.GetSubmapRequest),
+    "submap_cloud": ("GetSubmapCloud", lcd_pb2.GetSubmapCloudRequest),
+    "submap_keyframes": ("GetSubmapKeyframes", lcd_pb2.GetSubmapKeyframesRequest),
     "delete_submap": ("DeleteSubmap", lcd_pb2.DeleteSubmapRequest),
     "search_submaps": ("SearchSubmaps", lcd_pb2.SearchSubmapsRequest),
     "localize": ("Localize", lcd_pb2.LocalizeRequest),
@@ -126,6 +128,12 @@ def decode(call: Call, reply: Any) -> Any:
                              "inlier_rmse": opt(reply, "inlier_rmse"), "thresholds": thresholds}, from_tensor)  # fmt: skip
     if op == "complete_depth":
         return from_tensor(reply.depth, "depth")
+    if op == "submap_cloud":
+        return from_tensor(reply.points, "points")
+    if op == "submap_keyframes":
+        return [{"pose": from_tensor(k.pose, "pose").astype(np.float64), "thumbnail": bytes(k.thumbnail),
+                 "intrinsics": {"fx": k.intrinsics.fx, "fy": k.intrinsics.fy, "cx": k.intrinsics.cx, "cy": k.intrinsics.cy,
+                                "width": k.intrinsics.width, "height": k.intrinsics.height}} for k in reply.keyframes]  # fmt: skip
     if op == "model_card":
         return from_struct(reply.card)
     raise ValueError(f"unknown call {op!r}")

@@ -16,6 +16,7 @@ server's 504. 503s and refused connections are retried with bounded exponential 
 
 from __future__ import annotations
 
+import base64
 import json
 from typing import Any, AsyncIterable, AsyncIterator, Iterable, Iterator
 from urllib.parse import quote
@@ -41,6 +42,8 @@ ROUTES = {
     "add_submap": ("POST", "/submaps"),
     "list_submaps": ("GET", "/submaps"),
     "get_submap": ("GET", "/submaps/{id}"),
+    "submap_cloud": ("GET", "/submaps/{id}/cloud"),
+    "submap_keyframes": ("GET", "/submaps/{id}/keyframes"),
     "delete_submap": ("DELETE", "/submaps/{id}"),
     "search_submaps": ("POST", "/submaps/search"),
     "localize": ("POST", "/localize"),
@@ -85,6 +88,8 @@ def encode(call: Call, timeout: float | None) -> dict[str, Any]:
         else:
             out["content"] = arrays.dumps(args)
             headers["Content-Type"] = "application/json"
+    elif args:  # a GET's arguments: the query string
+        out["params"] = args
     return out
 
 
@@ -113,6 +118,12 @@ def decode(call: Call, body: Any) -> Any:
         return localization(body, _array)
     if op == "complete_depth":
         return _array(body["depth"])
+    if op == "submap_cloud":
+        return _array(body["points"])
+    if op == "submap_keyframes":
+        return [{"pose": np.asarray(k["pose"], np.float64), "thumbnail": base64.b64decode(k["thumbnail"]),
+                 "intrinsics": {**{n: float(k["intrinsics"][n]) for n in ("fx", "fy", "cx", "cy")}, "width": int(k["intrinsics"]["width"]),
+                                "height": int(k["intrinsics"]["height"])}} for k in body["keyframes"]]  # fmt: skip
     return body  # add_submap, get_submap, search_submaps, model_card: JSON as it is
 
 

@@ -5,14 +5,17 @@
         records = client.build_map("scans/my-room")        # one submap per 30 frames, 10 shared
         loc = client.localize("photo.jpg", intrinsics)    # where was it taken? (retrieval, then pose)
 
-:func:`plan` reads a scan in any layout :func:`lcd.scans.open_scan` knows (3DMatch, Redwood,
-TUM: file lists, poses and intrinsics only, no pixel is decoded, so the SDK needs no
-OpenCV), keeps its frames with finite poses (minus ``exclude``), and cuts them into submaps
-of consecutive frames (:func:`lcd.scans.plan_submaps`). Every keyframe's colour and depth
-file must exist and its upload fit ``max_request_bytes``: a scan without depth or poses fails
-here, before anything is sent. Each submap is then one ``add_submap`` call with its
-keyframes as the scan's own encoded files (JPEG / PNG colour, 16-bit PNG depth) and the
-scan's depth scale. Ids are ``<name>-NNN``: building the same scan again under the same
+:func:`plan` reads a scan in any layout :func:`lcd.scans.open_scan` knows (for the
+file-per-frame layouts, 3DMatch, Redwood, TUM, nerfstudio, ARKitScenes: file lists, poses and
+intrinsics only, no pixel is decoded, so the SDK needs no OpenCV), keeps its frames with finite
+poses (minus ``exclude``), and cuts them into submaps of consecutive frames
+(:func:`lcd.scans.plan_submaps`). Every keyframe's colour and depth file must exist and its
+upload fit ``max_request_bytes``: a scan without depth or poses fails here, before anything is
+sent. Each submap is then one ``add_submap`` call with its keyframes as the scan's own encoded
+files (JPEG / PNG colour, 16-bit PNG depth) and the scan's depth scale. Captures whose frames
+are not such files (a video, an archive, a ``.sens``, colour and depth of different sizes) send
+each keyframe decoded into the frame camera: colour as JPEG, depth as a
+16-bit PNG in millimetres. Ids are ``<name>-NNN``: building the same scan again under the same
 name replaces its submaps, and submaps of that name that the new plan no longer has are
 deleted at the end, so a map is never duplicated, even after an interrupted build.
 """
@@ -28,6 +31,8 @@ import numpy as np
 
 from lcd.scans import ScanError, open_scan, parse_frame_set, parse_frames, plan_submaps
 
+from .inputs import depth_png
+
 DEFAULT_MAX_REQUEST_BYTES = 60 * 2**20  # under the server's default 64 MiB body limit
 
 
@@ -38,17 +43,27 @@ class SubmapPlan:
 
     id: str
     frames: list[int]
-    files: list[tuple[Path, Path]] = field(repr=False)
+    files: list[tuple[Path | None, Path | None]] = field(repr=False)
     poses: np.ndarray = field(repr=False)
     intrinsics: dict = field(repr=False)
     depth_scale: float
     metadata: dict = field(repr=False)
     bytes: int = 0
+    scan: Any = field(default=None, repr=False)  # decodes the keyframes that are not files of the frame's own
+    max_request_bytes: int = DEFAULT_MAX_REQUEST_BYTES
 
     def keyframes(self) -> list[dict]:
-        """The keyframes as ``add_submap(keyframes=...)`` takes them: the files' bytes, poses, intrinsics, depth scale."""
-        return [{"color": _read(c, "colour"), "depth": _read(d, "depth"), "pose": pose, "intrinsics": self.intrinsics, "depth_scale": self.depth_scale}
-                for (c, d), pose in zip(self.files, self.poses)]  # fmt: skip
+        """The keyframes as ``add_submap(keyframes=...)`` takes them: encoded colour and depth, poses, intrinsics, depth scale."""
+        out, size = [], 0
+        for i, (c, d), pose in zip(self.frames, self.files, self.poses):
+            color = _read(c, "colour") if c is not None else self.scan.color_jpeg(i)
+            depth, scale = (_read(d, "depth"), self.depth_scale) if d is not None else depth_png(self.scan.depth(i), 1000.0)
+            size += len(color) + len(depth)
+            out.append({"color": color, "depth": depth, "pose": pose, "intrinsics": self.intrinsics, "depth_scale": scale})
+        if size > self.max_request_bytes:
+            raise ValueError(f"submap {self.id} ({len(self.frames)} keyframes) is {size / 2**20:.1f} MiB of images, over {self.max_request_bytes / 2**20:.0f} "
+                             "MiB a request: use fewer --submap-frames or a larger --keyframe-stride")  # fmt: skip
+        return out
 
 
 @dataclass
@@ -84,7 +99,7 @@ def plan(
         s = open_scan(scan)
     except ScanError as exc:
         raise ValueError(f"cannot read the scan {scan}: {exc}") from None
-    name = map_name(scan) if name is None else str(name)
+    name = map_name(s.name) if name is None else str(name)
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]{0,119}", name):
         raise ValueError(f"map name must be 1-120 characters of letters, digits, '.', '_' or '-', starting with a letter or digit; got {name!r}")
     idx = np.arange(len(s))
@@ -103,8 +118,8 @@ def plan(
     intrinsics = {"fx": intr.fx, "fy": intr.fy, "cx": intr.cx, "cy": intr.cy, "width": intr.width, "height": intr.height}
     out = []
     for k, keys in enumerate(runs):
-        files = [(Path(s.color_paths[i]), Path(s.depth_paths[i])) for i in keys]
-        size = sum(_size(c, "colour") + _size(d, "depth") for c, d in files)
+        files = [(s.color_file(i), s.depth_file(i)) for i in keys]
+        size = sum((_size(c, "colour") if c is not None else 0) + (_size(d, "depth") if d is not None else 0) for c, d in files)
         sid = f"{name}-{k:03d}"
         if size > max_request_bytes:
             raise ValueError(
@@ -112,7 +127,7 @@ def plan(
                 f"{max_request_bytes / 2**20:.0f} MiB a request: use fewer --submap-frames or a larger --keyframe-stride"
             )
         meta = {**(metadata or {}), "map": name, "scan": s.name, "frames": [keys[0], keys[-1]], "keyframes": keys}
-        out.append(SubmapPlan(sid, keys, files, s.poses[keys], intrinsics, s.depth_scale, meta, size))
+        out.append(SubmapPlan(sid, keys, files, s.poses[keys], intrinsics, s.depth_scale, meta, size, s, max_request_bytes))
     return MapPlan(name, str(s.root), out)
 
 

@@ -355,9 +355,9 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
 
 # ------------------------------------------------------------------------------ frame sources (lcd track)
 def scan_frames(scan, frames: slice | None = None, depth: bool = False) -> tuple[list[int], Any, Iterator[dict]]:
-    """A scan's frames as the stream sends them: (frame numbers, intrinsics, frames). A frame whose file already
-    has the scan's image size goes as the file's own bytes (no decoding here); others are decoded and resized.
-    depth: each frame carries its depth too (a 16-bit PNG in millimetres)."""
+    """A scan's frames as the stream sends them: (frame numbers, intrinsics, frames). A frame whose colour is a file
+    of the frame camera's size goes as the file's own bytes (no decoding here); others are decoded (a video, an
+    archive) and resized. depth: each frame carries its depth too (a 16-bit PNG in millimetres)."""
     from lcd.codec import image_size
 
     numbers = list(range(len(scan)))[frames] if frames is not None else list(range(len(scan)))
@@ -366,24 +366,15 @@ def scan_frames(scan, frames: slice | None = None, depth: bool = False) -> tuple
 
     def gen():
         for i in numbers:
-            data = open(scan.color_paths[i], "rb").read()
-            head = image_size(data)
-            out = {"image": data if head is not None and head[1:] == size else scan.color(i), "timestamp": _stamp(scan, i), "intrinsics": None}
+            path = scan.color_file(i)
+            data = open(path, "rb").read() if path is not None else None
+            head = image_size(data) if data is not None else None
+            out = {"image": data if head is not None and head[1:] == size else scan.color(i), "timestamp": scan.timestamp(i), "intrinsics": None}
             if depth:
                 out["depth"], out["depth_scale"] = inputs.depth_png(scan.depth(i), 1000.0)
             yield out
 
     return numbers, intr, gen()
-
-
-def _stamp(scan, i: int) -> float | None:
-    """The frame's capture time where the layout records one (TUM: the file names), else None (frame counts)."""
-    if scan.layout != "tum":
-        return None
-    try:
-        return float(scan.frame_names[i])
-    except ValueError:
-        return None
 
 
 def image_files(folder, frames: slice | None = None) -> list:

@@ -30,9 +30,13 @@ def _shadow_package() -> None:
     mapping = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-dir"]
     top = SHADOW / "lcd"
     top.mkdir(parents=True, exist_ok=True)
+    for link in top.iterdir():  # a module that moved (lcd/scans.py -> lcd/scans/) leaves a dangling link
+        if link.is_symlink() and not link.exists():
+            link.unlink()
     for item in (ROOT / "lcd").iterdir():
-        if item.suffix == ".py" and not (top / item.name).exists():
-            (top / item.name).symlink_to(item)
+        package = item.is_dir() and (item / "__init__.py").is_file()  # lcd.scans: one module per format
+        if (item.suffix == ".py" or package) and not (top / item.name).exists():
+            (top / item.name).symlink_to(item, target_is_directory=package)
     for package, folder in mapping.items():
         parts = package.split(".")
         if len(parts) == 2 and not (top / parts[1]).exists():

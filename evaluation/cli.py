@@ -8,9 +8,9 @@ from pathlib import Path
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "lcd-d256"
 
 def _eval(commands) -> None:
-    esub = commands.group("eval", help="the paper's evaluations on an RGB-D scan: tables, JSON and PNG plots")
+    esub = commands.group("eval", help="the paper's evaluations on an RGB-D scan: tables, JSON and PNG plots (PNGs need matplotlib: pip install 'lcd-service[viewer]')")
     m = esub.add_parser("matching", help="2D-3D patch matching: top-1 accuracy at pool sizes, FPR95, precision-recall")
-    m.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    m.add_argument("--scan", required=True, type=Path, help="scan folder or capture file (any format of docs/guides/captures.md)")
     m.add_argument("--model", required=True, type=Path, help="model bundle folder")
     m.add_argument("--baseline-model", default=None, help="untrained bundle of the same architecture (default models/lcd-d256-untrained; 'none' to skip)")
     m.add_argument("--out", type=Path, default=Path("eval"), help="output folder for matching.json and matching_pr.png")
@@ -28,7 +28,7 @@ def _eval(commands) -> None:
                    help="also score the model's descriptors centred per domain (each domain's mean over the evaluated pairs subtracted, renormalised)")
     m.set_defaults(func=_run_eval)
     im = esub.add_parser("image-matching", help="LCD 2D vs SIFT vs ORB descriptors on SIFT keypoints of frame pairs")
-    im.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    im.add_argument("--scan", required=True, type=Path, help="scan folder or capture file (any format of docs/guides/captures.md)")
     im.add_argument("--model", required=True, type=Path, help="model bundle folder")
     im.add_argument("--out", type=Path, default=Path("eval"), help="output folder for image_matching.json and image_matching.png")
     im.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")
@@ -45,10 +45,10 @@ def _eval(commands) -> None:
 def _eval_registration(esub: argparse._SubParsersAction) -> None:
     """``lcd eval registration`` (lcd.evaluation.registration)."""
     r = esub.add_parser("registration", help="3DMatch-style fragment registration: LCD 3D vs FPFH descriptors through RANSAC")
-    r.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    r.add_argument("--scan", required=True, type=Path, help="scan folder or capture file (any format of docs/guides/captures.md)")
     r.add_argument("--model", required=True, type=Path, help="model bundle folder")
     r.add_argument("--baseline-model", default=None, help="untrained bundle of the same architecture (default models/lcd-d256-untrained; 'none' to skip)")
-    r.add_argument("--out", type=Path, default=Path("eval"), help="output folder for registration.json and registration.png")
+    r.add_argument("--out", type=Path, default=Path("eval"), help="output folder for registration.json, registration.png, registration-recall.png (recall against the RMSE threshold) and registration-errors.png (error CDFs)")
     r.add_argument("--frames", default=None, help="frame range, e.g. 0:600 (python slice)")
     r.add_argument("--fragment-frames", type=int, default=50, help="consecutive frames per fragment")
     r.add_argument("--frame-stride", type=int, default=5, help="fuse every n-th frame of a fragment")
@@ -65,7 +65,7 @@ def _eval_registration(esub: argparse._SubParsersAction) -> None:
 def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
     """``lcd eval place-recognition`` (lcd.evaluation.place)."""
     p = esub.add_parser("place-recognition", help="2D-3D place recognition: query images vs fused 3D submaps (VLAD + FAISS), recall@N")
-    p.add_argument("--scan", required=True, type=Path, nargs="+", help="scan folders (3DMatch, Redwood or TUM layout): all their submaps in one database")
+    p.add_argument("--scan", required=True, type=Path, nargs="+", help="scan folders or capture files (any format of docs/guides/captures.md): all their submaps in one database")
     p.add_argument("--model", required=True, type=Path, help="model bundle folder")
     p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for place_recognition.json and place_recognition.png")
     p.add_argument("--frames", default=None, nargs="+", help="frame range for every scan (e.g. 0:300), or one per scan ('all': every frame)")
@@ -101,7 +101,7 @@ def _eval_place_study(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--scan", required=True, type=Path, nargs="+", help="scan folders: all their submaps in one database")
     p.add_argument("--model", required=True, type=Path, help="model bundle folder")
     p.add_argument("--vocabulary-data", required=True, type=Path, nargs="+", help="training h5 pair files the dictionaries are fitted on")
-    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for place_study.json")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for place_study.json and place_study-recall.png")
     p.add_argument("--frames", default=None, nargs="+", help="frame range for every scan, or one per scan ('all': every frame)")
     p.add_argument("--words", type=int, nargs="+", default=[64, 128], help="dictionary sizes")
     p.add_argument("--grid-steps", type=int, nargs="+", default=[32], help="query patch grid steps (px)")
@@ -121,9 +121,10 @@ def _eval_place_study(esub: argparse._SubParsersAction) -> None:
 def _eval_localization(esub: argparse._SubParsersAction) -> None:
     """``lcd eval localization`` (lcd.evaluation.localization)."""
     p = esub.add_parser("localization", help="camera localization of query images against 3D maps of other frames (PnP + RANSAC)")
-    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder or capture file (any format of docs/guides/captures.md)")
     p.add_argument("--model", required=True, type=Path, help="model bundle folder")
-    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for localization.json and localization_cdf.png")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for localization.json and localization_cdf.png (retrieval: relocalization.json, relocalization_cdf.png and "
+                                                                 "relocalization-retrieval.png; rgbd-clouds: rgbd_clouds.json, rgbd_clouds-errors.png and rgbd_clouds-retrieval.png)")
     p.add_argument("--frames", default=None, help="frame range of queries and maps, e.g. 500:600 (python slice)")
     p.add_argument("--query-frames", default=None, help="draw the queries from this range instead (maps still from --frames), e.g. 40:50: frames lcd adapt never used")
     p.add_argument("--queries", type=int, default=10, help="query frames, evenly spaced over the range")
@@ -156,7 +157,7 @@ def _eval_localization(esub: argparse._SubParsersAction) -> None:
 def _eval_tracking(esub: argparse._SubParsersAction) -> None:
     """``lcd eval tracking`` (lcd.evaluation.tracking)."""
     p = esub.add_parser("tracking", help="live tracking: a run of frames held out of the map, tracked frame by frame (ATE, share within 0.10 m / 5 deg, ms)")
-    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder or capture file (any format of docs/guides/captures.md)")
     p.add_argument("--model", type=Path, default=DEFAULT_MODEL, help="model bundle folder (default: the shipped models/lcd-d256)")
     p.add_argument("--frames", required=True, help="the consecutive frames to track, e.g. 100:160; the map is the rest of the scan")
     p.add_argument("--exclude", type=int, default=0, help="frames on each side of the range also left out of the map")
@@ -165,7 +166,7 @@ def _eval_tracking(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--submap-voxel", type=float, default=None, help="the submaps' LCD keypoint grid (m; default 0.15, the service's)")
     p.add_argument("--depth", action="store_true", help="each frame carries its depth: tracked by colored ICP against the submaps' clouds")
     p.add_argument("--clouds-only", action="store_true", help="the submaps are bare clouds (no keyframes or features), as POST /submaps stores a cloud")
-    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for tracking.json")
+    p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for tracking.json, tracking-errors.png (error CDFs) and tracking-trajectory.png (top view, per-frame error)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_run_eval)
@@ -174,7 +175,7 @@ def _eval_tracking(esub: argparse._SubParsersAction) -> None:
 def _eval_depth(esub: argparse._SubParsersAction) -> None:
     """``lcd eval depth`` (lcd.evaluation.depth)."""
     p = esub.add_parser("depth", help="sparse-to-dense depth: LCD 2D -> 3D patch reconstruction vs nearest / linear interpolation")
-    p.add_argument("--scan", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder or capture file (any format of docs/guides/captures.md)")
     p.add_argument("--model", required=True, type=Path, help="model bundle folder")
     p.add_argument("--out", type=Path, default=Path("eval"), help="output folder for depth.json and depth_frame.png")
     p.add_argument("--frames", default=None, help="frame range, e.g. 500:600 (python slice)")

@@ -1,5 +1,9 @@
 """Shared pieces of the ``lcd eval`` commands: the bundle's encoders, JSON, tables and plots.
 
+Every report is a JSON file; its plots go next to it as PNGs (:func:`write_plots`; the newer ones named
+:func:`plot_path`, ``<stem>-<plot>.png``), drawn only where matplotlib is importable (it is in the ``train`` and
+``viewer`` extras): without it the JSON is written all the same and stderr says which plots were left out.
+
 The evaluations run a model bundle exactly as the service does (its exported ONNX
 graphs through onnxruntime, not the torch checkpoint), so a reported figure is the
 figure of the shipped files. Plots use matplotlib's Agg backend (no display needed).
@@ -9,8 +13,9 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -104,6 +109,68 @@ def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
     fig.savefig(path, dpi=dpi)
     pyplot().close(fig)
     return path
+
+
+def plot_path(json_path: str | Path, plot: str) -> Path:
+    """Where a report's plot goes: next to its JSON, the same stem + ``-<plot>.png`` (``tracking.json`` -> ``tracking-errors.png``)."""
+    json_path = Path(json_path)
+    return json_path.with_name(f"{json_path.stem}-{plot}.png")
+
+
+def write_plots(plots: dict[Path, Callable[[Path], Any]]) -> list[Path]:
+    """Draw each plot (its PNG path -> ``draw(path)``) when matplotlib is importable; without it a one-line note on
+    stderr and none (the JSON reports never need it). Returns the paths written."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        names = ", ".join(Path(p).name for p in plots)
+        print(f"lcd eval: no plots ({names}): matplotlib is not installed (pip install 'lcd-service[viewer]')", file=sys.stderr)
+        return []
+    return [Path(draw(Path(path))) for path, draw in plots.items()]
+
+
+def plot_error_cdf(rows: dict[str, list[dict]], path: str | Path, threshold: Sequence[float], title: str, unit: str = "queries") -> Path:
+    """PNG: cumulative distribution of translation and rotation errors (log axes), one line per method.
+
+    rows: method -> one dict per query with ``translation_m`` and ``rotation_deg`` (None or absent: no pose, which
+    never enters the curve, so a curve ends below 1 at the fraction posed); threshold: (m, deg) drawn as dotted lines.
+    """
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    limits = {"translation_m": (1e-3, 10.0), "rotation_deg": (0.1, 180.0)}
+    for k, (name, items) in enumerate(rows.items()):
+        n = max(len(items), 1)
+        for ax, key in zip(axes, ("translation_m", "rotation_deg")):
+            lo, hi = limits[key]
+            err = np.clip(np.sort([r[key] for r in items if r.get(key) is not None]), lo, hi)
+            ax.step(np.concatenate([[lo], err, [hi]]), np.concatenate([[0.0], np.arange(1, len(err) + 1), [len(err)]]) / n,
+                    where="post", color=f"C{k % 10}", label=f"{name} ({len(err)}/{len(items)} posed)")  # fmt: skip
+    m, d = threshold
+    for ax, key, th, label in ((axes[0], "translation_m", m, "translation error (m)"), (axes[1], "rotation_deg", d, "rotation error (deg)")):
+        ax.axvline(th, color="0.5", ls=":", lw=1)
+        ax.set(xscale="log", xlabel=label, ylabel=f"fraction of {unit}", xlim=limits[key], ylim=(0, 1.02))
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=8, loc="upper left")
+    axes[0].set_title(title)
+    return save_figure(fig, path)
+
+
+def plot_recall_at_k(curves: dict[str, Sequence[float]], path: str | Path, title: str, xlabel: str = "k (top-k candidates)") -> Path:
+    """PNG: recall@k against k = 1..K, one line per curve (curves: name -> [recall@1, recall@2, ...]; one named
+    "chance" is drawn dashed grey)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    K = 1
+    for k, (name, curve) in enumerate(curves.items()):
+        ks = np.arange(1, len(curve) + 1)
+        K = max(K, len(curve))
+        style = {"color": "0.5", "linestyle": "--"} if name == "chance" else {"color": f"C{k % 10}", "marker": "o", "markersize": 3}
+        ax.plot(ks, curve, label=name, **style)
+    ax.set(xlabel=xlabel, ylabel="recall@k", ylim=(0, 1.02), xlim=(0.8, K + 0.2), title=title)
+    ax.xaxis.get_major_locator().set_params(integer=True)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8 if len(curves) <= 6 else 6, loc="lower right")
+    return save_figure(fig, path)
 
 
 def subsample_curve(x: np.ndarray, y: np.ndarray, points: int = 200) -> tuple[list[float], list[float]]:

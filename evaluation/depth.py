@@ -41,7 +41,7 @@ from lcd.patches import point_patches_from_depth
 from lcd.scans import Frame, open_scan
 from lcd.scans import parse_frames
 from lcd.evaluation.localization import query_frames
-from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, write_json
+from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, write_json, write_plots
 
 confs = {
     "default": {
@@ -267,7 +267,7 @@ def main(args: argparse.Namespace) -> dict:
     result = evaluate_depth(args.scan, args.model, frames=args.frames, conf=conf, oracle=not args.no_oracle, seed=args.seed, plot_frame=args.plot_frame)
     out = Path(args.out)
     result["files"] = {"json": str(out / "depth.json"), "plot": str(out / "depth_frame.png")}
-    plot_depth(result, out / "depth_frame.png")
+    write_plots({out / "depth_frame.png": lambda p: plot_depth(result, p)})
     write_json(out / "depth.json", {**{k: v for k, v in result.items() if k != "plot"}, "plot_frame": result["plot"]["frame"]})
     print(table(result))
     print(f"{len(result['per_frame'])} frames of {args.scan} in {result['seconds']['total']:.1f} s; wrote {out / 'depth.json'} and {out / 'depth_frame.png'}")

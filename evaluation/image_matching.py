@@ -33,7 +33,7 @@ from lcd.matching import match_descriptors
 from lcd.patches import image_boxes, image_patches
 from lcd.scans import Frame, open_scan
 from lcd.scans import parse_frames
-from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, write_json
+from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, write_json, write_plots
 
 confs = {
     "default": {
@@ -321,7 +321,7 @@ def main(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     result["files"] = {"json": str(out / "image_matching.json"), "plot": str(out / "image_matching.png")}
     write_json(out / "image_matching.json", result)
-    plot_precision(result, out / "image_matching.png")
+    write_plots({out / "image_matching.png": lambda p: plot_precision(result, p)})
     print(table(result))
     print(f"{result['seconds']['frames']} frames of {args.scan} in {result['seconds']['total']:.1f} s; wrote {out / 'image_matching.json'} and {out / 'image_matching.png'}")
     return result

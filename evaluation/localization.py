@@ -56,7 +56,8 @@ from lcd.relocalize import DEFAULT_SCALES, check_scales, describe_at_scales
 from lcd.patches import CloudPatcher, cloud_from_frame, footprint_px, voxel_keypoints
 from lcd.scans import Frame, Scan, open_scan
 from lcd.scans import parse_frames
-from lcd.evaluation.common import EvalError, settings, load_encoders, format_table, frames_str, pyplot, save_figure, voxel_downsample, write_json
+from lcd.evaluation.common import (EvalError, settings, load_encoders, format_table, frames_str, plot_error_cdf, plot_path, plot_recall_at_k,
+                                   voxel_downsample, write_json, write_plots)
 
 confs = {
     "default": {
@@ -383,28 +384,24 @@ def table(result: dict) -> str:
     return format_table(header, rows) + "\n" + note
 
 
-def plot_cdf(result: dict, path: str | Path) -> Path:
+def plot_cdf(result: dict, path: str | Path, title: str | None = None) -> Path:
     """PNG: cumulative distribution of translation and rotation errors over the queries (log axes), one line per method."""
-    plt = pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    limits = {"translation_m": (1e-3, 10.0), "rotation_deg": (0.1, 180.0)}
-    for k, name in enumerate(result["order"]):
-        rows = [q["methods"][name] for q in result["queries"]]
-        n = len(rows)
-        for ax, key in zip(axes, ("translation_m", "rotation_deg")):
-            lo, hi = limits[key]
-            err = np.clip(np.sort([r[key] for r in rows if r[key] is not None]), lo, hi)
-            # a failed query never enters the curve, so it ends below 1 at the fraction localized at all
-            ax.step(np.concatenate([[lo], err, [hi]]), np.concatenate([[0.0], np.arange(1, len(err) + 1), [len(err)]]) / n,
-                    where="post", color=f"C{k % 10}", label=f"{name} ({len(err)}/{n} posed)")  # fmt: skip
-    m, d = result["conf"]["thresholds"][0]
-    for ax, key, th, label in ((axes[0], "translation_m", m, "translation error (m)"), (axes[1], "rotation_deg", d, "rotation error (deg)")):
-        ax.axvline(th, color="0.5", ls=":", lw=1)
-        ax.set(xscale="log", xlabel=label, ylabel="fraction of queries", xlim=limits[key], ylim=(0, 1.02))
-        ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=8, loc="upper left")
-    axes[0].set_title(f"localization: {len(result['queries'])} queries")
-    return save_figure(fig, path)
+    rows = {name: [q["methods"][name] for q in result["queries"]] for name in result["order"]}
+    return plot_error_cdf(rows, path, result["conf"]["thresholds"][0], title or f"localization: {len(result['queries'])} queries")
+
+
+def retrieval_recall(queries: list[dict], retrieved=lambda q: q["retrieved"]) -> list[float]:
+    """recall@k, k = 1..K, of retrieval by query rows with ``oracle`` (the right submap) and ``retrieved`` [[id, score], ...]."""
+    lists = [[c[0] for c in retrieved(q)] for q in queries]
+    K = max((len(x) for x in lists), default=0)
+    return [float(np.mean([q["oracle"] in x[:k] for q, x in zip(queries, lists)])) for k in range(1, K + 1)]
+
+
+def plot_retrieval(result: dict, path: str | Path) -> Path:
+    """PNG: recall@k of the retrieval protocol's candidates (the oracle submap, the one holding the keyframe nearest the
+    true camera, among the top k retrieved), k up to the candidates tried."""
+    return plot_recall_at_k({"image retrieval (VLAD)": retrieval_recall(result["queries"])}, path,
+                            f"retrieval: {len(result['queries'])} queries, {len(result['submaps'])} submaps")  # fmt: skip
 
 
 def parse_scales(text: str) -> tuple[float, ...]:
@@ -439,7 +436,7 @@ def main(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     result["files"] = {"json": str(out / "localization.json"), "plot": str(out / "localization_cdf.png")}
     write_json(out / "localization.json", result)
-    plot_cdf(result, out / "localization_cdf.png")
+    write_plots({out / "localization_cdf.png": lambda p: plot_cdf(result, p)})
     print(table(result))
     print(f"{len(result['queries'])} queries of {args.scan} in {result['seconds']['total']:.1f} s; wrote {out / 'localization.json'} and {out / 'localization_cdf.png'}")
     return result
@@ -460,7 +457,8 @@ def _main_retrieval(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     result["files"] = {"json": str(out / "relocalization.json"), "plot": str(out / "relocalization_cdf.png")}
     write_json(out / "relocalization.json", result)
-    plot_cdf(result, out / "relocalization_cdf.png")
+    write_plots({out / "relocalization_cdf.png": lambda p: plot_cdf(result, p),
+                 plot_path(out / "relocalization.json", "retrieval"): lambda p: plot_retrieval(result, p)})
     print(relocalization.table(result))
     print(f"{len(result['queries'])} queries of {args.scan} in {result['seconds']['total']:.1f} s (map {result['seconds']['map']:.1f} s); "
           f"wrote {out / 'relocalization.json'} and {out / 'relocalization_cdf.png'}")  # fmt: skip

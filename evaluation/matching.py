@@ -29,7 +29,7 @@ import h5py
 import numpy as np
 
 from lcd.metrics import fpr95, pooled_top1, precision_recall
-from lcd.evaluation.common import DEFAULT_BASELINE, EvalError, format_table, pyplot, save_figure, subsample_curve, write_json
+from lcd.evaluation.common import DEFAULT_BASELINE, EvalError, format_table, pyplot, save_figure, subsample_curve, write_json, write_plots
 from lcd.pairs import BuildConf, confs as pair_confs, sample_pairs
 from lcd.runtime import Model
 from lcd.scans import frames_str, parse_frames
@@ -269,7 +269,7 @@ def main(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     result["files"] = {"json": str(out / "matching.json"), "pr_plot": str(out / "matching_pr.png")}
     write_json(out / "matching.json", result)
-    plot_pr(result, out / "matching_pr.png")
+    write_plots({out / "matching_pr.png": lambda p: plot_pr(result, p)})
     print(table(result))
     print(f"{result['pairs']} pairs from {args.scan} in {result['seconds']['total']:.1f} s; wrote {out / 'matching.json'} and {out / 'matching_pr.png'}")
     return result

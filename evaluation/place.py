@@ -55,7 +55,7 @@ from lcd.bundle import ModelSpec
 from lcd.describe import describe_grid, describe_map
 from lcd.scans import Scan, open_scan, parse_frames
 from lcd.vlad import fit_dictionary, vlad
-from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, voxel_downsample, write_json
+from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, voxel_downsample, write_json, write_plots
 
 confs = {
     # submaps: 100-frame windows every 50 frames; queries: every 10th frame; service defaults for
@@ -567,7 +567,7 @@ def main(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     result["files"] = {"json": str(out / "place_recognition.json"), "plot": str(out / "place_recognition.png")}
     write_json(out / "place_recognition.json", result)
-    plot_recall(result, out / "place_recognition.png")
+    write_plots({out / "place_recognition.png": lambda p: plot_recall(result, p)})
     print(table(result))
     s = result["seconds"]
     print(f"{result['num_submaps']} submaps and {len(result['queries']['frames'])} queries from {len(result['scans'])} scan(s) in {s['total']:.1f} s; "

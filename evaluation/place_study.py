@@ -10,7 +10,8 @@ dictionary is scored with each normalisation (:func:`lcd.evaluation.place.score`
 - normalisation: power (signed square root) and intra (per word) on or off.
 
 It prints one row per combination (recall@1/5/10, clean and noisy, the right-scan share,
-the oracle's recall@1) sorted by the protocol's goals, and writes ``place_study.json``.
+the oracle's recall@1) sorted by the protocol's goals, and writes ``place_study.json`` and ``place_study-recall.png``
+(recall@N of clean queries, one line per combination, the chance level dashed).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from lcd.evaluation.common import format_table, load_encoders, write_json
+from lcd.evaluation.common import format_table, load_encoders, plot_path, plot_recall_at_k, write_json, write_plots
 from lcd.evaluation.place import confs, describe_scans, score
 from lcd.vlad import fit_dictionary
 
@@ -75,6 +76,14 @@ def study_table(study: dict) -> str:
     return format_table(head, rows) + "\n" + note
 
 
+def plot_study(study: dict, path: str | Path) -> Path:
+    """PNG: recall@N of clean queries for every combination of the study (and chance)."""
+    curves = {f"{r['dictionary']}, {r['norm']}, grid {r['grid_step']} px, voxel {r['voxel_size']:g} m": r["recall"]["clean"] for r in study["results"]}
+    if study["results"]:
+        curves["chance"] = study["results"][0]["recall"]["chance"]
+    return plot_recall_at_k(curves, path, f"place study: {len(study['results'])} combinations", xlabel="N (top-N submaps)")
+
+
 def main(args: argparse.Namespace) -> dict:
     frames = args.frames if args.frames else None
     if isinstance(frames, list):
@@ -86,6 +95,7 @@ def main(args: argparse.Namespace) -> dict:
                       args.seed, args.threads, not args.quiet, **overrides)  # fmt: skip
     out = Path(args.out)
     write_json(out / "place_study.json", study)
+    write_plots({plot_path(out / "place_study.json", "recall"): lambda p: plot_study(study, p)})
     print(study_table(study))
     print(f"wrote {out / 'place_study.json'}")
     return study

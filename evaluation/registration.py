@@ -53,7 +53,8 @@ from lcd.registration import (
 from lcd.registration import confs as geometry_confs
 from lcd.scans import Scan, open_scan
 from lcd.scans import parse_frames
-from lcd.evaluation.common import DEFAULT_BASELINE, EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, write_json
+from lcd.evaluation.common import (DEFAULT_BASELINE, EvalError, load_encoders, format_table, frames_str, plot_error_cdf, plot_path, pyplot, save_figure,
+                                   write_json, write_plots)
 
 Describer = Callable[[Fragment, np.ndarray], np.ndarray]
 
@@ -354,8 +355,34 @@ def plot_registration(result: dict, path: str | Path) -> Path:
     return save_figure(fig, path)
 
 
+def plot_recall_curve(result: dict, path: str | Path) -> Path:
+    """PNG: registration recall against the RMSE threshold (the share of pairs whose ground-truth correspondences land
+    within it after the estimated motion), one line per method; the benchmark's threshold dotted."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    limit = result["settings"]["rmse_threshold"]
+    taus = np.linspace(0.0, 2.5 * limit, 101)
+    for k, n in enumerate(result["order"]):
+        rmse = np.array([p["rmse"] for p in result["methods"][n]["per_pair"]], np.float64)
+        ax.plot(taus, [(rmse < t).mean() for t in taus], color=f"C{k % 10}", label=f"{n} ({result['methods'][n]['registration_recall']:.2f} at {limit:g} m)")
+    ax.axvline(limit, color="0.5", ls=":", lw=1)
+    ax.set(xlabel="RMSE threshold (m)", ylabel="registration recall", xlim=(0, taus[-1]), ylim=(0, 1.02),
+           title=f"{len(result['pairs'])} fragment pairs: recall against the threshold")  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return save_figure(fig, path)
+
+
+def plot_errors(result: dict, path: str | Path) -> Path:
+    """PNG: CDFs of every pair's rotation and translation error after RANSAC (registered or not), one line per method."""
+    rows = {n: [{"translation_m": p["translation_error_m"], "rotation_deg": p["rotation_error_deg"]} for p in result["methods"][n]["per_pair"]]
+            for n in result["order"]}  # fmt: skip
+    return plot_error_cdf(rows, path, (result["settings"]["rmse_threshold"], 5.0), f"registration errors: {len(result['pairs'])} pairs", unit="pairs")
+
+
 def main(args: argparse.Namespace) -> dict:
-    """``lcd eval registration``: evaluate, print the table, write registration.json and registration.png."""
+    """``lcd eval registration``: evaluate, print the table, write registration.json and its plots (registration.png;
+    registration-recall.png: recall against the RMSE threshold; registration-errors.png: the pairs' error CDFs)."""
     baseline = None if args.baseline_model in (None, "", "none") else args.baseline_model
     result = evaluate_registration(
         args.scan, args.model, baseline_model=baseline, frames=args.frames, fragment_frames=args.fragment_frames,
@@ -365,7 +392,9 @@ def main(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     result["files"] = {"json": str(out / "registration.json"), "plot": str(out / "registration.png")}
     write_json(out / "registration.json", result)
-    plot_registration(result, out / "registration.png")
+    json_path = out / "registration.json"
+    write_plots({out / "registration.png": lambda p: plot_registration(result, p), plot_path(json_path, "recall"): lambda p: plot_recall_curve(result, p),
+                 plot_path(json_path, "errors"): lambda p: plot_errors(result, p)})  # fmt: skip
     print(table(result))
     print(f"{len(result['fragments'])} fragments of {args.scan} in {result['seconds']['total']:.1f} s; wrote {out / 'registration.json'} and {out / 'registration.png'}")
     return result

@@ -185,9 +185,20 @@ def table(result: dict) -> str:
     return format_table(header, rows) + "\n" + note
 
 
+def plot_retrieval(result: dict, path: str | Path) -> Path:
+    """PNG: recall@k of each retrieval (by the image, the query's cloud, both fused): the oracle submap among the top k."""
+    from lcd.evaluation.common import plot_recall_at_k
+    from lcd.evaluation.localization import retrieval_recall
+
+    curves = {f"by the {kind}" if kind != "fused" else "fused": retrieval_recall(result["queries"], lambda q, k=kind: q["retrieved"][k]) for kind in RETRIEVED}
+    return plot_recall_at_k(curves, path, f"retrieval: {len(result['queries'])} RGB-D queries, {len(result['submaps'])} submaps")
+
+
 def main(args) -> dict:
-    """``lcd eval localization --protocol rgbd-clouds``: evaluate, print the table, write rgbd_clouds.json."""
-    from lcd.evaluation.common import write_json
+    """``lcd eval localization --protocol rgbd-clouds``: evaluate, print the table, write rgbd_clouds.json and its plots
+    (rgbd_clouds-errors.png: the error CDFs of every method; rgbd_clouds-retrieval.png: recall@k of each retrieval)."""
+    from lcd.evaluation.common import plot_path, write_json, write_plots
+    from lcd.evaluation.localization import plot_cdf
 
     conf = {"queries": args.queries, "exclude": args.exclude, "submap_frames": args.submap_frames, "overlap": args.overlap,
             "keyframe_stride": args.keyframe_stride, "candidates": args.candidates, "query_keypoints": args.max_keypoints}  # fmt: skip
@@ -198,6 +209,8 @@ def main(args) -> dict:
     out = Path(args.out)
     result["files"] = {"json": str(out / "rgbd_clouds.json")}
     write_json(out / "rgbd_clouds.json", result)
+    write_plots({plot_path(out / "rgbd_clouds.json", "errors"): lambda p: plot_cdf(result, p, f"RGB-D queries in bare clouds: {len(result['queries'])}"),
+                 plot_path(out / "rgbd_clouds.json", "retrieval"): lambda p: plot_retrieval(result, p)})
     print(table(result))
     print(f"{len(result['queries'])} queries in {result['seconds']['total']:.1f} s (map {result['seconds']['map']:.1f} s); wrote {out / 'rgbd_clouds.json'}")
     return result

@@ -15,6 +15,10 @@
    as a miss), relocalizations after the first frame, pose jumps (consecutive posed frames
    whose estimated motion differs from the true one by more than ``jump_m``), and the per-frame
    milliseconds (p50 / p95, tracked frames alone too) and frames per second of this process.
+
+``lcd eval tracking`` writes ``tracking.json`` (each row with its ``true_pose``) and beside it ``tracking-errors.png``
+(the frames' translation and rotation error CDFs) and ``tracking-trajectory.png`` (the trajectory by state over the
+submaps' boxes and keyframes with the true one, and the per-frame position error; :mod:`lcd.plots`).
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ from lcd.scans import open_scan, parse_frames, plan_submaps
 from lcd.track import Tracker, near, pose_gap
 from lcd.vlad import vlad
 from lcd.geometry import rigid_inverse
-from lcd.evaluation.common import EvalError, format_table, settings, write_json
+from lcd.evaluation.common import EvalError, format_table, plot_error_cdf, plot_path, settings, write_json, write_plots
 from lcd.evaluation.relocalization import build_maps, confs as reloc_confs
 
 confs = {
@@ -108,7 +112,7 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
     """Map the scan without ``frames`` (a contiguous range), then track those frames (see the module docstring).
 
     Returns ``{"scan", "frames", "conf", "submaps", "summary", "rows": [{frame, state, num_inliers, reason, ms,
-    rotation_deg, translation_m}], "model", "seconds"}``."""
+    rotation_deg, translation_m, true_pose}], "model", "seconds"}``."""
     from lcd.evaluation.common import load_encoders
 
     t0 = time.perf_counter()
@@ -163,6 +167,7 @@ def evaluate_tracking(scan: str | Path, model: str | Path, frames: slice | str, 
     summary = score(rows, gt, conf, sum(r["ms"] for r in rows) / 1000.0)
     for r in rows:
         r["pose"] = None if r["pose"] is None else np.asarray(r["pose"]).tolist()
+        r["true_pose"] = np.asarray(gt[r["frame"]]).tolist()  # the scan's, for the plots
     return {"scan": str(scan), "frames": f"{tracked[0]}:{tracked[-1] + 1}", "conf": conf, "submaps": info, "summary": summary, "rows": rows,
             "model": str(enc.bundle.root), "seconds": {"map": t_map, "track": t_track, "total": time.perf_counter() - t0}}  # fmt: skip
 
@@ -176,6 +181,20 @@ def table(result: dict) -> str:
     return format_table(header, [row]) + f"\nframes {result['frames']} of {result['scan']} held out of a map of {len(result['submaps'])} submaps"
 
 
+def plot_trajectory(result: dict, path: str | Path) -> Path:
+    """PNG: the tracked trajectory by state over a top view of the map (the submaps' boxes and keyframes) with the true
+    one, and each frame's position error (:func:`lcd.plots.trajectory_figure`)."""
+    from lcd import plots
+
+    rows = result["rows"]
+    cams = [c for s in result["submaps"] for c in (s.get("cameras") or ())]
+    fig = plots.trajectory_figure([r["pose"] for r in rows], [r["state"] for r in rows], [r["frame"] for r in rows],
+                                  gt_poses=np.array([r["true_pose"] for r in rows], np.float64), cameras=np.array(cams) if cams else None,
+                                  bounds=[s["bounds"] for s in result["submaps"] if s.get("bounds")],
+                                  title=f"lcd eval tracking: frames {result['frames']} of {result['scan']}")  # fmt: skip
+    return plots.save_png(fig, path)
+
+
 def main(args) -> None:
     conf = {"exclude": args.exclude, "method": args.method, "candidates": args.candidates, "depth": bool(getattr(args, "depth", False)),
             "clouds_only": bool(getattr(args, "clouds_only", False))}  # fmt: skip
@@ -184,5 +203,8 @@ def main(args) -> None:
     result = evaluate_tracking(args.scan, args.model, args.frames, conf=conf, seed=args.seed, quiet=args.quiet)
     args.out.mkdir(parents=True, exist_ok=True)
     path = write_json(args.out / "tracking.json", result)
+    title = f"tracking: {len(result['rows'])} frames"
+    write_plots({plot_path(path, "errors"): lambda p: plot_error_cdf({"tracking": result["rows"]}, p, result["conf"]["threshold"], title, unit="frames"),
+                 plot_path(path, "trajectory"): lambda p: plot_trajectory(result, p)})  # fmt: skip
     print(table(result))
     print(f"wrote {path}")

@@ -54,11 +54,49 @@ def build_parser() -> argparse.ArgumentParser:
         ep.load()(commands)
     for fn in commands._after:
         fn()
+    _scan_options(parser)
     return parser
+
+
+def _parsers(parser: argparse.ArgumentParser):
+    yield parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                yield from _parsers(child)
+
+
+def _scan_options(parser: argparse.ArgumentParser) -> None:
+    """Every command that takes ``--scan`` reads every capture format: ``--layout`` forces one, ``--min-confidence`` sets its depth filter."""
+    from lcd.scans import LAYOUTS
+
+    for p in _parsers(parser):
+        if any(a.dest == "scan" for a in p._actions):
+            p.add_argument("--layout", choices=LAYOUTS, default=None,
+                           help="the --scan's format (default: detected from its files; see docs/guides/captures.md)")  # fmt: skip
+            p.add_argument("--min-confidence", type=int, choices=(0, 1, 2), default=1,
+                           help="Stray Scanner / Record3D captures: the least depth confidence kept (0-2, default 1)")  # fmt: skip
+
+
+def _open_scans(args: argparse.Namespace) -> None:
+    """Open ``--scan`` (one path or a list) with the format options; a capture that cannot be read stops here, before any work."""
+    from lcd.scans import ScanError, open_scan
+
+    def one(path):
+        options = {"min_confidence": args.min_confidence} if args.min_confidence != 1 else {}
+        try:
+            return open_scan(path, args.layout, **options)
+        except ScanError as exc:
+            command = " ".join(x for x in (args.command, getattr(args, f"{args.command}_command", None)) if isinstance(x, str))
+            raise SystemExit(f"lcd {command}: --scan {path}: {exc}") from None  # printed to stderr, exit status 1
+
+    if getattr(args, "scan", None) is not None and hasattr(args, "layout"):
+        args.scan = [one(p) for p in args.scan] if isinstance(args.scan, list) else one(args.scan)
 
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    _open_scans(args)
     args.func(args)
 
 

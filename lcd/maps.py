@@ -16,7 +16,8 @@ what the submap store keeps (:func:`build_submap`):
    ``feature_voxel`` (the first seen: a point seen by several keyframes would otherwise
    split its matches), with their SIFT descriptors (:class:`LiftedFeatures`).
 
-A photo is then localized on the lifted features (the structure-based baseline of
+Beside these a keyframe submap keeps a small view of each keyframe (:func:`keyframe_views`: a JPEG thumbnail, its
+pose and intrinsics) for viewers (``lcd map view``). A photo is then localized on the lifted features (the structure-based baseline of
 hloc, as a service) or on the LCD descriptors (:mod:`lcd.relocalize`). Numpy and
 OpenCV only; the service and the evaluation call the same functions.
 """
@@ -251,3 +252,34 @@ def nominal_depth(keyframes: list[Keyframe], conf: dict | None = None) -> float 
     values = [kf.depth[::s, ::s][(kf.depth[::s, ::s] > 0) & (kf.depth[::s, ::s] <= conf["max_depth"])] for kf in keyframes]
     values = np.concatenate(values) if values else np.zeros(0)
     return float(np.median(values)) if len(values) else None
+
+
+def keyframe_views(keyframes: list[Keyframe], longest: int = 160, quality: int = 85) -> list[dict]:
+    """Small views of keyframes for a viewer, stored with their submap: each {"pose": (4, 4) float64 camera-to-world
+    (OpenCV camera axes: x right, y down, z forward), "intrinsics": {fx, fy, cx, cy, width, height} of the thumbnail,
+    "thumbnail": JPEG bytes of the colour image resized to ``longest`` px on its longest side (never enlarged)}."""
+    import cv2
+
+    out = []
+    for kf in keyframes:
+        h, w = kf.color.shape[:2]
+        s = min(1.0, float(longest) / max(h, w))
+        tw, th = max(1, round(w * s)), max(1, round(h * s))
+        small = cv2.resize(kf.color, (tw, th), interpolation=cv2.INTER_AREA) if (tw, th) != (w, h) else kf.color
+        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(small[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+            raise ValueError("a keyframe thumbnail could not be encoded as JPEG")
+        sx, sy, k = tw / w, th / h, kf.intrinsics
+        # pixel centres: x' + 0.5 = (x + 0.5) * s, so the principal point moves by half a pixel of each size
+        intr = {"fx": k.fx * sx, "fy": k.fy * sy, "cx": (k.cx + 0.5) * sx - 0.5, "cy": (k.cy + 0.5) * sy - 0.5, "width": tw, "height": th}
+        out.append({"pose": np.asarray(kf.pose, np.float64), "intrinsics": intr, "thumbnail": jpeg.tobytes()})
+    return out
+
+
+def subsample(points: np.ndarray, max_points: int, seed: int = 0) -> np.ndarray:
+    """At most ``max_points`` rows of ``points`` (N, C): a uniform random subset kept in stored order, seeded, so the same
+    call gives the same rows."""
+    if len(points) <= max_points:
+        return points
+    keep = np.sort(np.random.default_rng(seed).choice(len(points), int(max_points), replace=False))
+    return points[keep]

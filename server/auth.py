@@ -4,7 +4,7 @@ Keys: ``LCD_API_KEYS`` (comma-separated) and / or ``LCD_API_KEYS_FILE`` (one a l
 comments) turn authentication on; with neither, every call is open (the default, for a
 service on loopback). Each entry is ``key`` or ``key:role``:
 
-- ``read``: every call but the writes: describe, match, reconstruct, submap list / get / search,
+- ``read``: every call but the writes: describe, match, reconstruct, submap list / get / search / cloud / keyframes,
   localize, depth, model metadata, the Open Inference Protocol;
 - ``write``: those and the writes (:data:`WRITE_ROUTES`, :data:`WRITE_METHODS`: submap add,
   replace and delete). A bare key is ``write``, as keys were before roles.

@@ -293,6 +293,18 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         return lcd_pb2.DeleteSubmapReply()
 
     @rpc.unary
+    async def GetSubmapCloud(self, request: lcd_pb2.GetSubmapCloudRequest, context) -> lcd_pb2.SubmapCloud:
+        points, total = await self.service.submap_cloud(request.id, _optional(request, "max_points"))
+        return lcd_pb2.SubmapCloud(id=request.id, total=total, points=to_tensor(points))
+
+    @rpc.unary
+    async def GetSubmapKeyframes(self, request: lcd_pb2.GetSubmapKeyframesRequest, context) -> lcd_pb2.SubmapKeyframes:
+        views = await self.service.submap_keyframes(request.id)
+        return lcd_pb2.SubmapKeyframes(id=request.id, keyframes=[
+            lcd_pb2.KeyframeView(pose=to_tensor(v["pose"]), intrinsics=lcd_pb2.Intrinsics(**v["intrinsics"]), thumbnail=v["thumbnail"]) for v in views
+        ])  # fmt: skip
+
+    @rpc.unary
     async def SearchSubmaps(self, request: lcd_pb2.SearchSubmapsRequest, context) -> lcd_pb2.SearchSubmapsReply:
         hits = await self.service.search_submaps(
             _image(request, "input", "SearchSubmaps"), _optional(request, "k"), patch_size=_optional(request, "patch_size"),

@@ -46,7 +46,7 @@ from lcd.bundle import Bundle, ModelSpec, load_bundle
 from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
 from lcd.depth import check_samples, complete_depth
 from lcd.errors import DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
-from lcd.maps import Keyframe, build_submap, decode_keyframes, stored_fields
+from lcd.maps import Keyframe, build_submap, decode_keyframes, keyframe_views, stored_fields, subsample
 from lcd.matching import match_descriptors
 from lcd.patches import voxel_mean
 from lcd.relocalize import MapData, MapLocalization, check_map_source, localize_in_map, relocalize
@@ -461,13 +461,14 @@ class Service:
             raise InvalidInput(f"submap {id!r}: no voxel of the cloud has enough points for a {self.spec.radius} m patch")
         more, reg_cloud = await self._prep_run(stored_fields, cloud, frames, nominal, axes, s.submap_cloud_voxel)
         extra.update(more)
+        views = await self._prep_run(keyframe_views, frames, s.submap_thumbnail_px) if frames is not None and s.submap_thumbnail_px > 0 else None
         num_points = len(cloud)
         async with self._store_lock:
             if time.monotonic() >= d:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")
             # one writer, on the store's own thread: its fsyncs or database round trips never hold up inference
             record = await asyncio.get_running_loop().run_in_executor(
-                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, num_points, extra, features, reg_cloud)
+                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, num_points, extra, features, reg_cloud, views)
             )
         if reg_cloud is not None:  # its registration side (normals, gradients, FPFH) prepared now, not by the first RGB-D query
             self._prep.submit(self.map_cache.prepare, reg_cloud, defaults.localize(s)["registration"])
@@ -492,6 +493,24 @@ class Service:
         """The record of one submap. Raises NotFound."""
         self._check_ready()
         return self.store.get(check_id(id))
+
+    async def submap_cloud(self, id: str, max_points: int | None = None) -> tuple[np.ndarray, int]:
+        """What a viewer shows of a submap (:meth:`SubmapStore.view_cloud`: its stored cloud, else its descriptor points, grey),
+        thinned to at most ``max_points`` (``submap_cloud_points`` by default, at most ``submap_cloud_max_points``) by a
+        uniform seeded subset. Returns (N, 6) float32 xyz metres + rgb in [0, 1] and the stored count. Raises NotFound."""
+        self._check_ready()
+        max_points = defaults.cloud_points(self.settings, max_points)
+        self.store.get(check_id(id))
+        cloud = await self._prep_run(self.store.view_cloud, id)  # a file or a database row: off the event loop
+        return subsample(cloud, max_points, self.settings.seed), len(cloud)
+
+    async def submap_keyframes(self, id: str) -> list[dict]:
+        """The stored views of a submap's keyframes, in keyframe order: [{"pose" (4, 4) float64 camera-to-world, "intrinsics"
+        {fx, fy, cx, cy, width, height} of the thumbnail, "thumbnail" JPEG bytes}]; [] for a cloud submap or one stored
+        before views were kept (its record's ``cameras`` still say where the keyframes were). Raises NotFound."""
+        self._check_ready()
+        self.store.get(check_id(id))
+        return await self._prep_run(self.store.views, id)
 
     async def delete_submap(self, id: str) -> None:
         """Delete a submap (file and index entry). Raises NotFound."""

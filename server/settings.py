@@ -146,6 +146,10 @@ class Settings(BaseSettings):
     submap_feature_voxel: float = Field(lcd_maps.confs["default"]["feature_voxel"], ge=0.0, description="metres: one lifted feature per voxel (0: every one)")
     submap_cloud_voxel: float = Field(lcd_rgbd.confs["default"]["cloud_voxel"], ge=0.0,
                                       description="metres: the cloud an RGB-D query registers to is stored thinned to this (0: none is stored)")
+    # what a viewer reads of a submap (GET /submaps/{id}/cloud and /keyframes, lcd map view)
+    submap_thumbnail_px: int = Field(160, ge=0, description="longest side (px) of the keyframe thumbnails a keyframe submap stores for viewers (0: none)")
+    submap_cloud_points: int = Field(20_000, ge=1, description="points of a submap's cloud read (GET /submaps/{id}/cloud) unless the request says")
+    submap_cloud_max_points: int = Field(1_000_000, ge=1, description="the most points a submap cloud read may ask for")
     search_grid_step_px: int = Field(32, ge=1, description="pixels between a search image's grid patches")
     search_patch_px: int = Field(64, ge=4, description="side in pixels of a search image's grid patches")
     search_k: int = Field(5, ge=1, description="hits of a submap search unless the request says")
@@ -194,6 +198,7 @@ class Settings(BaseSettings):
     track_idle_timeout_s: float = Field(30.0, gt=0.0, description="a session that receives no frame for this long is ended")
     track_queue: int = Field(2, ge=1, description="frames of one session waiting to be processed; a newer frame drops the oldest")
     track_frame_timeout_s: float = Field(10.0, gt=0.0, description="deadline of one frame's work (a relocalization included)")
+    live_page: bool = Field(True, description="serve /live: a page that streams this device's camera to /track and draws the pose on the map (static, open with keys on)")
     # depth completion (POST /depth/complete): sparse depth -> patches -> 2D encoder -> 3D decoder -> dense depth
     depth_grid: int = Field(50, ge=1, description="grid of depth patches unless the request says")
     depth_max_grid: int = Field(100, ge=1, description="the largest grid a request may ask for")
@@ -211,6 +216,8 @@ class Settings(BaseSettings):
             raise ValueError(f"localize_scales: {exc}") from None
         if self.max_timeout_s < self.default_timeout_s:
             raise ValueError(f"max_timeout_s ({self.max_timeout_s}) must be >= default_timeout_s ({self.default_timeout_s})")
+        if self.submap_cloud_max_points < self.submap_cloud_points:
+            raise ValueError(f"submap_cloud_max_points ({self.submap_cloud_max_points}) must be >= submap_cloud_points ({self.submap_cloud_points})")
         return self
 
     @classmethod

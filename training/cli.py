@@ -13,7 +13,7 @@ def _dataset(commands) -> None:
     p = commands.add("dataset", help="build 2D-3D correspondence datasets from RGB-D scans")
     dsub = p.add_subparsers(dest="dataset_command", required=True)
     b = dsub.add_parser("build", help="sample 2D-3D patch pairs from scans into an official-format h5")
-    b.add_argument("--scan", action="append", required=True, type=Path, help="scan folder (3DMatch, Redwood or TUM layout); repeatable")
+    b.add_argument("--scan", action="append", required=True, type=Path, help="scan folder or capture file (any format of docs/guides/captures.md); repeatable")
     b.add_argument("--out", required=True, type=Path, help="output .h5 file")
     b.add_argument("--pairs", type=int, required=True, help="number of correspondences to write")
     b.add_argument("--seed", type=int, default=0)
@@ -91,7 +91,7 @@ def _adapt(commands) -> None:
         "frames, fine-tunes it within the time budget, scores the result, and writes the better of the two as a complete bundle "
         "(graphs, vocabulary, model.json, README.md card). Needs the train extra.",
     )
-    p.add_argument("--scan", required=True, type=Path, help="scan folder with depth and poses (3DMatch, Redwood or TUM layout)")
+    p.add_argument("--scan", required=True, type=Path, help="scan folder or capture file with depth and poses (any format of docs/guides/captures.md)")
     p.add_argument("--model", required=True, type=Path, help="base bundle folder, e.g. models/lcd-d256")
     p.add_argument("--out", required=True, type=Path, help="bundle folder to write")
     p.add_argument("--minutes", type=float, default=15.0, help="wall-clock budget of the whole run (default 15)")

@@ -4,7 +4,8 @@
 - :mod:`.body`: the dependencies (the body as its model, the deadline, the service)
   and the OpenAPI request bodies derived from the models;
 - :mod:`.routes`: module-level routers with thin handlers;
-- :mod:`.middleware`: body limit, disconnects, metrics.
+- :mod:`.middleware`: body limit, disconnects, metrics;
+- :mod:`.live`: the ``/live`` page (a phone's camera streamed to ``/track``, the pose on a top view of the map).
 
 Errors: every :class:`~lcd.errors.ServiceError` becomes its HTTP status with the body
 ``{"error": {"code": <gRPC code name>, "message": ...}}`` (``{"error": <message>}`` on the
@@ -31,7 +32,7 @@ from ..settings import Settings
 from ..oip.rest import REQUEST_MODELS as OIP_REQUEST_MODELS, router as oip_router
 import lcd
 
-from . import docs, schema
+from . import docs, live, schema
 from .body import TIMEOUT_HEADER, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
 from .middleware import BodyLimitAndMetrics
 from ..http_errors import error_body, error_headers, is_oip
@@ -61,10 +62,13 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
     keys = service.keys
     app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics, service=service)
     # outermost: no body is read for a caller without a key; the API's description (docs, schema) stays open
-    app.add_middleware(RestAuth, keys=keys, metrics=service.metrics, open_paths=docs.PATHS if settings.docs else (),
+    open_paths = (docs.PATHS if settings.docs else ()) + ((live.PATH,) if settings.live_page else ())  # the live page is static: its data needs the key
+    app.add_middleware(RestAuth, keys=keys, metrics=service.metrics, open_paths=open_paths,
                        open_prefixes=(docs.STATIC + "/",) if settings.docs else ())  # fmt: skip
     if settings.docs:
         docs.add_docs(app, title)
+    if settings.live_page:
+        app.include_router(live.router)
     for router in (*ROUTERS, oip_router):
         app.include_router(router)
 

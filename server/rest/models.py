@@ -171,6 +171,24 @@ class Submap(Reply):
     axes: list[list[float]] | None = Field(None, description="the patch axes its descriptors were cut in (3x3), when not the cloud's own")
     bounds: list[list[float]] | None = Field(None, description="[[min x, y, z], [max x, y, z]] metres: the box of its cloud")
     cameras: list[list[float]] | None = Field(None, description="keyframe submaps: [x, y, z, dx, dy, dz] of each keyframe, its centre and optical axis (tracking's local map takes the submaps that see what the camera sees)")
+    views: dict[str, Any] | None = Field(None, description="keyframe submaps: the stored keyframe views (thumbnail, pose, intrinsics): count (GET /submaps/{id}/keyframes)")
+
+
+class SubmapCloud(Reply):
+    id: str
+    total: int = Field(description="points stored (the reply holds at most max_points of them)")
+    points: NDArray = Field(description="(N, 6) float32 xyz metres + rgb in [0, 1]: the stored cloud (LCD_SUBMAP_CLOUD_VOXEL), else the descriptor points in grey")
+
+
+class KeyframeView(Reply):
+    pose: list[list[float]] = Field(description="4x4 camera-to-world (metres; OpenCV camera axes: x right, y down, z forward)")
+    intrinsics: dict[str, int | float] = Field(description="{fx, fy, cx, cy, width, height} of the thumbnail")
+    thumbnail: str = Field(description="base64 of a JPEG of the keyframe's colour image, longest side LCD_SUBMAP_THUMBNAIL_PX")
+
+
+class SubmapKeyframes(Reply):
+    id: str
+    keyframes: list[KeyframeView] = Field(description="in keyframe order; empty for a cloud submap or one stored before views were kept (its record's cameras still say where)")
 
 
 class SubmapList(Reply):

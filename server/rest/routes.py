@@ -7,9 +7,10 @@ calls one service method and wraps the reply. Errors are raised as
 
 from __future__ import annotations
 
+import base64
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, Response
 
 from lcd import arrays
@@ -155,6 +156,22 @@ async def list_submaps(service=Service):
 async def get_submap(submap_id: str, service=Service):
     """One stored submap."""
     return service.get_submap(submap_id)
+
+
+@submaps.get("/submaps/{submap_id}/cloud", response_model=m.SubmapCloud, responses=error_responses(400, 404, 503))
+async def submap_cloud(submap_id: str, max_points: int | None = Query(None, description="at most this many points (default LCD_SUBMAP_CLOUD_POINTS)"),
+                       service=Service):  # fmt: skip
+    """The stored coloured cloud of a submap, thinned to at most max_points (a uniform, seeded subset): what a viewer draws."""
+    points, total = await service.submap_cloud(submap_id, max_points)
+    return _reply({"id": submap_id, "total": total, "points": points})
+
+
+@submaps.get("/submaps/{submap_id}/keyframes", response_model=m.SubmapKeyframes, responses=error_responses(400, 404, 503))
+async def submap_keyframes(submap_id: str, service=Service):
+    """The keyframes of a submap as a viewer shows them: pose, intrinsics and a small JPEG thumbnail each."""
+    views = await service.submap_keyframes(submap_id)
+    return {"id": submap_id, "keyframes": [{"pose": v["pose"].tolist(), "intrinsics": v["intrinsics"], "thumbnail": base64.b64encode(v["thumbnail"]).decode("ascii")}
+                                           for v in views]}  # fmt: skip
 
 
 @submaps.delete("/submaps/{submap_id}", response_model=m.Deleted, responses=error_responses(400, 404, 503))

@@ -50,6 +50,8 @@ BOUNDS: dict[str, dict[str, Bound]] = {
     "/depth/complete": {"grid": _int(1, lambda s: s.depth_max_grid)},
 }
 PATH_PARAMS: dict[str, Bound] = {"submap_id": BOUNDS["/submaps"]["id"]}
+# path -> query parameter -> its bounds
+QUERY_PARAMS: dict[str, dict[str, Bound]] = {"/submaps/{submap_id}/cloud": {"max_points": _int(1, lambda s: s.submap_cloud_max_points)}}
 
 
 def _constrain(prop: dict, bounds: dict[str, Any]) -> None:
@@ -96,6 +98,8 @@ def finish(schema: dict, settings: Settings, defs: dict, radius: float = RADIUS,
             for p in op.get("parameters", []):
                 if p.get("in") == "path" and p.get("name") in PATH_PARAMS:
                     _constrain(p.setdefault("schema", {}), PATH_PARAMS[p["name"]](settings, radius))
+                elif p.get("in") == "query" and p.get("name") in QUERY_PARAMS.get(path, {}):
+                    _constrain(p.setdefault("schema", {}), QUERY_PARAMS[path][p["name"]](settings, radius))
             body = op.get("requestBody", {}).get("content", {}).get("application/json", {}).get("schema", {})
             for name, bound in BOUNDS.get(path, {}).items():
                 if name in body.get("properties", {}):

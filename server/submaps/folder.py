@@ -6,6 +6,8 @@ Layout of ``data_dir``::
     dictionary.npy      (C, D) float32 VLAD dictionary (C = 64 words)
     submaps/<id>.npz    descriptors (K, D) float32, keypoints (K, 3) float32, VLAD, record (JSON), version;
                         a submap built from keyframes also feature_xyz (F, 3), feature_descriptors (F, Df) float32
+                        and its keyframes' views: view_poses, view_intrinsics, view_offsets, view_jpeg
+                        (:func:`~lcd.server.submaps.store.pack_views`); cloud (N, 6) float32 when one is kept
 
 The FAISS index is derived state: it is built from the stored VLADs at start-up, so the
 files above are the only thing that must survive a crash. Every write is atomic: a temp
@@ -32,7 +34,7 @@ from lcd.errors import NotFound
 from lcd.maps import LiftedFeatures
 from lcd.vlad import vlad
 
-from .store import StoreError, SubmapStore
+from .store import StoreError, SubmapStore, pack_views, unpack_views
 
 log = logging.getLogger("lcd.server")
 
@@ -160,7 +162,7 @@ class FolderStore(SubmapStore):
 
     # -- API ---------------------------------------------------------------------------
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
-            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
+            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None, views: list[dict] | None = None) -> dict:  # fmt: skip
         self._check_descriptors(submap_id, descriptors)
         self._check_features(submap_id, features)
         cloud = self._check_cloud(submap_id, cloud)
@@ -169,13 +171,14 @@ class FolderStore(SubmapStore):
             atomic_write(self.root / "dictionary.npy", lambda f: np.save(f, centers))
             self.centers = centers
             log.info("submaps: fitted the %d-word dictionary on %r (%d descriptors)", self.clusters, submap_id, len(descriptors))
-        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features, cloud)
+        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features, cloud, views)
         payload = np.frombuffer(json.dumps(record).encode(), dtype=np.uint8)
         vector = vlad(descriptors, self.centers)
         version = time.time_ns()
         more = {} if features is None else {"feature_xyz": features.xyz.astype(np.float32), "feature_descriptors": features.descriptors.astype(np.float32)}
         if cloud is not None:
             more["cloud"] = cloud
+        more.update(pack_views(views))
 
         def write(f):
             np.savez(f, descriptors=descriptors.astype(np.float32), keypoints=keypoints.astype(np.float32), record=payload, vlad=vector,
@@ -217,6 +220,14 @@ class FolderStore(SubmapStore):
         try:
             with np.load(self._files[submap_id], allow_pickle=False) as z:
                 return z["cloud"].astype(np.float32) if "cloud" in z.files else None
+        except (FileNotFoundError, KeyError):  # deleted since get()
+            raise NotFound(f"no submap with id {submap_id!r}") from None
+
+    def views(self, submap_id: str) -> list[dict]:
+        self.get(submap_id)
+        try:
+            with np.load(self._files[submap_id], allow_pickle=False) as z:
+                return unpack_views(z) if "view_jpeg" in z.files else []
         except (FileNotFoundError, KeyError):  # deleted since get()
             raise NotFound(f"no submap with id {submap_id!r}") from None
 

@@ -13,7 +13,9 @@ if missing (under an advisory lock, so replicas that start together do not race)
                  keyframes also feature_xyz (bytea, F*3 float32), feature_descriptors
                  (bytea, F*Df float32) and feature_dim (int), NULL otherwise; cloud
                  (bytea, N*6 float32: the registration cloud of an RGB-D query), NULL
-                 for a submap stored without one (columns added to an older table at start-up)
+                 for a submap stored without one; views (bytea: an npz of the keyframes' views,
+                 :func:`~lcd.server.submaps.store.views_blob`), NULL without
+                 (columns added to an older table at start-up)
 
 Writes, one transaction each: lock the ``lcd_store`` row (``SELECT ... FOR UPDATE``:
 the writers of every replica take turns, so versions follow commit order, and a store
@@ -52,7 +54,7 @@ from lcd.maps import LiftedFeatures
 from lcd.relocalize import MapData
 from lcd.vlad import vlad
 
-from .store import StoreError, SubmapStore
+from .store import StoreError, SubmapStore, views_blob, views_of_blob
 
 log = logging.getLogger("lcd.server")
 T = TypeVar("T")
@@ -81,6 +83,7 @@ ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_xyz bytea;
 ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_descriptors bytea;
 ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS feature_dim integer;
 ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS cloud bytea;
+ALTER TABLE lcd_submaps ADD COLUMN IF NOT EXISTS views bytea;
 """
 
 
@@ -292,15 +295,16 @@ class PostgresStore(SubmapStore):
 
     # -- API ---------------------------------------------------------------------------
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
-            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
+            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None, views: list[dict] | None = None) -> dict:  # fmt: skip
         from psycopg.types.json import Jsonb
 
         self._check_descriptors(submap_id, descriptors)
         self._check_features(submap_id, features)
         cloud = self._check_cloud(submap_id, cloud)
-        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features, cloud)
+        record = self._record(submap_id, metadata, num_points, len(descriptors), extra, features, cloud, views)
         blobs = (_blob(descriptors), _blob(keypoints))
         fblobs = (None, None, None) if features is None else (_blob(features.xyz), _blob(features.descriptors), int(features.descriptors.shape[1]))
+        vblob = views_blob(views)
 
         def write(conn):
             with conn.transaction():
@@ -316,12 +320,12 @@ class PostgresStore(SubmapStore):
                 vector = vlad(descriptors, centers)
                 version = conn.execute("SELECT nextval('lcd_submap_version')").fetchone()[0]
                 conn.execute(
-                    "INSERT INTO lcd_submaps (id, record, vlad, descriptors, keypoints, num_descriptors, version, feature_xyz, feature_descriptors, feature_dim, cloud) "
-                    "VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT (id) DO UPDATE SET record = EXCLUDED.record, "
+                    "INSERT INTO lcd_submaps (id, record, vlad, descriptors, keypoints, num_descriptors, version, feature_xyz, feature_descriptors, feature_dim, cloud, views) "
+                    "VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT (id) DO UPDATE SET record = EXCLUDED.record, "
                     "vlad = EXCLUDED.vlad, descriptors = EXCLUDED.descriptors, keypoints = EXCLUDED.keypoints, "
                     "num_descriptors = EXCLUDED.num_descriptors, version = EXCLUDED.version, feature_xyz = EXCLUDED.feature_xyz, "
-                    "feature_descriptors = EXCLUDED.feature_descriptors, feature_dim = EXCLUDED.feature_dim, cloud = EXCLUDED.cloud",
-                    (submap_id, Jsonb(record), _blob(vector), *blobs, len(descriptors), version, *fblobs, None if cloud is None else _blob(cloud)),
+                    "feature_descriptors = EXCLUDED.feature_descriptors, feature_dim = EXCLUDED.feature_dim, cloud = EXCLUDED.cloud, views = EXCLUDED.views",
+                    (submap_id, Jsonb(record), _blob(vector), *blobs, len(descriptors), version, *fblobs, None if cloud is None else _blob(cloud), vblob),
                 )  # fmt: skip
                 conn.execute("UPDATE lcd_store SET version = %s", (version,))
                 conn.execute("SELECT pg_notify(%s, %s)", (CHANNEL, f"put {version} {submap_id}"))
@@ -380,6 +384,10 @@ class PostgresStore(SubmapStore):
         self.get(submap_id)
         row = self._row(submap_id, "cloud", "the cloud")
         return None if row[0] is None else _array(row[0], 6)
+
+    def views(self, submap_id: str) -> list[dict]:
+        self.get(submap_id)
+        return views_of_blob(self._row(submap_id, "views", "the keyframe views")[0])
 
     def features(self, submap_id: str) -> LiftedFeatures | None:
         record = self.get(submap_id)

@@ -3,7 +3,9 @@
 A store keeps, per submap id, a record (id, metadata, sizes, when), the point
 descriptors (K, D) and keypoints (K, 3) it was described with, one VLAD vector
 (C * D) over a C-word dictionary, and, for a submap built from keyframes, their local
-features lifted to 3D (:class:`lcd.maps.LiftedFeatures`: xyz (F, 3), descriptors (F, Df)). Searches run on an in-memory FAISS index of the
+features lifted to 3D (:class:`lcd.maps.LiftedFeatures`: xyz (F, 3), descriptors (F, Df)), its registration
+cloud (N, 6) and its keyframes' views (thumbnail, pose, intrinsics: :func:`lcd.maps.keyframe_views`, for viewers).
+Searches run on an in-memory FAISS index of the
 VLADs (:class:`~lcd.server.submaps.index.VladIndex`); the persistent copy is the
 subclass's: :class:`~lcd.server.submaps.folder.FolderStore` (files in a data folder,
 one process) or :class:`~lcd.server.submaps.postgres.PostgresStore` (a PostgreSQL
@@ -24,6 +26,7 @@ Thread safety: the service serialises its own writers (``add``, ``remove``); ``s
 from __future__ import annotations
 
 import hashlib
+import io
 import re
 import threading
 import time
@@ -181,7 +184,7 @@ class SubmapStore:
 
     # -- what the subclasses do --------------------------------------------------------
     def add(self, submap_id: str, descriptors: np.ndarray, keypoints: np.ndarray, metadata: dict, num_points: int, extra: dict | None = None,
-            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
+            features: LiftedFeatures | None = None, cloud: np.ndarray | None = None, views: list[dict] | None = None) -> dict:  # fmt: skip
         """Store (or replace) a submap and index its VLAD; returns the record once the write is durable.
 
         Args:
@@ -193,6 +196,7 @@ class SubmapStore:
                 written in the same atomic write; the record says their kind and count.
             cloud: (N, 6) float32 world cloud an RGB-D query registers to (:mod:`lcd.rgbd`), in the same write;
                 the record says its point count.
+            views: the keyframes' views (:func:`lcd.maps.keyframe_views`), in the same write; the record says their count.
         Returns:
             the stored record: id, metadata, num_points, num_descriptors, created, ...
         """
@@ -224,6 +228,20 @@ class SubmapStore:
         """The stored registration cloud (N, 6) float32 of a submap, None when it has none. Raises NotFound."""
         raise NotImplementedError
 
+    def views(self, submap_id: str) -> list[dict]:
+        """The stored keyframe views of a submap ([{"pose" (4, 4), "intrinsics", "thumbnail" JPEG bytes}]), [] when it has
+        none (a cloud, or stored before views were kept). Raises NotFound."""
+        raise NotImplementedError
+
+    def view_cloud(self, submap_id: str) -> np.ndarray:
+        """What a viewer shows of a submap, (N, 6) float32 xyz + rgb in [0, 1]: its stored registration cloud, else (a submap
+        stored without one) the points its descriptors were cut at, grey. Raises NotFound."""
+        cloud = self.cloud(submap_id) if self.get(submap_id).get("cloud") else None
+        if cloud is None:
+            _, keypoints = self.arrays(submap_id)
+            cloud = np.concatenate([keypoints, np.full((len(keypoints), 3), 0.5, np.float32)], axis=1)
+        return cloud
+
     def _read_vlads(self, ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
         raise NotImplementedError
 
@@ -243,7 +261,7 @@ class SubmapStore:
         return train_dictionary(descriptors, self.clusters, self.seed)
 
     def _record(self, submap_id: str, metadata: dict, num_points: int, num_descriptors: int, extra: dict | None,
-                features: LiftedFeatures | None = None, cloud: np.ndarray | None = None) -> dict:  # fmt: skip
+                features: LiftedFeatures | None = None, cloud: np.ndarray | None = None, views: list[dict] | None = None) -> dict:  # fmt: skip
         record = {
             "id": submap_id,
             "metadata": metadata,
@@ -256,6 +274,8 @@ class SubmapStore:
             record["features"] = {"kind": features.kind, "count": len(features), "dim": int(features.descriptors.shape[1])}
         if cloud is not None:
             record["cloud"] = {"count": int(len(cloud))}
+        if views:
+            record["views"] = {"count": len(views)}
         return record
 
     @staticmethod
@@ -290,3 +310,44 @@ class SubmapStore:
             self._records.pop(submap_id, None)
             self._versions.pop(submap_id, None)
             self.vlads.delete(submap_id)
+
+
+def pack_views(views: list[dict] | None) -> dict[str, np.ndarray]:
+    """Keyframe views as arrays (what the stores write): view_poses (K, 4, 4) float64, view_intrinsics (K, 6) float64
+    [fx, fy, cx, cy, width, height], view_offsets (K + 1,) int64 into view_jpeg (B,) uint8, the thumbnails end to end."""
+    if not views:
+        return {}
+    jpegs = [bytes(v["thumbnail"]) for v in views]
+    keys = ("fx", "fy", "cx", "cy", "width", "height")
+    return {
+        "view_poses": np.stack([np.asarray(v["pose"], np.float64).reshape(4, 4) for v in views]),
+        "view_intrinsics": np.asarray([[float(v["intrinsics"][k]) for k in keys] for v in views], np.float64),
+        "view_offsets": np.cumsum([0] + [len(j) for j in jpegs]).astype(np.int64),
+        "view_jpeg": np.frombuffer(b"".join(jpegs), np.uint8),
+    }
+
+
+def unpack_views(arrays) -> list[dict]:
+    """:func:`pack_views` undone (``arrays``: a mapping with those four keys, e.g. an open npz)."""
+    poses, intr, offsets, jpeg = (np.asarray(arrays[k]) for k in ("view_poses", "view_intrinsics", "view_offsets", "view_jpeg"))
+    data = jpeg.tobytes()
+    return [{"pose": poses[i].astype(np.float64), "thumbnail": data[offsets[i] : offsets[i + 1]],
+             "intrinsics": {"fx": float(k[0]), "fy": float(k[1]), "cx": float(k[2]), "cy": float(k[3]), "width": int(k[4]), "height": int(k[5])}}
+            for i, k in enumerate(intr)]  # fmt: skip
+
+
+def views_blob(views: list[dict] | None) -> bytes | None:
+    """:func:`pack_views` as one npz blob (a database column), None without views."""
+    arrays = pack_views(views)
+    if not arrays:
+        return None
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def views_of_blob(blob: bytes | None) -> list[dict]:
+    if blob is None:
+        return []
+    with np.load(io.BytesIO(bytes(blob)), allow_pickle=False) as z:
+        return unpack_views(z)

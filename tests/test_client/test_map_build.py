@@ -203,8 +203,8 @@ class TestBadScans:
         before = count()
         with pytest.raises(SystemExit) as info:
             main(["map", "build", "--scan", str(scan), "--quiet", "--server", f"grpc://127.0.0.1:{srv.grpc_port}"])
-        err = capsys.readouterr().err
-        assert info.value.code == 1 and "groundtruth.txt" in err and count() == before
+        err = str(info.value.code)  # SystemExit(message): printed to stderr, exit status 1
+        assert err.startswith("lcd map build: --scan") and "groundtruth.txt" in err and count() == before
 
     def test_nothing_left_to_map(self, clients, room):
         with pytest.raises(ValueError, match="nothing to map"):

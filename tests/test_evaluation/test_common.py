@@ -1,4 +1,4 @@
-"""Tests for lcd.evaluation.common: the encoders of a real bundle, JSON, tables."""
+"""Tests for lcd.evaluation.common: the encoders of a real bundle, JSON, tables, plots."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lcd.evaluation.common import DEFAULT_BASELINE, load_encoders, format_table, subsample_curve, write_json
+from lcd.evaluation.common import DEFAULT_BASELINE, load_encoders, format_table, plot_path, subsample_curve, write_json, write_plots
 
 
 @pytest.fixture(scope="module")
@@ -57,3 +57,19 @@ class TestSubsampleCurve:
     def test_keeps_ends(self):
         x, y = subsample_curve(np.arange(1000.0), np.arange(1000.0) * 2, points=11)
         assert len(x) == 11 and x[0] == 0 and x[-1] == 999 and y[-1] == 1998
+
+
+class TestWritePlots:
+    def test_next_to_the_json(self, tmp_path):
+        assert plot_path(tmp_path / "tracking.json", "errors") == tmp_path / "tracking-errors.png"
+        written = write_plots({tmp_path / "a.png": lambda p: p.write_bytes(b"png") and p})
+        assert written == [tmp_path / "a.png"] and (tmp_path / "a.png").read_bytes() == b"png"
+
+    def test_without_matplotlib_a_note(self, tmp_path, monkeypatch, capsys):
+        import sys
+
+        monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now raises ImportError
+        assert write_plots({tmp_path / "r-errors.png": lambda p: 1 / 0}) == []
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "r-errors.png" in err and "pip install 'lcd-service[viewer]'" in err
+        assert not (tmp_path / "r-errors.png").exists()

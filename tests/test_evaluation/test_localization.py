@@ -212,7 +212,7 @@ class TestRetrievalProtocol:
             assert r["methods"][name]["localized"]["0.25m_10deg"] == 1.0, name
         assert all(q["methods"]["auto"]["method"] == "features" for q in r["queries"])
         assert all(len(q["retrieved"]) == 2 for q in r["queries"]) and 0.0 <= r["retrieval"]["recall@1"] <= 1.0
-        assert (out / "relocalization_cdf.png").read_bytes()[:8] == PNG
+        assert (out / "relocalization_cdf.png").read_bytes()[:8] == PNG and (out / "relocalization-retrieval.png").read_bytes()[:8] == PNG
 
     def test_exception(self, synthetic_scan):
         from lcd.evaluation.relocalization import evaluate_relocalization
@@ -226,6 +226,7 @@ class TestRetrievalProtocol:
 class TestRGBDCloudsProtocol:
     def test_depth_frames_against_bare_clouds(self, synthetic_scan, tmp_path):
         r = run_protocol("rgbd-clouds", synthetic_scan, tmp_path / "eval", "rgbd_clouds.json")
+        assert all((tmp_path / "eval" / f"rgbd_clouds-{plot}.png").read_bytes()[:8] == PNG for plot in ("errors", "retrieval"))
         assert r["order"][0] == "lcd" and "registration (cloud retrieval)" in r["order"] and "registration, fpfh only (oracle)" in r["order"]
         assert len(r["submaps"]) >= 2 and all(s["points"] > 1000 for s in r["submaps"])
         assert set(r["retrieval"]) == {"image", "cloud", "fused"} and all(0.0 <= v["recall@1"] <= 1.0 for v in r["retrieval"].values())

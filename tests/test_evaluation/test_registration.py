@@ -117,6 +117,7 @@ class TestCli:
         assert r["frames"] == "0:10" and r["order"] == ["lcd-d256-untrained", "fpfh"] and len(r["pairs"]) == 1
         assert r["settings"]["max_keypoints"] == 60 and r["settings"]["depth_stride"] == 2
         assert (out / "registration.png").read_bytes()[:8] == PNG
+        assert (out / "registration-recall.png").read_bytes()[:8] == PNG and (out / "registration-errors.png").read_bytes()[:8] == PNG
 
     def test_bad_input(self, synthetic_scan, tmp_path):
         with pytest.raises(SystemExit, match="lcd eval registration: "):

@@ -24,6 +24,9 @@ def test_the_held_out_run_is_tracked_and_scored(synthetic_scan, tmp_path):
     assert s["frames"] == 8 and s["with_pose"] == 8 and s["within_0.1m_5deg"] == 1.0
     assert r["rows"][0]["state"] == "relocalized" and s["relocalizations_after_first"] == 0 and s["jumps"] == 0
     assert s["ate_rmse_m"] < 0.02 and s["ms_p50"] > 0 and s["fps"] > 0
+    assert all(len(row["true_pose"]) == 4 for row in r["rows"])
+    for plot in ("errors", "trajectory"):  # next to the JSON: tracking-<plot>.png
+        assert (out / f"tracking-{plot}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def run(synthetic_scan, out, *flags) -> dict:

@@ -102,6 +102,8 @@ def _valid(method) -> bytes:
         "AddSubmap": lcd_pb2.AddSubmapRequest(id="fuzz", cloud=t(np.random.default_rng(0).uniform(0, 1, (50, 6)).astype(np.float32))),
         "ListSubmaps": lcd_pb2.ListSubmapsRequest(),
         "GetSubmap": lcd_pb2.GetSubmapRequest(id="nothing-here"),
+        "GetSubmapCloud": lcd_pb2.GetSubmapCloudRequest(id="nothing-here", max_points=100),
+        "GetSubmapKeyframes": lcd_pb2.GetSubmapKeyframesRequest(id="nothing-here"),
         "DeleteSubmap": lcd_pb2.DeleteSubmapRequest(id="nothing-here"),
         "SearchSubmaps": lcd_pb2.SearchSubmapsRequest(image_array=t(np.zeros((64, 64, 3), np.uint8)), k=2),
         "GetModel": lcd_pb2.GetModelRequest(),

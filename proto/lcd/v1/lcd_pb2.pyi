@@ -237,6 +237,48 @@ class SearchSubmapsReply(_message.Message):
     hits: _containers.RepeatedCompositeFieldContainer[SearchHit]
     def __init__(self, hits: _Optional[_Iterable[_Union[SearchHit, _Mapping]]] = ...) -> None: ...
 
+class GetSubmapCloudRequest(_message.Message):
+    __slots__ = ("id", "max_points")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    max_points: int
+    def __init__(self, id: _Optional[str] = ..., max_points: _Optional[int] = ...) -> None: ...
+
+class SubmapCloud(_message.Message):
+    __slots__ = ("id", "total", "points")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_FIELD_NUMBER: _ClassVar[int]
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    total: int
+    points: Tensor
+    def __init__(self, id: _Optional[str] = ..., total: _Optional[int] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+
+class GetSubmapKeyframesRequest(_message.Message):
+    __slots__ = ("id",)
+    ID_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    def __init__(self, id: _Optional[str] = ...) -> None: ...
+
+class KeyframeView(_message.Message):
+    __slots__ = ("pose", "intrinsics", "thumbnail")
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    THUMBNAIL_FIELD_NUMBER: _ClassVar[int]
+    pose: Tensor
+    intrinsics: Intrinsics
+    thumbnail: bytes
+    def __init__(self, pose: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., thumbnail: _Optional[bytes] = ...) -> None: ...
+
+class SubmapKeyframes(_message.Message):
+    __slots__ = ("id", "keyframes")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    id: str
+    keyframes: _containers.RepeatedCompositeFieldContainer[KeyframeView]
+    def __init__(self, id: _Optional[str] = ..., keyframes: _Optional[_Iterable[_Union[KeyframeView, _Mapping]]] = ...) -> None: ...
+
 class GetModelRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...

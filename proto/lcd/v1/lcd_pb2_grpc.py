@@ -79,6 +79,16 @@ class LCDStub:
                 request_serializer=lcd_dot_v1_dot_lcd__pb2.SearchSubmapsRequest.SerializeToString,
                 response_deserializer=lcd_dot_v1_dot_lcd__pb2.SearchSubmapsReply.FromString,
                 _registered_method=True)
+        self.GetSubmapCloud = channel.unary_unary(
+                '/lcd.v1.LCD/GetSubmapCloud',
+                request_serializer=lcd_dot_v1_dot_lcd__pb2.GetSubmapCloudRequest.SerializeToString,
+                response_deserializer=lcd_dot_v1_dot_lcd__pb2.SubmapCloud.FromString,
+                _registered_method=True)
+        self.GetSubmapKeyframes = channel.unary_unary(
+                '/lcd.v1.LCD/GetSubmapKeyframes',
+                request_serializer=lcd_dot_v1_dot_lcd__pb2.GetSubmapKeyframesRequest.SerializeToString,
+                response_deserializer=lcd_dot_v1_dot_lcd__pb2.SubmapKeyframes.FromString,
+                _registered_method=True)
         self.GetModel = channel.unary_unary(
                 '/lcd.v1.LCD/GetModel',
                 request_serializer=lcd_dot_v1_dot_lcd__pb2.GetModelRequest.SerializeToString,
@@ -160,6 +170,19 @@ class LCDServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetSubmapCloud(self, request, context):
+        """A submap's stored coloured cloud, thinned to at most max_points; and its keyframes' thumbnails and poses.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def GetSubmapKeyframes(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def GetModel(self, request, context):
         """Missing associated documentation comment in .proto file."""
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
@@ -234,6 +257,16 @@ def add_LCDServicer_to_server(servicer, server):
                     servicer.SearchSubmaps,
                     request_deserializer=lcd_dot_v1_dot_lcd__pb2.SearchSubmapsRequest.FromString,
                     response_serializer=lcd_dot_v1_dot_lcd__pb2.SearchSubmapsReply.SerializeToString,
+            ),
+            'GetSubmapCloud': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetSubmapCloud,
+                    request_deserializer=lcd_dot_v1_dot_lcd__pb2.GetSubmapCloudRequest.FromString,
+                    response_serializer=lcd_dot_v1_dot_lcd__pb2.SubmapCloud.SerializeToString,
+            ),
+            'GetSubmapKeyframes': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetSubmapKeyframes,
+                    request_deserializer=lcd_dot_v1_dot_lcd__pb2.GetSubmapKeyframesRequest.FromString,
+                    response_serializer=lcd_dot_v1_dot_lcd__pb2.SubmapKeyframes.SerializeToString,
             ),
             'GetModel': grpc.unary_unary_rpc_method_handler(
                     servicer.GetModel,
@@ -499,6 +532,60 @@ class LCD:
             '/lcd.v1.LCD/SearchSubmaps',
             lcd_dot_v1_dot_lcd__pb2.SearchSubmapsRequest.SerializeToString,
             lcd_dot_v1_dot_lcd__pb2.SearchSubmapsReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetSubmapCloud(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/lcd.v1.LCD/GetSubmapCloud',
+            lcd_dot_v1_dot_lcd__pb2.GetSubmapCloudRequest.SerializeToString,
+            lcd_dot_v1_dot_lcd__pb2.SubmapCloud.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetSubmapKeyframes(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/lcd.v1.LCD/GetSubmapKeyframes',
+            lcd_dot_v1_dot_lcd__pb2.GetSubmapKeyframesRequest.SerializeToString,
+            lcd_dot_v1_dot_lcd__pb2.SubmapKeyframes.FromString,
             options,
             channel_credentials,
             insecure,
