@@ -38,7 +38,7 @@ import grpc
 
 from lcd.errors import PermissionDenied, Unauthenticated
 
-from .http_errors import error_bytes
+from .http_errors import Drain, refuse
 
 OPEN_PATHS = ("/healthz", "/readyz", "/v2/health/live", "/v2/health/ready")
 OPEN_GRPC_PREFIXES = ("/grpc.health.v1.Health/", "/inference.GRPCInferenceService/ServerLive", "/inference.GRPCInferenceService/ServerReady")
@@ -185,8 +185,8 @@ class RestAuth:
     may put the submap id it wrote into ``scope["state"]["audit_submap_id"]``.
     """
 
-    def __init__(self, app, keys: Keys, metrics=None, open_paths: tuple[str, ...] = (), open_prefixes: tuple[str, ...] = ()):
-        self.app, self.keys, self.metrics = app, keys, metrics
+    def __init__(self, app, keys: Keys, metrics=None, open_paths: tuple[str, ...] = (), open_prefixes: tuple[str, ...] = (), drain: Drain | None = None):
+        self.app, self.keys, self.metrics, self.drain = app, keys, metrics, drain
         self.open_paths = frozenset(OPEN_PATHS + tuple(open_paths))
         self.open_prefixes = tuple(open_prefixes)
 
@@ -209,7 +209,7 @@ class RestAuth:
                 audit("rest", route, _path_id(path), fingerprint(token), client, err.http_status)
                 if self.metrics is not None:
                     self.metrics.submap_writes.labels(route, str(err.http_status)).inc()
-            return await _deny(send, err, path)
+            return await refuse(scope, receive, send, err, self.drain, [(b"www-authenticate", b"Bearer")] if err.http_status == 401 else [])
         if route is None:
             return await self.app(scope, receive, send)
         status = {"code": 500}
@@ -231,15 +231,6 @@ def _path_id(path: str) -> str | None:
     from urllib.parse import unquote
 
     return unquote(path[len("/submaps/"):]) if path.startswith("/submaps/") else None
-
-
-async def _deny(send, err, path: str) -> None:
-    body = error_bytes(err, path)
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    if err.http_status == 401:
-        headers.append((b"www-authenticate", b"Bearer"))
-    await send({"type": "http.response.start", "status": err.http_status, "headers": headers})
-    await send({"type": "http.response.body", "body": body})
 
 
 class GrpcAuth(grpc.aio.ServerInterceptor):

@@ -60,6 +60,9 @@ class Settings(BaseSettings):
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port: lcd.v1.LCD, the Open Inference Protocol, health, reflection")
     grpc_enabled: bool = Field(True, description="serve gRPC besides REST")
     max_request_bytes: int = Field(64 * 2**20, gt=0, description="REST body limit; larger bodies get 413")
+    refusal_drain_bytes: int = Field(128 * 2**20, ge=0, description="a 401 / 403 / 413 answered before the body is read first reads and drops up to this "
+                                     "much of it, so clients that send before they read get the status, not a reset (0: close at once)")
+    refusal_drain_s: float = Field(10.0, gt=0.0, description="... and for at most this long")
     grpc_max_receive_bytes: int = Field(64 * 2**20, gt=0, description="gRPC message limit; larger ones get RESOURCE_EXHAUSTED")
     docs: bool = Field(True, description="serve /docs, /redoc and /openapi.json (with their assets, no network needed; open with keys on)")
     log_level: str = Field("info", description="debug, info, warning or error (the audit lines of lcd.audit are written at any level)")

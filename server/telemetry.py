@@ -43,6 +43,7 @@ class Metrics:
         self.submaps = Gauge("lcd_submaps", "submaps in the index", registry=r)
         self.registration_cache = Gauge("lcd_registration_cache_submaps", "submap clouds prepared for RGB-D registration, held in memory", registry=r)
         self.prep_queue = Gauge("lcd_prep_queue_depth", "preparation jobs (patch extraction, decoding, matching) queued or running", registry=r)
+        self.refusal_drained = Counter("lcd_refusal_drained_bytes", "request body bytes read and dropped before a 401 / 403 / 413 (LCD_REFUSAL_DRAIN_BYTES)", registry=r)
         self.limit_rejections = Counter("lcd_limit_rejections", "requests refused by a work limit before any work", ["limit"], registry=r)
         self.auth_requests = Counter("lcd_auth_requests", "API key checks by the key's role (none: no valid key) and outcome", ["role", "outcome"], registry=r)
         self.submap_writes = Counter("lcd_submap_writes", "submap writes and deletes (the audit trail) by route and outcome", ["route", "outcome"], registry=r)

@@ -35,7 +35,7 @@ import lcd
 from . import docs, live, schema
 from .body import TIMEOUT_HEADER, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
 from .middleware import BodyLimitAndMetrics
-from ..http_errors import error_body, error_headers, is_oip
+from ..http_errors import Drain, error_body, error_headers, is_oip
 from .routes import REQUEST_MODELS, ROUTERS
 
 log = logging.getLogger("lcd.server")
@@ -60,11 +60,12 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
     app.state.service = service
     app.state.settings = settings
     keys = service.keys
-    app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics, service=service)
+    drain = Drain(settings.refusal_drain_bytes, settings.refusal_drain_s, service.metrics.refusal_drained) if settings.refusal_drain_bytes else None
+    app.add_middleware(BodyLimitAndMetrics, max_bytes=settings.max_request_bytes, metrics=service.metrics, service=service, drain=drain)
     # outermost: no body is read for a caller without a key; the API's description (docs, schema) stays open
     open_paths = (docs.PATHS if settings.docs else ()) + ((live.PATH,) if settings.live_page else ())  # the live page is static: its data needs the key
     app.add_middleware(RestAuth, keys=keys, metrics=service.metrics, open_paths=open_paths,
-                       open_prefixes=(docs.STATIC + "/",) if settings.docs else ())  # fmt: skip
+                       open_prefixes=(docs.STATIC + "/",) if settings.docs else (), drain=drain)  # fmt: skip
     if settings.docs:
         docs.add_docs(app, title)
     if settings.live_page:

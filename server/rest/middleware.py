@@ -2,7 +2,9 @@
 
 The body is read in full before the app runs (every endpoint needs all of it): a
 declared Content-Length over ``max_request_bytes``, or a streamed body that grows past
-it, is answered 413 without parsing anything. While the app runs, the middleware keeps
+it, is answered 413 without parsing anything, after the rest of it is read and dropped
+(bounded: :class:`~lcd.server.http_errors.Drain`), so that clients that send before they
+read get the 413 and not a reset. While the app runs, the middleware keeps
 listening: a client that disconnects cancels its request, so its queued and unstarted
 work is dropped (counted as status 499).
 """
@@ -13,16 +15,17 @@ import asyncio
 import contextlib
 import time
 
-from lcd.errors import ServiceError, TooLarge
+from lcd.errors import TooLarge
 
 from ..telemetry import Metrics
-from ..http_errors import error_bytes
+from ..http_errors import Drain, refuse
 
 
 class BodyLimitAndMetrics:
-    def __init__(self, app, max_bytes: int, metrics: Metrics, service=None):
+    def __init__(self, app, max_bytes: int, metrics: Metrics, service=None, drain: Drain | None = None):
         self.app = app
         self.max_bytes = max_bytes
+        self.drain = drain
         self.metrics = metrics
         self.service = service  # counts in-flight requests for the drain
 
@@ -44,7 +47,7 @@ class BodyLimitAndMetrics:
                 status["code"] = 499
                 return
             if isinstance(body, TooLarge):
-                await self._send_error(send_wrapper, body, scope.get("path", ""))
+                await refuse(scope, receive, send_wrapper, body, self.drain)
                 return
             if self.service is None:
                 await self._run(scope, receive, send_wrapper, body, status)
@@ -114,10 +117,3 @@ class BodyLimitAndMetrics:
             chunks.append(chunk)
             if not message.get("more_body", False):
                 return b"".join(chunks)
-
-    @staticmethod
-    async def _send_error(send, err: ServiceError, path: str) -> None:
-        body = error_bytes(err, path)
-        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()), (b"connection", b"close")]
-        await send({"type": "http.response.start", "status": err.http_status, "headers": headers})
-        await send({"type": "http.response.body", "body": body})
