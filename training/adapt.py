@@ -4,10 +4,11 @@
 
 The pipeline (:func:`adapt`), every stage printed as it runs:
 
-1. **Split** (:func:`split_frames`): the scan's usable frames (finite pose) in order. The last
-   ``holdout`` fraction is held out, ``gap`` of them before it are left unused so that no held-out
-   frame neighbours a training frame, and the rest trains. Bad scans (too few frames, no depth, no
-   poses) stop here, before anything is built.
+1. **Split** (:func:`split_frames`): the scan's usable frames (finite pose) in order. A ``holdout``
+   fraction of them is held out in ``blocks`` runs spread evenly over the whole scan (not its tail:
+   a scan's end may look nothing like its middle), about ``gap`` of them are left unused beside the
+   runs (at least one on each side) so that no held-out frame neighbours a training frame, and the rest trains. Bad scans (too
+   few frames, no depth, no poses) stop here, before anything is built.
 2. **Pairs**: same-frame pairs of the training frames (the release's training data: the 2D patch
    of the 3D patch's own frame, 3D patches in the bundle's axes); same-frame and cross-view pairs
    (the 2D patch from a frame at least ``min_distance`` away) of the held-out frames.
@@ -19,12 +20,15 @@ The pipeline (:func:`adapt`), every stage printed as it runs:
    epoch, the judged set first, and its best checkpoint is the candidate.
 5. **After**: the candidate's four graphs, with a vocabulary refitted on the training pairs when the
    base ships one, scored as in 3.
-6. **Keep** the better by the judged figure: cross-view top-1 where the held-out frames hold
-   cross-view pairs, else same-frame (a tie keeps the base). ``out`` is a complete bundle either
-   way: four graphs, the vocabulary, ``model.json`` with an ``adaptation`` record and a ``README.md``
-   model card (base model and its sha256, scan, frames, steps, before and after).
+6. **Keep** the fine-tuned graphs only when no figure gets worse beyond its interval and at least
+   one improves beyond it (:func:`compare`, :func:`decide`): same-frame and cross-view top-1 of the
+   base and the candidate on the same held-out pools, the difference with a 95% interval from a
+   bootstrap over the held-out frames (pairs of one frame move together). Otherwise the base is
+   kept, and the record says which figure decided. ``out`` is a complete bundle either way: four
+   graphs, the vocabulary, ``model.json`` with an ``adaptation`` record and a ``README.md`` model
+   card (base model and its sha256, scan, frames, steps, before and after, the decision).
 
-The held-out slice chooses between before and after, so it is a validation set: figures on frames
+The held-out frames choose between before and after, so they are a validation set: figures on frames
 adaptation never touched need frames outside ``frames`` (``lcd adapt --frames 0:400``, then
 ``lcd eval`` on 400:).
 """
@@ -69,8 +73,10 @@ class AdaptConf:
     minutes: float = 15.0  # the whole run's wall-clock budget (pairs, evaluation, training, export)
     max_steps: int | None = None  # also stop training after this many steps
     frames: str | None = None  # frames of the scan to use at all, 'a:b[:c]'; the rest stay untouched
-    holdout: float = 0.2  # fraction of the usable frames held out (the last ones)
-    gap: float = 0.05  # fraction left unused between the training and held-out frames (at least 1 frame)
+    holdout: float = 0.2  # fraction of the usable frames held out, in `blocks` runs spread over the scan
+    gap: float = 0.05  # fraction of the frames left unused, shared between the two sides of every held-out run (at least 1 frame a side)
+    blocks: int = 4  # held-out runs
+    bootstrap: int = 2000  # resamples of the held-out frames for the before / after intervals
     min_frames: int = 8  # usable frames a scan needs
     pairs: int = 6000  # training pairs
     val_pairs: int = 1000  # held-out pairs of each pairing
@@ -91,6 +97,8 @@ class AdaptConf:
             raise AdaptError(f"--max-steps must be >= 1, got {self.max_steps}")
         if not 0 < self.holdout < 1 or not 0 <= self.gap < 1 or self.holdout + self.gap >= 1:
             raise AdaptError(f"need 0 < holdout < 1, 0 <= gap < 1 and holdout + gap < 1, got {self.holdout} and {self.gap}")
+        if self.blocks < 1 or self.bootstrap < 100:
+            raise AdaptError(f"need blocks >= 1 and bootstrap >= 100, got {self.blocks} and {self.bootstrap}")
         if self.min_frames < 4:
             raise AdaptError(f"min_frames must be >= 4, got {self.min_frames}")
         if self.pairs < 2 or self.val_pairs < 2:
@@ -108,24 +116,32 @@ class AdaptConf:
 
 @dataclass(frozen=True)
 class Split:
-    """Frame ranges of a scan: ``train`` and ``held_out`` slices and their usable frame indices."""
+    """The frames of a scan ``lcd adapt`` trains on and holds out: (F,) int arrays of usable frame indices."""
 
-    train: slice
-    held_out: slice
-    train_frames: list[int]
-    held_out_frames: list[int]
-    unused: int  # usable frames left out between the two
+    train: np.ndarray
+    held_out: np.ndarray
+    unused: int  # usable frames left out beside the held-out runs
+    blocks: int  # held-out runs
+
+    @property
+    def train_frames(self) -> list[int]:
+        return [int(i) for i in self.train]
+
+    @property
+    def held_out_frames(self) -> list[int]:
+        return [int(i) for i in self.held_out]
 
     def record(self) -> dict[str, Any]:
-        return {"train": frames_str(self.train), "held_out": frames_str(self.held_out), "train_frames": len(self.train_frames),
-                "held_out_frames": len(self.held_out_frames), "unused": self.unused}  # fmt: skip
+        return {"train": frames_str(self.train), "held_out": frames_str(self.held_out), "train_frames": len(self.train),
+                "held_out_frames": len(self.held_out), "unused": self.unused, "blocks": self.blocks}  # fmt: skip
 
 
-def split_frames(scan: Scan, frames: slice | None, holdout: float, gap: float, min_frames: int) -> Split:
-    """The scan's usable frames in ``frames``: the first for training, the last ``holdout`` fraction held out.
+def split_frames(scan: Scan, frames: slice | None, holdout: float, gap: float, min_frames: int, blocks: int = 4) -> Split:
+    """The scan's usable frames in ``frames``: ``holdout`` of them held out in ``blocks`` runs spread evenly over the
+    scan, about ``gap`` of them left unused beside the runs (shared between their sides), the rest for training.
 
-    At least 2 frames are held out and 1 left unused between; AdaptError when fewer than
-    ``min_frames`` frames are usable (finite pose in range) or fewer than 2 would train.
+    At least 2 frames are held out and 1 left unused beside each run; AdaptError when fewer than ``min_frames``
+    frames are usable (finite pose in range) or fewer than 2 would train.
     """
     usable = allowed_frames(scan, frames)
     where = f" in frames {frames_str(frames)}" if frames is not None else ""
@@ -135,14 +151,66 @@ def split_frames(scan: Scan, frames: slice | None, holdout: float, gap: float, m
         raise AdaptError(f"{scan.root}: {len(usable)} usable frames (finite pose){where}; adapt needs at least {min_frames}")
     n = len(usable)
     n_hold = max(2, int(round(holdout * n)))
-    n_gap = max(1, int(round(gap * n)))
-    n_train = n - n_hold - n_gap
-    if n_train < 2:
-        raise AdaptError(f"{scan.root}: {n} usable frames{where} leave {n_train} to train after {n_hold} held out and {n_gap} unused; lower --holdout")
-    step = frames.step if frames is not None else None
-    train_idx, held = usable[:n_train], usable[n_train + n_gap :]
-    return Split(slice(int(train_idx[0]), int(train_idx[-1]) + 1, step), slice(int(held[0]), int(held[-1]) + 1, step),
-                 [int(i) for i in train_idx], [int(i) for i in held], n_gap)  # fmt: skip
+    runs = max(1, min(blocks, n_hold))
+    n_gap = max(1, int(round(gap * n / (2 * runs))))  # per side of a run: about `gap` of the frames unused in all
+    sizes = [n_hold // runs + (k < n_hold % runs) for k in range(runs)]
+    held = np.zeros(n, bool)
+    for k, size in enumerate(sizes):  # run k centred at (k + 1/2) / runs of the way through the scan
+        start = int(np.clip(round((k + 0.5) * n / runs - size / 2), 0, n - size))
+        held[start : start + size] = True
+    near = np.convolve(held.astype(int), np.ones(2 * n_gap + 1, int), mode="same") > 0
+    train = ~near
+    if train.sum() < 2:
+        raise AdaptError(f"{scan.root}: {n} usable frames{where} leave {int(train.sum())} to train after {n_hold} held out in {runs} runs and "
+                         f"{int((near & ~held).sum())} unused beside them; lower --holdout or --blocks")  # fmt: skip
+    return Split(usable[train].astype(int), usable[held].astype(int), int((near & ~held).sum()), runs)
+
+
+def paired_hits(model_a: Path, model_b: Path, rows: dict, pool: int, pools: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """2D->3D top-1 hits of two bundles on the same random pools of the held-out pairs: (hits_a, hits_b, frame of each query).
+
+    hits: (pools * pool,) bool, one per query of every pool (the pools of :func:`lcd.metrics.pooled_top1` for the seed).
+    """
+    from lcd.evaluation.matching import onnx_describer
+    from lcd.metrics import pooled_top1
+
+    out = []
+    for model in (model_a, model_b):
+        z2, z3 = onnx_describer(model)(rows["images"], rows["points"])
+        out.append(np.asarray(pooled_top1(z2, z3, pool, pools, seed)["nn"][1], bool).ravel())  # pools x pool, in pool order
+    rng = np.random.default_rng([seed, pool])  # the pools pooled_top1 drew
+    ids = np.concatenate([rng.choice(len(rows["images"]), pool, replace=False) for _ in range(pools)])
+    frame = np.asarray(rows.get("frame_j", rows.get("frame_i", np.arange(len(rows["images"])))))[ids]
+    return out[0], out[1], frame
+
+
+def compare(before: np.ndarray, after: np.ndarray, frames: np.ndarray, resamples: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """After minus before of a top-1 on the same queries, with its 95% interval from a bootstrap over the frames the
+    queries come from (a frame's pairs move together: they share its view, its lighting, its blur)."""
+    groups = np.unique(frames, return_inverse=True)[1]
+    k = groups.max() + 1
+    n_g, hit_b, hit_a = np.bincount(groups, minlength=k), np.bincount(groups, before, k), np.bincount(groups, after, k)
+    w = np.random.default_rng(seed).multinomial(k, np.full(k, 1.0 / k), size=resamples)  # each frame drawn w times
+    diffs = (w @ hit_a - w @ hit_b) / np.maximum(w @ n_g, 1)
+    lo, hi = np.percentile(diffs, [2.5, 97.5])
+    return {"before": round(float(before.mean()), 4), "after": round(float(after.mean()), 4), "change": round(float(after.mean() - before.mean()), 4),
+            "interval": [round(float(lo), 4), round(float(hi), 4)], "queries": int(len(before)), "frames": int(k)}  # fmt: skip
+
+
+def decide(comparisons: dict[str, dict]) -> tuple[bool, str]:
+    """Keep the fine-tuned graphs? Only when no figure is worse beyond its interval and at least one is better beyond it."""
+    worse = [p for p, c in comparisons.items() if c["interval"][1] < 0]
+    better = [p for p, c in comparisons.items() if c["interval"][0] > 0]
+
+    def say(p):
+        c = comparisons[p]
+        return f"{p} {c['before']:.3f} -> {c['after']:.3f} ({c['change']:+.3f}, 95% [{c['interval'][0]:+.3f}, {c['interval'][1]:+.3f}])"
+
+    if worse:
+        return False, "worse beyond its interval: " + "; ".join(say(p) for p in worse)
+    if not better:
+        return False, "no figure better beyond its interval: " + "; ".join(say(p) for p in comparisons)
+    return True, "better: " + "; ".join(say(p) for p in better) + "".join(f"; not worse: {say(p)}" for p in comparisons if p not in better)
 
 
 def check_depth(scan: Scan, frames: list[int], samples: int = 6, min_fraction: float = 0.01) -> float:
@@ -232,12 +300,12 @@ def adapt(scan: str | Path, model: str | Path, out: str | Path, conf: AdaptConf 
         raise AdaptError(f"--out {out} exists and is not empty; give --overwrite to replace it")
     try:
         scan_obj = open_scan(scan_path)
-        split = split_frames(scan_obj, parse_frames(conf.frames), conf.holdout, conf.gap, conf.min_frames)
+        split = split_frames(scan_obj, parse_frames(conf.frames), conf.holdout, conf.gap, conf.min_frames, conf.blocks)
     except ScanError as exc:
         raise AdaptError(f"--scan {scan_path}: {exc} (adapt needs an RGB-D scan with depth and camera poses)") from None
     depth_fraction = check_depth(scan_obj, split.train_frames + split.held_out_frames)
     _say(f"{scan_obj.name}: {len(scan_obj)} frames; training on {frames_str(split.train)} ({len(split.train_frames)} frames), "
-         f"{split.unused} unused, held out {frames_str(split.held_out)} ({len(split.held_out_frames)} frames)")  # fmt: skip
+         f"{split.unused} unused, held out {frames_str(split.held_out)} ({len(split.held_out_frames)} frames in {split.blocks} runs)")  # fmt: skip
 
     out.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix=f".{out.name}.adapt-", dir=out.parent))
@@ -315,7 +383,13 @@ def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Sp
     after = _figures(candidate, rows, scan_path, split, conf)
     _say(f"after {run['steps']} steps: {_line(after)}")
 
-    kept = "adapted" if after[judged]["top1"] > before[judged]["top1"] else "base"
+    comparisons = {}
+    for pairing, r in rows.items():  # the same pools for both: a paired comparison, the interval over the held-out frames
+        pool = min(POOL, len(r["images"]))
+        hits_b, hits_a, frame = paired_hits(base.root, candidate, r, pool, 10, conf.seed)
+        comparisons[pairing] = compare(hits_b, hits_a, frame, conf.bootstrap, conf.seed)
+    keep, why = decide(comparisons)
+    kept = "adapted" if keep else "base"
     record = {
         "base": {"name": base.name, "path": str(base.root), "sha256": sha256_file(base.root / "model.json"),
                  "graphs_sha256": {n: g.sha256 for n, g in base.graphs.items()}},  # fmt: skip
@@ -332,8 +406,11 @@ def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Sp
         "judged": judged,
         "before": before,
         "after": after,
+        "comparison": comparisons,
         "kept": kept,
+        "decision": why,
         "minutes": conf.minutes,
+        "bootstrap": conf.bootstrap,
     }
     stage = work / "bundle"
     stage.mkdir()
@@ -346,7 +423,7 @@ def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Sp
     card = json.loads(card_path.read_text())
     card["name"] = conf.name or out.name
     card["description"] = (f"{base.name} adapted to the scan {scan_obj.name} by lcd adapt ({run['steps']} steps); "
-                           f"kept: {'the fine-tuned graphs' if kept == 'adapted' else 'the base graphs (fine-tuning did not raise the held-out ' + judged + ' top-1)'}")  # fmt: skip
+                           f"kept: {'the fine-tuned graphs' if kept == 'adapted' else 'the base graphs'} ({why})")  # fmt: skip
     record["seconds"] = round(time.monotonic() - t0, 1)
     card["adaptation"] = record
     card_path.write_text(json.dumps(card, indent=2) + "\n")
@@ -358,7 +435,7 @@ def _run(scan_path: Path, scan_obj: Scan, base, out: Path, work: Path, split: Sp
             raise AdaptError(f"--out {out} was written to while adapting; nothing replaced")
         shutil.rmtree(out)
     stage.rename(out)
-    _say(f"kept the {'fine-tuned' if kept == 'adapted' else 'base'} graphs ({judged} top-1 {before[judged]['top1']:.3f} -> {after[judged]['top1']:.3f}); "
+    _say(f"kept the {'fine-tuned' if kept == 'adapted' else 'base'} graphs ({why}); "
          f"wrote {out} in {record['seconds'] / 60:.1f} min; serve it: lcd serve --model {out}")  # fmt: skip
     return record
 
@@ -385,7 +462,9 @@ def model_card(card: dict[str, Any]) -> str:
         f"| after ({a['steps']} steps) | {_cell(a['after'], 'same-frame')} | {_cell(a['after'], 'cross-view')} | {loc(a['after'])} |",
         f"| colour histogram | {hist.get('same-frame', '—')} | {hist.get('cross-view', '—')} | |",
     ]
-    kept = "the fine-tuned graphs" if a["kept"] == "adapted" else f"the base graphs: fine-tuning did not raise the held-out {a['judged']} top-1"
+    kept = ("the fine-tuned graphs" if a["kept"] == "adapted" else "the base graphs") + f" ({a['decision']})"
+    cmp_rows = [f"| {p} | {c['before']:.3f} | {c['after']:.3f} | {c['change']:+.3f} | [{c['interval'][0]:+.3f}, {c['interval'][1]:+.3f}] | {c['queries']} queries, {c['frames']} frames |"
+                for p, c in a["comparison"].items()]  # fmt: skip
     missing = "\n" + "".join(f"\n- No held-out {p} pairs: {why}" for p, why in a["pairs"]["missing"].items()) if a["pairs"]["missing"] else ""
     held = ", ".join(f"{n} {p}" for p, n in a["pairs"]["held_out"].items())
     if "cross-view" in a["pairs"]["held_out"]:
@@ -401,7 +480,7 @@ Written by `lcd adapt`. **Kept: {kept}.**
 | **Frames** | training {a['split']['train']} ({a['split']['train_frames']} frames), {a['split']['unused']} unused, held out {a['split']['held_out']} ({a['split']['held_out_frames']} frames) |
 | **Pairs** | {a['pairs']['train']} same-frame training pairs; held out: {held} |
 | **Training** | {a['steps']} steps from the base ({a['train_seconds'] / 60:.1f} min on {a['device']}; best held-out checkpoint at step {a['best_step']}), preset `{a['recipe']['config']}`, {', '.join(f'{k}={v}' for k, v in a['recipe'].items() if k != 'config')} |
-| **Judged by** | held-out {a['judged']} 2D→3D top-1 at a pool of {a['before'][a['judged']]['pool']} (the better of before and after is kept) |
+| **Kept when** | neither held-out 2D→3D top-1 (same-frame, cross-view) is worse beyond its 95% interval and at least one is better beyond it; else the base |
 
 ## Held-out figures
 
@@ -412,6 +491,13 @@ another held-out frame); localization: held-out frames within 0.25 m / 10° agai
 | | same-frame | cross-view | localization |
 |---|---|---|---|
 {chr(10).join(rows)}
+
+The decision: after minus before on the same pools (a pool of up to {POOL}, 10 pools), the interval from
+{a['bootstrap']} resamples of the held-out frames.
+
+| held out | before | after | change | 95% interval | of |
+|---|---|---|---|---|---|
+{chr(10).join(cmp_rows)}
 
 The held-out frames chose between before and after, so these figures are a validation, not a test: measure frames
 outside the ones adaptation used (`lcd eval matching --frames ...`) for figures it never touched.{missing}

@@ -86,10 +86,11 @@ def _run_train(args: argparse.Namespace) -> None:
 def _adapt(commands) -> None:
     p = commands.add(
         "adapt",
-        help="fine-tune a bundle on the RGB-D scan of one room; keeps the better of before and after on held-out frames",
-        description="Splits the scan's frames (the last --holdout fraction held out), builds pairs, scores the base bundle on the held-out "
-        "frames, fine-tunes it within the time budget, scores the result, and writes the better of the two as a complete bundle "
-        "(graphs, vocabulary, model.json, README.md card). Needs the train extra.",
+        help="fine-tune a bundle on the RGB-D scan of one room; keeps it only when held-out frames say it is better",
+        description="Splits the scan's frames (--holdout of them held out in --blocks runs spread over the scan), builds pairs, scores the base "
+        "bundle on the held-out frames, fine-tunes it within the time budget, scores the result on the same pools, and keeps the fine-tuned "
+        "graphs only when neither same-frame nor cross-view top-1 is worse beyond its 95%% interval and one is better beyond it; writes "
+        "a complete bundle either way (graphs, vocabulary, model.json, README.md card with the decision). Needs the train extra.",
     )
     p.add_argument("--scan", required=True, type=Path, help="scan folder or capture file with depth and poses (any format of docs/guides/captures.md)")
     p.add_argument("--model", required=True, type=Path, help="base bundle folder, e.g. models/lcd-d256")
@@ -98,7 +99,9 @@ def _adapt(commands) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="also stop fine-tuning after this many steps")
     p.add_argument("--device", default="cpu", help="cpu (default), cuda, cuda:N or auto")
     p.add_argument("--frames", default=None, help="frames of the scan to use at all, e.g. 0:400 (the rest stay untouched for a later test)")
-    p.add_argument("--holdout", type=float, default=0.2, help="fraction of the usable frames held out, the last ones (default 0.2)")
+    p.add_argument("--holdout", type=float, default=0.2, help="fraction of the usable frames held out (default 0.2)")
+    p.add_argument("--blocks", type=int, default=4, help="runs the held-out frames come in, spread evenly over the scan (default 4)")
+    p.add_argument("--gap", type=float, default=0.05, help="fraction of the frames left unused beside the held-out runs, shared between their sides, at least 1 a side (default 0.05)")
     p.add_argument("--pairs", type=int, default=6000, help="training pairs (default 6000)")
     p.add_argument("--val-pairs", type=int, default=1000, help="held-out pairs of each pairing (default 1000)")
     p.add_argument("--min-distance", type=float, default=0.2, help="metres between the cameras of a held-out cross-view pair (default 0.2)")
@@ -118,15 +121,14 @@ def _run_adapt(args: argparse.Namespace) -> None:
     except ImportError as exc:  # torch: the train extra
         raise SystemExit(f"lcd adapt: needs the train extra (pip install 'lcd-service[train]'): {exc}") from None
     try:
-        conf = adapt.AdaptConf(minutes=args.minutes, max_steps=args.max_steps, frames=args.frames, holdout=args.holdout, pairs=args.pairs,
+        conf = adapt.AdaptConf(minutes=args.minutes, max_steps=args.max_steps, frames=args.frames, holdout=args.holdout, blocks=args.blocks, gap=args.gap, pairs=args.pairs,
                                val_pairs=args.val_pairs, min_distance=args.min_distance, queries=args.queries, overrides=parse_overrides(args.set),
                                seed=args.seed, device=args.device, workers=args.workers, name=args.name)  # fmt: skip
         record = adapt.adapt(args.scan, args.model, args.out, conf, overwrite=args.overwrite)
     except (adapt.AdaptError, ValueError) as exc:
         raise SystemExit(f"lcd adapt: {exc}") from None
-    judged = record["judged"]
-    print(f"wrote {args.out}: kept the {'fine-tuned' if record['kept'] == 'adapted' else 'base'} graphs; held-out {judged} top-1 "
-          f"{record['before'][judged]['top1']:.3f} before, {record['after'][judged]['top1']:.3f} after {record['steps']} steps")  # fmt: skip
+    print(f"wrote {args.out}: kept the {'fine-tuned' if record['kept'] == 'adapted' else 'base'} graphs after {record['steps']} steps; "
+          f"{record['decision']}")  # fmt: skip
 
 
 def _export(commands) -> None:

@@ -22,10 +22,21 @@ def parse_frames(spec: str | None) -> slice | None:
         raise ValueError(f"--frames must hold integers, got {spec!r}") from None
 
 
-def frames_str(frames: slice | None) -> str | None:
-    """A frame slice as the 'a:b' text of ``--frames`` (None stays None)."""
+def frames_str(frames) -> str | None:
+    """A frame slice as the 'a:b' text of ``--frames``, or a set of frame indices as its runs ``"0:12,20:31,40"``
+    (the text of :func:`parse_frame_set`); None stays None."""
     if frames is None:
         return None
+    if not isinstance(frames, slice):
+        idx = sorted({int(i) for i in frames})
+        runs, start = [], None
+        for k, i in enumerate(idx):
+            if start is None:
+                start = i
+            if k + 1 == len(idx) or idx[k + 1] != i + 1:
+                runs.append(str(i) if i == start else f"{start}:{i + 1}")
+                start = None
+        return ",".join(runs)
     parts = [frames.start, frames.stop] + ([frames.step] if frames.step is not None else [])
     return ":".join("" if x is None else str(x) for x in parts)
 

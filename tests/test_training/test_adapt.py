@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from lcd.bundle import load_bundle, sha256_file
-from lcd.training.adapt import AdaptConf, AdaptError, _figures, adapt, split_frames
+from lcd.training.adapt import AdaptConf, AdaptError, _figures, adapt, compare, decide, split_frames
 from lcd.scans import open_scan
 from lcdtest.servers import REPO, ServerProcess
 
@@ -65,8 +65,9 @@ class TestAdapt:
         assert record == json.loads((out / "adaptation.json").read_text())
         assert record["base"]["name"] == "base-model" and record["base"]["sha256"] == sha256_file(base / "model.json")
         assert record["scan"]["path"] == str(synthetic_scan.resolve()) and record["scan"]["frames"] == 20
-        # 20 usable frames: the last 4 held out, 1 unused, 15 train
-        assert record["split"] == {"train": "0:15", "held_out": "16:20", "train_frames": 15, "held_out_frames": 4, "unused": 1}
+        # 20 usable frames: 4 held out in 4 runs spread over the scan, 1 unused on each side of each, 8 train
+        assert record["split"] == {"train": "0,4:6,9:11,14:16,19", "held_out": "2,7,12,17", "train_frames": 8, "held_out_frames": 4, "unused": 8,
+                                   "blocks": 4}  # fmt: skip
         assert record["steps"] == STEPS and record["recipe"]["lr"] == 1e-4 and record["recipe"]["batch_size"] == 8
         assert record["judged"] == "cross-view" and record["pairs"]["held_out"] == {"cross-view": 32, "same-frame": 32}
         for when in ("before", "after"):
@@ -78,9 +79,11 @@ class TestAdapt:
     def test_keeps_the_better_and_its_graphs(self, adapted, base):
         out, _ = adapted
         record = json.loads((out / "model.json").read_text())["adaptation"]
-        judged = record["judged"]
-        better = record["after"][judged]["top1"] > record["before"][judged]["top1"]
-        assert record["kept"] == ("adapted" if better else "base")
+        assert set(record["comparison"]) == {"cross-view", "same-frame"}
+        for c in record["comparison"].values():
+            assert c["interval"][0] <= c["change"] <= c["interval"][1] and c["frames"] >= 2 and c["queries"] == 10 * 32
+        keep, why = decide(record["comparison"])
+        assert record["kept"] == ("adapted" if keep else "base") and record["decision"] == why
         same = {g: sha256_file(out / f"{g}.onnx") == record["base"]["graphs_sha256"][g] for g in record["base"]["graphs_sha256"]}
         if record["kept"] == "base":
             assert all(same.values()), same
@@ -92,7 +95,8 @@ class TestAdapt:
         out, done = adapted
         card = (out / "README.md").read_text()
         record = json.loads((out / "adaptation.json").read_text())
-        for text in ("base-model", record["base"]["sha256"], "training 0:15", "held out 16:20", f"{STEPS} steps", "colour histogram"):
+        for text in ("base-model", record["base"]["sha256"], "training 0,4:6,9:11,14:16,19", "held out 2,7,12,17", f"{STEPS} steps", "colour histogram",
+                     "95% interval", record["decision"]):  # fmt: skip
             assert text in card, text
         err = done.stderr
         assert "before: cross-view top-1" in err and f"after {STEPS} steps" in err
@@ -162,11 +166,56 @@ def test_the_commands_defaults_are_the_confs():
 
 
 class TestSplit:
-    def test_holds_out_the_last_frames_past_a_gap(self, synthetic_scan):
+    def test_held_out_runs_spread_over_the_scan_past_a_gap(self, synthetic_scan):
         scan = open_scan(synthetic_scan)
-        s = split_frames(scan, slice(0, 20, 2), 0.2, 0.05, 8)  # 10 usable frames: 7 train, 1 unused, 2 held out
-        assert s.train_frames == [0, 2, 4, 6, 8, 10, 12] and s.held_out_frames == [16, 18] and s.unused == 1
-        assert s.train == slice(0, 13, 2) and s.held_out == slice(16, 19, 2)
+        s = split_frames(scan, slice(0, 20, 2), 0.4, 0.05, 8, blocks=2)  # 10 usable frames: 2 runs of 2 held out, 1 unused beside each
+        assert s.held_out_frames == [4, 6, 12, 14] and s.train_frames == [0, 18] and s.unused == 4 and s.blocks == 2
+        s = split_frames(scan, None, 0.2, 0.05, 8, blocks=1)  # one run: the middle of the scan, not its tail
+        assert s.held_out_frames == [8, 9, 10, 11] and 0 in s.train_frames and 19 in s.train_frames
+
+    def test_too_many_runs_for_the_frames(self, synthetic_scan):
+        with pytest.raises(AdaptError, match="lower --holdout or --blocks"):
+            split_frames(open_scan(synthetic_scan), slice(0, 10), 0.4, 0.1, 8, blocks=4)
+
+
+class TestDecision:
+    """Keep the fine-tuned graphs only when no figure is worse beyond its interval and one is better beyond it."""
+
+    frames = np.repeat(np.arange(20), 16)
+
+    def hits(self, rate, seed):
+        return np.random.default_rng(seed).random(len(self.frames)) < rate
+
+    def test_better_and_not_worse_keeps(self):
+        keep, why = decide({"cross-view": compare(self.hits(0.2, 0), self.hits(0.5, 1), self.frames),
+                            "same-frame": compare(self.hits(0.5, 2), self.hits(0.5, 2), self.frames)})  # fmt: skip
+        assert keep and why.startswith("better: cross-view") and "not worse: same-frame" in why
+
+    def test_one_worse_refuses_even_when_the_other_is_better(self):
+        keep, why = decide({"cross-view": compare(self.hits(0.2, 0), self.hits(0.6, 1), self.frames),
+                            "same-frame": compare(self.hits(0.6, 2), self.hits(0.2, 3), self.frames)})  # fmt: skip
+        assert not keep and why.startswith("worse beyond its interval: same-frame")
+
+    def test_a_change_inside_the_interval_refuses(self):
+        before = self.hits(0.3, 0)
+        after = before.copy()
+        up, down = np.flatnonzero(~before)[::40][:3], np.flatnonzero(before)[::40][:3]
+        after[up], after[down] = True, False  # three queries of different frames flip each way: no change, within the noise
+        c = compare(before, after, self.frames)
+        assert c["interval"][0] < 0 < c["interval"][1]
+        keep, why = decide({"same-frame": c})
+        assert not keep and why.startswith("no figure better beyond its interval")
+
+
+def test_a_scan_where_adaptation_does_not_help_keeps_the_base(base, synthetic_scan, tmp_path):
+    """A learning rate too small to move anything: the candidate is the base within noise, so the base is kept and the card says why."""
+    conf = AdaptConf(max_steps=2, pairs=32, val_pairs=32, queries=0, workers=1, overrides={"batch_size": 8, "lr": 1e-12})
+    record = adapt(synthetic_scan, base, tmp_path / "out", conf)
+    assert record["kept"] == "base" and record["decision"].startswith("no figure better beyond its interval")
+    for c in record["comparison"].values():
+        assert abs(c["change"]) <= 0.05 and c["interval"][0] <= 0 <= c["interval"][1]
+    assert all(sha256_file(tmp_path / "out" / f"{g}.onnx") == h for g, h in record["base"]["graphs_sha256"].items())
+    assert "Kept: the base graphs (no figure better beyond its interval" in (tmp_path / "out" / "README.md").read_text()
 
 
 class TestBadInput:
