@@ -76,9 +76,10 @@ services:
     image: nginx:1.27-alpine
     volumes:
       - ./nginx.conf:/etc/nginx/nginx.conf:ro
+    # the host ports can be moved (LCD_LB_REST_PORT, LCD_LB_GRPC_PORT), e.g. beside another stack
     ports:
-      - "127.0.0.1:8000:8000"      # REST, spread over the replicas
-      - "127.0.0.1:50051:50051"    # gRPC, spread over the replicas
+      - "127.0.0.1:${LCD_LB_REST_PORT:-8000}:8000"      # REST, spread over the replicas
+      - "127.0.0.1:${LCD_LB_GRPC_PORT:-50051}:50051"    # gRPC, spread over the replicas
     # nginx resolves the upstream names when it starts: start it once every replica is ready
     # (after recreating a replica container, `docker compose restart lb`)
     depends_on:

@@ -8,10 +8,15 @@
 # `server` extra into a virtualenv; the runtime image gets that virtualenv (no torch,
 # no compilers, no pip cache) and the model bundles. Defaults resolve against WORKDIR:
 # the model at /app/models/lcd-d256, the data folder at /app/lcd-data.
+#
+# BASE is the image both stages start from: any Debian-like image whose `python` is
+# CPython 3.11 with venv and apt-get (deploy/offline-images.sh passes one it built
+# with no registry; see docs/guides/deploy.md).
 
 ARG PYTHON_VERSION=3.11
+ARG BASE=python:${PYTHON_VERSION}-slim
 
-FROM python:${PYTHON_VERSION}-slim AS builder
+FROM ${BASE} AS builder
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 WORKDIR /src
@@ -30,9 +35,12 @@ RUN python -m venv /opt/venv \
  && wheel="$(ls /wheels/lcd_service-*.whl)" \
  && /opt/venv/bin/pip install "${wheel}[server]" \
  # fail the build if anything pulled torch in
- && /opt/venv/bin/python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)"
+ && /opt/venv/bin/python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
+ # the service needs neither the installers nor the dependencies' own test suites (about 80 MB)
+ && /opt/venv/bin/python -m pip uninstall -q -y pip setuptools wheel \
+ && find /opt/venv -depth -type d -name tests -path '*/site-packages/*' -exec rm -rf {} +
 
-FROM python:${PYTHON_VERSION}-slim AS runtime
+FROM ${BASE} AS runtime
 # libgomp: OpenMP runtime of faiss-cpu and onnxruntime wheels
 RUN apt-get update \
  && apt-get install --no-install-recommends -y libgomp1 \

@@ -7,7 +7,10 @@ from the service silently.
 
 from __future__ import annotations
 
+import os
 import re
+import shutil
+import subprocess
 from pathlib import Path, PurePosixPath
 from urllib.parse import urlsplit
 
@@ -20,12 +23,21 @@ from lcd.server.settings import Settings  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "compose.replicas.yaml"
+OFFLINE = DEPLOY / "compose.offline.yaml"
+SCRIPT = DEPLOY / "offline-images.sh"
 NGINX = DEPLOY / "nginx.conf"
 K8S = DEPLOY / "kubernetes"
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
 # every file under deploy/, and the test class that checks it
 COVERED = {
     "compose.replicas.yaml": "TestCompose",
+    "compose.offline.yaml": "TestComposeOffline",
+    "offline-images.sh": "TestOfflineImages",
+    "offline/python.Containerfile": "TestOfflineImages",
+    "offline/postgres.Containerfile": "TestPostgresStandIn",
+    "offline/postgres-entrypoint.sh": "TestPostgresStandIn",
+    "offline/nginx.Containerfile": "TestNginxStandIn",
+    "offline/containers.conf": "TestOfflineImages",
     "nginx.conf": "TestNginx",
     "kubernetes/deployment.yaml": "TestDeployment",
     "kubernetes/service.yaml": "TestService",
@@ -52,6 +64,21 @@ def nbytes(value: str) -> int:
     m = re.fullmatch(r"(\d+)([kKmMgG])?", value)
     assert m, f"not a size: {value!r}"
     return int(m[1]) * {None: 1, "k": 2**10, "m": 2**20, "g": 2**30}[m[2] and m[2].lower()]
+
+
+def published(port) -> tuple[int, int]:
+    """(host port, container port) of a compose `ports` entry; a host port `${NAME:-N}` gives its default N."""
+    *_, host, container = re.sub(r"\$\{(\w+):-(\d+)\}", r"\2", str(port)).split(":")
+    return int(host), int(container)
+
+
+def script_vars() -> dict[str, str]:
+    """The plain assignments of deploy/offline-images.sh (name=value, $name expanded), e.g. the image tags."""
+    found: dict[str, str] = {}
+    for name, value in re.findall(r"^(\w+)=([^\s$({]*(?:\$\w+[^\s$({]*)*)$", SCRIPT.read_text(), re.M):
+        if all(ref in found for ref in re.findall(r"\$(\w+)", value)):  # those built on ${...} defaults are left out
+            found[name] = re.sub(r"\$(\w+)", lambda m: found[m[1]], value)
+    return found
 
 
 def workdir() -> PurePosixPath:
@@ -265,8 +292,14 @@ class TestCompose:
     def test_lb_publishes_one_rest_and_one_grpc_port_on_loopback(self, lb):
         _, s = lb
         assert all(str(p).startswith("127.0.0.1:") for p in s["ports"])
-        pairs = {tuple(int(x) for x in str(p).split(":")[-2:]) for p in s["ports"]}
+        pairs = {published(p) for p in s["ports"]}
         assert pairs == {(default("port"), default("port")), (default("grpc_port"), default("grpc_port"))}
+
+    def test_lb_host_ports_can_be_moved(self, lb):
+        # tests/test_compose_stack.py runs the stack on free ports beside other servers
+        _, s = lb
+        moved = {re.search(r"\$\{(\w+):-\d+\}", str(p))[1]: published(p)[1] for p in s["ports"]}
+        assert moved == {"LCD_LB_REST_PORT": default("port"), "LCD_LB_GRPC_PORT": default("grpc_port")}
 
     def test_only_loopback_is_published(self, services, compose):
         for name, s in services.items():
@@ -314,7 +347,7 @@ class TestNginx:
 
     def test_listens_on_the_published_ports(self, http, lb):
         _, s = lb
-        containers = {int(str(p).split(":")[-1]) for p in s["ports"]}
+        containers = {published(p)[1] for p in s["ports"]}
         assert {int(port) for port in self.servers(http)} == containers
 
     def test_body_limit_matches_the_service(self, http):
@@ -324,6 +357,142 @@ class TestNginx:
     def test_timeouts_cover_the_longest_deadline(self, http):
         for name in ("proxy_read_timeout", "proxy_send_timeout", "grpc_read_timeout", "grpc_send_timeout"):
             assert seconds(one(http, name)[1][0]) >= default("max_timeout_s"), name
+
+    def test_a_vanished_replica_costs_little(self, http):
+        # a connect to a killed replica's address is never answered: each request sent its way waits
+        # the connect timeout before nginx tries the other one (tests/test_compose_stack.py kills one)
+        for name in ("proxy_connect_timeout", "grpc_connect_timeout"):
+            assert seconds(one(http, name)[1][0]) <= 2, name
+
+    def test_rest_answers_name_the_replica(self, http):
+        rest = next(block for _, _, block in find(http, "server") if one(block, "listen")[1][0] == str(default("port")))
+        headers = [d[1] for d in one(rest, "location")[2] if d[0] == "add_header"]
+        assert ["X-LCD-Upstream", "$upstream_addr", "always"] in headers
+
+
+
+# --- the offline build: deploy/offline-images.sh, its Containerfiles and compose.offline.yaml -----
+
+
+def containerfile(name: str) -> str:
+    return (DEPLOY / "offline" / name).read_text()
+
+
+def default_base(text: str) -> str:
+    return re.search(r"^ARG BASE=(\S+)$", text, re.M)[1]
+
+
+@pytest.fixture(scope="module")
+def offline() -> dict:
+    return yaml.safe_load(OFFLINE.read_text())["services"]
+
+
+class TestComposeOffline:
+    def test_only_swaps_images_and_build_arguments(self, offline, services):
+        assert set(offline) <= set(services)
+        for name, s in offline.items():
+            assert set(s) <= {"image", "build"}, name
+            assert set(s.get("build", {})) <= {"args"}, name
+
+    def test_every_replica_builds_on_the_offline_python(self, offline, replicas):
+        assert set(replicas) <= set(offline)
+        for name in replicas:
+            assert offline[name]["build"]["args"] == {"BASE": script_vars()["python_image"]}, name
+        # the argument docker/Dockerfile takes for both of its stages
+        text = DOCKERFILE.read_text()
+        assert re.search(r"^ARG BASE=python:\$\{PYTHON_VERSION\}-slim$", text, re.M)
+        assert re.findall(r"^FROM (\S+)", text, re.M) == ["${BASE}", "${BASE}"]
+
+    def test_images_are_the_ones_the_script_tags(self, offline, services, lb):
+        tags = script_vars()
+        assert offline["postgres"]["image"] == tags["postgres_image"]
+        assert offline[lb[0]]["image"] == tags["nginx_image"] and "nginx" in tags["nginx_image"]
+        # podman finds an unqualified name under localhost/: the replicas' image is the one the script builds
+        assert tags["service_image"] == "localhost/" + services["lcd-a"]["image"]
+        script = SCRIPT.read_text()
+        for var in ("python_image", "service_image", "postgres_image", "nginx_image"):
+            assert f'-t "${var}"' in script, var
+
+
+class TestOfflineImages:
+    def test_the_script_is_strict_bash(self):
+        assert os.access(SCRIPT, os.X_OK)
+        assert "set -euo pipefail" in SCRIPT.read_text()
+        bash = shutil.which("bash")
+        if bash:
+            assert subprocess.run([bash, "-n", str(SCRIPT)], capture_output=True).returncode == 0
+
+    def test_the_base_is_cached_outside_the_repository(self):
+        script = SCRIPT.read_text()
+        assert "${LCD_OFFLINE_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/lcd-offline}" in script
+        assert "debootstrap --variant=minbase" in script and "podman import" in script
+        assert "podman image exists" in script  # a present base is reused, then a cached tarball
+
+    def test_containerfiles_default_to_the_scripts_base(self):
+        base = script_vars()["base"]
+        for name in ("python.Containerfile", "postgres.Containerfile", "nginx.Containerfile"):
+            assert default_base(containerfile(name)) == base, name
+
+    def test_the_service_build_keeps_the_healthcheck_and_the_ignore_file(self):
+        script = SCRIPT.read_text()
+        service_build = next(line for line in script.splitlines() if line.startswith("service=("))
+        assert "--ignorefile docker/Dockerfile.dockerignore" in service_build and '--build-arg BASE="$python_image"' in service_build
+        assert 'build "${service[@]}" -t "$service_image" .' in script
+        assert 'build "${service[@]}" --target builder -t "$builder_image" .' in script  # tagged: the prune keeps its cache
+        assert "--format docker" in script.split("build() {")[1].split("}")[0]  # the OCI format drops HEALTHCHECK
+        # the CA bundle and pip.conf are mounted for the build only (-v), never copied into a layer
+        assert "-v /etc/ssl/certs:/etc/ssl/certs:ro" in script
+
+    def test_python_is_the_one_the_dockerfile_expects(self):
+        text = containerfile("python.Containerfile")
+        for package in ("python3", "python3-venv", "python-is-python3"):
+            assert re.search(rf"\b{package}\b", text), package
+        # Debian bookworm's python3 is 3.11, the Dockerfile's PYTHON_VERSION
+        assert re.search(r"^ARG PYTHON_VERSION=3\.11$", DOCKERFILE.read_text(), re.M) and script_vars()["suite"] == "bookworm"
+
+    def test_podman_settings_for_sandboxed_machines(self):
+        import tomllib
+
+        conf = tomllib.loads(containerfile("containers.conf"))
+        assert conf["engine"]["runtime"] == "runc" and conf["engine"]["cgroup_manager"] == "cgroupfs"
+        assert conf["containers"]["default_ulimits"] == []
+
+
+class TestPostgresStandIn:
+    def test_same_major_version_as_the_compose_image(self, services):
+        major = str(services["postgres"]["image"]).split(":")[1].split("-")[0]
+        assert re.search(rf"\bpostgresql-{major}\b", containerfile("postgres.Containerfile"))
+        assert f"/usr/lib/postgresql/{major}/bin" in containerfile("postgres.Containerfile")  # pg_isready, initdb on PATH
+
+    def test_data_volume_where_the_compose_file_mounts_it(self, services):
+        text = containerfile("postgres.Containerfile")
+        mounts = [str(v).split(":")[1] for v in services["postgres"]["volumes"]]
+        assert re.search(r"PGDATA=(\S+)", text)[1] in mounts
+        assert f'VOLUME ["{mounts[0]}"]' in text
+
+    def test_entrypoint_honours_the_official_variables(self, services):
+        entry = containerfile("postgres-entrypoint.sh")
+        for var in services["postgres"]["environment"]:
+            assert f"${{{var}" in entry, var
+        assert os.access(DEPLOY / "offline" / "postgres-entrypoint.sh", os.X_OK)
+        # network logins need the password; the server never runs as root
+        assert "scram-sha-256" in entry and "listen_addresses = '*'" in entry and "setpriv --reuid=postgres" in entry
+
+    def test_healthcheck_command_is_installed(self, services):
+        assert services["postgres"]["healthcheck"]["test"][1].split()[0] == "pg_isready"
+
+
+class TestNginxStandIn:
+    def test_installs_nginx_and_the_healthcheck_command(self, lb):
+        _, s = lb
+        text = containerfile("nginx.Containerfile")
+        check = s["healthcheck"]["test"][1]
+        assert re.search(r"install[^\n]*\bnginx\b", text) and re.search(rf"install[^\n]*\b{check}\b", text)
+
+    def test_runs_the_mounted_conf_in_the_foreground(self, lb):
+        _, s = lb
+        assert any(str(v).split(":")[1] == "/etc/nginx/nginx.conf" for v in s["volumes"])
+        assert 'CMD ["nginx", "-g", "daemon off;"]' in containerfile("nginx.Containerfile")
 
 
 class TestDeployment:

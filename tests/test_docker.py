@@ -9,6 +9,7 @@ from __future__ import annotations
 import re
 import shlex
 import sys
+from fnmatch import fnmatch
 from pathlib import Path, PurePosixPath
 
 import pytest
@@ -118,6 +119,20 @@ class TestDockerfile:
                 owner = max((n for n, f in conf["package-dir"].items() if (init.parent.as_posix() + "/").startswith((ROOT / f).as_posix() + "/")), key=len)
                 if owner == name:
                     assert dotted in listed, f"{dotted} ({init.parent.relative_to(ROOT)}) is not in [tool.setuptools] packages"
+
+    def test_base_image_is_a_build_argument(self, stages):
+        """Both stages start from BASE, python:3.11-slim unless given: deploy/offline-images.sh builds the
+        same file on a Python image of its own, with no registry."""
+        globals_ = DOCKERFILE.read_text().split("\nFROM ", 1)[0]
+        args = dict(re.findall(r"^ARG (\w+)=(\S+)$", globals_, re.M))
+        assert args["BASE"] == "python:${PYTHON_VERSION}-slim" and args["PYTHON_VERSION"] == "3.11"
+        assert [stage[0][1].split()[0] for stage in stages] == ["${BASE}", "${BASE}"]
+
+    def test_the_default_model_is_not_ignored(self):
+        ignored = [line.strip() for line in (ROOT / "docker" / "Dockerfile.dockerignore").read_text().splitlines() if line.strip() and not line.startswith("#")]
+        model = settings_module.DEFAULT_MODEL.as_posix()
+        for pattern in ignored:
+            assert not (fnmatch(model, pattern) or model.startswith(pattern.rstrip("/") + "/") or fnmatch(model + "/model.json", pattern)), pattern
 
     def test_multi_stage(self, stages):
         assert len(stages) >= 2
