@@ -64,6 +64,7 @@ nav:
       - Place recognition: guides/place-recognition.md
       - Depth completion: guides/depth.md
       - Deploy: guides/deploy.md
+      - Many places in one deployment (sites): guides/sites.md
       - Secure a deployment: guides/security.md
       - Operate: guides/operate.md
   - Reference:

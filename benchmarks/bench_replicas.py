@@ -29,7 +29,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the test harness: ServerProcess, PostgresServer
 
-from lcdtest.postgres import PostgresServer, unavailable  # noqa: E402
+from lcdtest.postgres import bench_database  # noqa: E402
 from lcdtest.servers import DEFAULT_BUNDLE, ServerProcess  # noqa: E402
 
 from lcd import arrays  # noqa: E402
@@ -54,15 +54,7 @@ def main(argv: list[str] | None = None) -> None:
     scene = make_scene(seed=0, width=160, height=120, num_frames=4)
     cloud = cloud_from_frame(scene.frame(1), stride=1)
     image = arrays.encode(np.ascontiguousarray(scene.colors[1]))
-    pg = None
-    if args.store is None:
-        why = unavailable()
-        if why:
-            raise SystemExit(f"cannot start PostgreSQL: {why}; pass --store")
-        pg = PostgresServer().start()
-        url = pg.create_database("bench")
-    else:
-        url = args.store
+    url, pg = bench_database(args.store, "bench")
     tmp = Path(tempfile.mkdtemp(prefix="lcd-bench-replicas-"))
     env = {"LCD_CHUNK_TUNE_S": "0", "LCD_VLAD_CLUSTERS": "8", "LCD_SUBMAP_VOXEL_SIZE": "0.3", "LCD_SUBMAP_STORE": url}
     a = ServerProcess(model, tmp / "a", tmp / "a.log", env).wait_ready(120)

@@ -8,6 +8,7 @@
     matches, distances = http.match(descriptors_2d, descriptors)
     loc = rpc.localize(image, intrinsics, submap_id="room-1")   # Localization: success, pose (4, 4), inliers
     depth = http.complete_depth(image, uv, z, intrinsics)       # (H, W) float32, 0 = unknown
+    lab = LCDClient("http://localhost:8000", site="lab")        # submaps in the site "lab" (site=: per call)
 
 ``AsyncLCDClient`` / ``AsyncLCDGrpcClient`` are the asyncio variants. Every failure
 is an :class:`LCDError` with the HTTP ``status``, the gRPC ``code`` and the server's

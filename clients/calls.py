@@ -2,7 +2,8 @@
 
 A :class:`Call` is a transport-neutral request: the operation name and its arguments,
 checked and normalised (numpy arrays, encoded bytes, plain values; None = the server's
-default). Each transport (:mod:`lcd.client.http`, :mod:`lcd.client.grpc_client`) writes
+default). A call that addresses stored submaps carries its ``site`` (None: the server's ``default`` site, and
+nothing is sent, so servers from before sites take it as they did). Each transport (:mod:`lcd.client.http`, :mod:`lcd.client.grpc_client`) writes
 once how a call goes on its wire and how the reply comes back; :class:`SyncAPI` and
 :class:`AsyncAPI` run it blocking or awaitable, with the retry policy. So the four
 clients share one list of methods, signatures and docstrings.
@@ -34,6 +35,17 @@ class Call:
 
 def _opt(value: Any, kind: type) -> Any:
     return None if value is None else kind(value)
+
+
+def site_name(site: Any) -> str | None:
+    """The site a call sends: its name as given (the server judges it), None for None or "" (the server's ``default``)."""
+    return str(site) if site is not None and str(site) != "" else None
+
+
+def delete_site(site: Any, confirm: Any) -> Call:
+    if site_name(site) is None:
+        raise ValueError("delete_site needs the name of the site to delete (the default site is deleted by name too: 'default')")
+    return Call("delete_site", {"site": str(site), "confirm": _opt(confirm, str)})
 
 
 def _image(image: Any) -> np.ndarray | bytes:
@@ -89,7 +101,7 @@ def match(a, b, mutual, ratio, max_distance) -> Call:
 
 
 def localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px, method=None,
-             candidates=None, retrieval=None) -> Call:  # fmt: skip
+             candidates=None, retrieval=None, site=None) -> Call:  # fmt: skip
     if submap_id is not None and cloud is not None:
         raise ValueError("localize takes at most one of submap_id= (a stored submap) or cloud= ((M, 6) array, PLY bytes or path); neither: retrieval")
     if intrinsics is None:
@@ -99,7 +111,7 @@ def localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_
         "axes": None if axes is None else np.asarray(axes, np.float64), "depth": _array_or_bytes(depth, "depth"), "depth_scale": _opt(depth_scale, float),
         "max_keypoints": _opt(max_keypoints, int), "patch_size": _opt(patch_size, int), "ratio": _opt(ratio, float),
         "reprojection_px": _opt(reprojection_px, float), "method": _opt(method, str), "candidates": _opt(candidates, int),
-        "retrieval": _opt(retrieval, str),
+        "retrieval": _opt(retrieval, str), "site": site_name(site),
     })  # fmt: skip
 
 
@@ -119,7 +131,7 @@ def keyframe(kf: dict, index: int = 0) -> dict:
             "intrinsics": intrinsics_dict(kf["intrinsics"]), "depth_scale": scale}  # fmt: skip
 
 
-def add_submap(id, cloud, metadata, axes, keyframes=None) -> Call:
+def add_submap(id, cloud, metadata, axes, keyframes=None, site=None) -> Call:
     if (cloud is None) == (keyframes is None):
         raise ValueError("add_submap needs exactly one of cloud= ((M, 6) array, PLY bytes or path) or keyframes= (RGB-D keyframes)")
     if keyframes is not None and not len(keyframes):
@@ -127,7 +139,7 @@ def add_submap(id, cloud, metadata, axes, keyframes=None) -> Call:
     return Call("add_submap", {
         "id": str(id), "cloud": _array_or_bytes(cloud, "cloud"), "metadata": dict(metadata or {}),
         "axes": None if axes is None else np.asarray(axes, np.float64),
-        "keyframes": None if keyframes is None else [keyframe(kf, i) for i, kf in enumerate(keyframes)],
+        "keyframes": None if keyframes is None else [keyframe(kf, i) for i, kf in enumerate(keyframes)], "site": site_name(site),
     })  # fmt: skip
 
 
@@ -141,10 +153,20 @@ def complete_depth(image, sparse_uv, sparse_z, intrinsics, grid, pose) -> Call:
 
 
 class API:
-    """The methods of every client; ``self._call(call, timeout)`` runs one (blocking, or as an awaitable)."""
+    """The methods of every client; ``self._call(call, timeout)`` runs one (blocking, or as an awaitable).
+
+    Submaps live in sites, named namespaces (``lab``, ``hall-2``): every call that addresses stored submaps takes
+    ``site=``, else the client's ``site`` (its constructor's), else the server's ``default`` site.
+    """
+
+    site: str | None = None  # the client's default site (None: the server's default)
 
     def _call(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - provided by SyncAPI / AsyncAPI
         raise NotImplementedError
+
+    def _site(self, site: str | None) -> str | None:
+        """The site of a call: ``site``, else the client's default; None (send none) for the server's ``default``."""
+        return site_name(self.site if site is None else site)
 
     def describe_image(self, patches=None, *, image=None, keypoints=None, depth=None, intrinsics=None, depth_scale=None, patch_size=None, timeout=None):
         """Descriptors of image patches, or of patches around image keypoints.
@@ -187,8 +209,8 @@ class API:
         """Decode (N, D) descriptors to "image" patches (N, 64, 64, 3) or "points" patches (N, 1024, 6) float32."""
         return self._call(Call("reconstruct", {"descriptors": inputs.as_array(descriptors, "descriptors"), "domain": str(domain)}), timeout)
 
-    def add_submap(self, id: str, cloud=None, metadata: dict | None = None, axes=None, timeout=None, *, keyframes=None):
-        """Store a submap; returns its record (id, metadata, num_points, num_descriptors, ...).
+    def add_submap(self, id: str, cloud=None, metadata: dict | None = None, axes=None, timeout=None, *, keyframes=None, site: str | None = None):
+        """Store a submap in a site (default: the client's); returns its record (id, site, metadata, num_points, num_descriptors, ...).
 
         Args:
             cloud: (M, 6) float32 xyz metres + rgb in [0, 1], PLY bytes or a path (patches cut in ``axes``); or
@@ -196,44 +218,57 @@ class API:
                 uint16 raw / float metres / 16-bit PNG bytes / path, pose: (4, 4) camera-to-world, intrinsics,
                 depth_scale}: the server fuses their depth into the cloud and stores their SIFT features
                 lifted to 3D, for feature localization.
+            site: the site it goes to (default: the client's ``site``, else the server's ``default``); the same id
+                in two sites is two submaps.
         """
-        return self._call(add_submap(id, cloud, metadata, axes, keyframes), timeout)
+        return self._call(add_submap(id, cloud, metadata, axes, keyframes, self._site(site)), timeout)
 
-    def list_submaps(self, timeout=None):
-        """Records of every stored submap, sorted by id."""
-        return self._call(Call("list_submaps"), timeout)
+    def list_submaps(self, timeout=None, *, site: str | None = None):
+        """Records of every submap of a site (default: the client's), sorted by id."""
+        return self._call(Call("list_submaps", {"site": self._site(site)}), timeout)
 
-    def get_submap(self, id: str, timeout=None):
-        """The record of one submap."""
-        return self._call(Call("get_submap", {"id": str(id)}), timeout)
+    def get_submap(self, id: str, timeout=None, *, site: str | None = None):
+        """The record of one submap of a site (default: the client's)."""
+        return self._call(Call("get_submap", {"id": str(id), "site": self._site(site)}), timeout)
 
-    def submap_cloud(self, id: str, max_points: int | None = None, timeout=None):
+    def list_sites(self, timeout=None) -> list[dict]:
+        """The sites that hold submaps, by name: [{"site", "submaps" (how many), "loaded" (its index is in the server's
+        memory)}]; with API keys, only the sites the key may use."""
+        return self._call(Call("list_sites"), timeout)
+
+    def delete_site(self, site: str, *, confirm: str, timeout=None) -> int:
+        """Delete a site and every submap of it (a write key that holds the site); ``confirm`` must repeat its name, as the
+        server asks. Returns how many submaps were deleted."""
+        return self._call(delete_site(site, confirm), timeout)
+
+    def submap_cloud(self, id: str, max_points: int | None = None, timeout=None, *, site: str | None = None):
         """The stored coloured cloud of a submap, what a viewer draws: (N, 6) float32 xyz metres + rgb in [0, 1], at most
         ``max_points`` (server default ``LCD_SUBMAP_CLOUD_POINTS``, at most ``LCD_SUBMAP_CLOUD_MAX_POINTS``), a uniform seeded
         subset of the points stored (the descriptor points in grey for a submap stored without its cloud)."""
-        return self._call(Call("submap_cloud", {"id": str(id), "max_points": _opt(max_points, int)}), timeout)
+        return self._call(Call("submap_cloud", {"id": str(id), "max_points": _opt(max_points, int), "site": self._site(site)}), timeout)
 
-    def submap_keyframes(self, id: str, timeout=None):
+    def submap_keyframes(self, id: str, timeout=None, *, site: str | None = None):
         """The keyframes of a submap as a viewer shows them, in order: [{"pose": (4, 4) float64 camera-to-world (OpenCV camera
         axes), "intrinsics": {fx, fy, cx, cy, width, height} of the thumbnail, "thumbnail": JPEG bytes}]; [] for a cloud submap
         or one stored before thumbnails were kept (its record's ``cameras`` still say where its keyframes were)."""
-        return self._call(Call("submap_keyframes", {"id": str(id)}), timeout)
+        return self._call(Call("submap_keyframes", {"id": str(id), "site": self._site(site)}), timeout)
 
-    def delete_submap(self, id: str, timeout=None):
-        """Delete a submap."""
-        return self._call(Call("delete_submap", {"id": str(id)}), timeout)
+    def delete_submap(self, id: str, timeout=None, *, site: str | None = None):
+        """Delete a submap of a site (default: the client's); the same id in other sites stays."""
+        return self._call(Call("delete_submap", {"id": str(id), "site": self._site(site)}), timeout)
 
-    def search_submaps(self, image, k: int | None = None, patch_size: int | None = None, grid_step: int | None = None, timeout=None):
-        """Submaps most similar to an image ((H, W, 3) uint8, bytes or path), best first:
-        [{"id", "score", "metadata"}]. k, patch_size, grid_step: server defaults when None."""
+    def search_submaps(self, image, k: int | None = None, patch_size: int | None = None, grid_step: int | None = None, timeout=None, *,
+                       site: str | None = None):  # fmt: skip
+        """The submaps of a site (default: the client's) most similar to an image ((H, W, 3) uint8, bytes or path), best
+        first: [{"id", "score", "metadata"}]; never another site's. k, patch_size, grid_step: server defaults when None."""
         return self._call(Call("search_submaps", {"image": _image(image), "k": _opt(k, int), "patch_size": _opt(patch_size, int),
-                                                  "grid_step": _opt(grid_step, int)}), timeout)  # fmt: skip
+                                                  "grid_step": _opt(grid_step, int), "site": self._site(site)}), timeout)  # fmt: skip
 
     def localize(self, image, intrinsics, *, submap_id: str | None = None, cloud=None, axes=None, depth=None, depth_scale: float | None = None,
                  max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None,
                  reprojection_px: float | None = None, method: str | None = None, candidates: int | None = None, retrieval: str | None = None,
-                 timeout=None):  # fmt: skip
-        """The camera pose of an image: in a stored submap, a given cloud, or (neither) the best submaps of the store.
+                 timeout=None, site: str | None = None):  # fmt: skip
+        """The camera pose of an image: in a stored submap, a given cloud, or (neither) the best submaps of a site.
 
         Args:
             image: (H, W, 3) uint8 RGB, encoded PNG/JPEG bytes, or a file path.
@@ -250,12 +285,14 @@ class API:
             retrieval: with depth, candidates by "image", "cloud" (the depth cloud's LCD descriptors) or "fused"
                 (server default: cloud).
             max_keypoints, patch_size, ratio, reprojection_px, candidates: server defaults when None.
+            site: whose submaps (default: the client's ``site``, else the server's ``default``); sent with a ``cloud``
+                too, where it only decides which key may make the call.
         Returns:
             :class:`~lcd.client.results.Localization` (``success=False`` with a ``reason`` when no pose is found;
             ``submap_id``, ``method`` and every ``candidates`` outcome).
         """
         call = localize(image, intrinsics, submap_id, cloud, axes, depth, depth_scale, max_keypoints, patch_size, ratio, reprojection_px, method, candidates,
-                        retrieval)  # fmt: skip
+                        retrieval, self._site(site))  # fmt: skip
         return self._call(call, timeout)
 
     def complete_depth(self, image, sparse_uv, sparse_z, intrinsics, *, grid: int | None = None, pose=None, timeout=None):
@@ -276,7 +313,7 @@ class API:
         return self._call(Call("model_card"), timeout)
 
     def track(self, frames, intrinsics, *, method: str | None = None, submaps=None, candidates: int | None = None, window: int | None = 2,
-              timeout: float | None = None):  # fmt: skip
+              timeout: float | None = None, site: str | None = None):  # fmt: skip
         """Track a camera against the stored map: one pose per frame, as a stream (gRPC ``Track``; the HTTP
         clients use the ``/track`` WebSocket).
 
@@ -288,6 +325,7 @@ class API:
             intrinsics: the camera's {fx, fy, cx, cy, width, height} (or an object with those attributes).
             method: how frames are relocalized: "auto" (default), "features", "lcd" or "registration";
             submaps: track only in these submap ids; candidates: submaps tried at each relocalization.
+            site: whose submaps (default: the client's ``site``, else the server's ``default``).
             window: frames sent and not yet answered, at most (2: the server always has the next frame and drops
                 none); None: send as fast as ``frames`` yields (a live camera; the server drops the oldest waiting
                 frames when behind and says so in ``TrackResult.dropped``).
@@ -299,7 +337,7 @@ class API:
         """
         from . import track
 
-        return self._track(track.config(intrinsics, method, submaps, candidates), frames, window, timeout)
+        return self._track(track.config(intrinsics, method, submaps, candidates, self._site(site)), frames, window, timeout)
 
 
 class SyncAPI(API):
@@ -308,7 +346,8 @@ class SyncAPI(API):
     retry: retry.Retry
 
     def build_map(self, scan, name: str | None = None, *, frames=None, exclude: str | None = None, submap_frames: int = 30, overlap: int = 10,
-                  keyframe_stride: int = 3, metadata: dict | None = None, progress: bool = True, on_submap=None, timeout=None) -> list[dict]:  # fmt: skip
+                  keyframe_stride: int = 3, metadata: dict | None = None, progress: bool = True, on_submap=None, timeout=None,
+                  site: str | None = None) -> list[dict]:  # fmt: skip
         """Build a map of an RGB-D scan: its submaps of consecutive frames, uploaded with their keyframes.
 
         Args:
@@ -319,21 +358,23 @@ class SyncAPI(API):
             submap_frames, overlap: frames per submap and frames neighbours share; keyframe_stride:
                 every n-th frame of a submap is uploaded.
             progress: a progress bar on stderr; on_submap(record): called after each stored submap.
+            site: the site the map goes to (default: the client's ``site``, else the server's ``default``); a
+                rebuild replaces the map's submaps in that site only.
         Returns:
             the stored records, in order. A scan without depth or poses fails before any upload.
         """
         from .maps import plan, progress as bar, stale
 
         p = plan(scan, name, frames=frames, exclude=exclude, submap_frames=submap_frames, overlap=overlap, keyframe_stride=keyframe_stride, metadata=metadata)
-        records = []
+        site, records = self._site(site), []
         with bar(len(p.submaps), progress) as b:
             for sub in p.submaps:
-                records.append(self._call(add_submap(sub.id, None, sub.metadata, None, sub.keyframes()), timeout))
+                records.append(self._call(add_submap(sub.id, None, sub.metadata, None, sub.keyframes(), site), timeout))
                 b.update(1)
                 if on_submap is not None:
                     on_submap(records[-1])
-        for sid in stale(p, self.list_submaps(timeout=timeout)):
-            self.delete_submap(sid, timeout=timeout)
+        for sid in stale(p, self.list_submaps(timeout=timeout, site=site or "")):
+            self.delete_submap(sid, timeout=timeout, site=site or "")
         return records
 
     def _send(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - the transport's
@@ -358,20 +399,21 @@ class AsyncAPI(API):
     retry: retry.Retry
 
     async def build_map(self, scan, name: str | None = None, *, frames=None, exclude: str | None = None, submap_frames: int = 30, overlap: int = 10,
-                        keyframe_stride: int = 3, metadata: dict | None = None, progress: bool = True, on_submap=None, timeout=None) -> list[dict]:  # fmt: skip
+                        keyframe_stride: int = 3, metadata: dict | None = None, progress: bool = True, on_submap=None, timeout=None,
+                        site: str | None = None) -> list[dict]:  # fmt: skip
         """See :meth:`SyncAPI.build_map`; awaitable."""
         from .maps import plan, progress as bar, stale
 
         p = plan(scan, name, frames=frames, exclude=exclude, submap_frames=submap_frames, overlap=overlap, keyframe_stride=keyframe_stride, metadata=metadata)
-        records = []
+        site, records = self._site(site), []
         with bar(len(p.submaps), progress) as b:
             for sub in p.submaps:
-                records.append(await self._call(add_submap(sub.id, None, sub.metadata, None, sub.keyframes()), timeout))
+                records.append(await self._call(add_submap(sub.id, None, sub.metadata, None, sub.keyframes(), site), timeout))
                 b.update(1)
                 if on_submap is not None:
                     on_submap(records[-1])
-        for sid in stale(p, await self.list_submaps(timeout=timeout)):
-            await self.delete_submap(sid, timeout=timeout)
+        for sid in stale(p, await self.list_submaps(timeout=timeout, site=site or "")):
+            await self.delete_submap(sid, timeout=timeout, site=site or "")
         return records
 
     async def _send(self, call: Call, timeout: float | None) -> Any:  # pragma: no cover - the transport's

@@ -16,9 +16,13 @@
     lcd track --video walk.mp4 --intrinsics K.json --fps 30 --server grpc://127.0.0.1:50051
     lcd track --scan scans/my-walk --plot track.png                 # the trajectory by state over the map (and the scan's truth)
     lcd complete-depth query.png --samples samples.npz --intrinsics K.json --grid 50 --out depth.png
+    lcd map build --scan scans/lab --site lab          # submaps live in sites: every command that addresses them takes --site
+    lcd sites list                                     # [{"site", "submaps", "loaded"}]
+    lcd sites delete lab --yes                         # a site and every submap of it
 
 ``--server`` defaults to ``$LCD_SERVER``, else http://127.0.0.1:8000; ``grpc://`` picks gRPC (``grpcs://`` and
-``https://``: TLS); ``$LCD_API_KEY`` is sent as the API key when set; ``$LCD_TLS_CA`` (the server's CA, PEM) and
+``https://``: TLS); ``--site`` defaults to ``$LCD_SITE``, else the server's ``default`` site; ``$LCD_API_KEY`` is sent
+as the API key when set; ``$LCD_TLS_CA`` (the server's CA, PEM) and
 ``$LCD_TLS_CLIENT_CERT`` / ``$LCD_TLS_CLIENT_KEY`` (a client certificate for mutual TLS) configure TLS.
 Results print as JSON on stdout; ``--out`` writes arrays (.npy: the descriptors / matches,
 .npz: every array of the result). Errors print the server's status and message and exit 1.
@@ -46,7 +50,13 @@ def _client(args: argparse.Namespace):
     server = args.server or os.environ.get("LCD_SERVER") or DEFAULT_SERVER
     tls = {"ca": os.environ.get("LCD_TLS_CA") or None, "cert": os.environ.get("LCD_TLS_CLIENT_CERT") or None,
            "key": os.environ.get("LCD_TLS_CLIENT_KEY") or None}  # fmt: skip
-    return connect(server, timeout=args.timeout, api_key=os.environ.get("LCD_API_KEY") or None, **tls)
+    return connect(server, timeout=args.timeout, api_key=os.environ.get("LCD_API_KEY") or None, site=_site(args), **tls)
+
+
+def _site(args: argparse.Namespace) -> str | None:
+    """The site of a command: ``--site`` (``--site ''``: the server's default), else ``$LCD_SITE``, else None (the server's default)."""
+    site = getattr(args, "site", None)
+    return site if site is not None else os.environ.get("LCD_SITE") or None
 
 
 def _load_array(path: Path, name: str) -> np.ndarray:
@@ -173,6 +183,18 @@ def submaps(args: argparse.Namespace) -> None:
             image = Path(args.image)
             result = client.search_submaps(np.load(image) if image.suffix == ".npy" else image, k=args.k)
     print(json.dumps(result))
+
+
+def sites(args: argparse.Namespace) -> None:
+    """``lcd sites list|delete``: the sites of the server (those the key may use), or delete one with all its submaps."""
+    with _client(args) as client:
+        if args.sites_command == "list":
+            print(json.dumps(client.list_sites()))
+            return
+        if not args.yes:
+            held = next((s["submaps"] for s in client.list_sites() if s["site"] == args.name), 0)
+            raise SystemExit(f"lcd sites delete: site {args.name!r} holds {held} submaps; deleting it removes them all: run again with --yes")
+        print(json.dumps({"site": args.name, "deleted": client.delete_site(args.name, confirm=args.name)}))
 
 
 def _image_arg(path: Path) -> Any:
@@ -406,7 +428,8 @@ def track(args: argparse.Namespace) -> None:
     print(json.dumps(summary))
 
 
-COMMANDS = {"describe": describe, "match": match, "submaps": submaps, "map": map_build, "localize": localize, "complete-depth": complete_depth, "track": track}
+COMMANDS = {"describe": describe, "match": match, "submaps": submaps, "map": map_build, "localize": localize, "complete-depth": complete_depth, "track": track,
+            "sites": sites}
 
 
 def main(args: argparse.Namespace) -> None:
@@ -430,6 +453,9 @@ def register(commands) -> None:
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--server", default=None, help="http://host:8000 (REST) or grpc://host:50051 (LCD_SERVER, default http://127.0.0.1:8000)")
         p.add_argument("--timeout", type=float, default=60.0, help="seconds per call")
+
+    def site(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--site", default=None, help="the site (a namespace of submaps) to use (LCD_SITE, default: the server's default site)")
 
     d = sub.add_parser("describe", help="descriptors from a running server: image + keypoints, cloud (.ply / (M, 6) .npy) or patches .npy")
     d.add_argument("input", type=Path, help="image (.png/.jpg), cloud (.ply or (M, 6) .npy), or patches .npy ((N, 64, 64, 3) or (N, 1024, 6))")
@@ -468,7 +494,18 @@ def register(commands) -> None:
     q.add_argument("--k", type=int, default=5)
     for p in ssub.choices.values():
         common(p)
+        site(p)
     s.set_defaults(func=_run_client, client_command="submaps")
+
+    st = sub.add_parser("sites", help="the sites (namespaces of submaps) of a running server")
+    stsub = st.add_subparsers(dest="sites_command", required=True)
+    stl = stsub.add_parser("list", help="the sites that hold submaps (those the API key may use): site, submaps, loaded")
+    std = stsub.add_parser("delete", help="delete a site and every submap of it (a write key); needs --yes")
+    std.add_argument("name", help="the site's name")
+    std.add_argument("--yes", action="store_true", help="really delete the site and all of its submaps")
+    common(stl)
+    common(std)
+    st.set_defaults(func=_run_client, client_command="sites")
 
     mp = sub.add_parser("map", help="maps of RGB-D scans on a running server")
     msub = mp.add_subparsers(dest="map_command", required=True)
@@ -483,6 +520,7 @@ def register(commands) -> None:
     mb.add_argument("--metadata", default=None, help="JSON object (or a .json file) stored with every submap")
     mb.add_argument("--quiet", action="store_true", help="no progress bar")
     common(mb)
+    site(mb)
     mv = msub.add_parser("view", help="the stored map in a 3D web view (viser, offline; the viewer extra): submap clouds, keyframes with their "
                                       "thumbnails, and the poses of lcd localize / lcd track results")
     mv.add_argument("--host", default="127.0.0.1", help="address the web view listens on (default 127.0.0.1)")
@@ -494,6 +532,7 @@ def register(commands) -> None:
     mv.add_argument("--follow", type=Path, default=None, metavar="FILE", help="a growing lcd track --live FILE (or --out FILE), re-read every --interval s and drawn live")
     mv.add_argument("--interval", type=float, default=1.0, help="seconds between reads of --follow (default 1)")
     common(mv)
+    site(mv)
     mp.set_defaults(func=_run_client, client_command="map")
 
     lo = sub.add_parser("localize", help="camera pose of an image: retrieval over the stored submaps, one submap, or a cloud, from a running server")
@@ -518,6 +557,7 @@ def register(commands) -> None:
     lo.add_argument("--gt-pose", default=None, help="the true (4, 4) camera-to-world pose (.txt, .npy, .json or inline JSON): drawn with --plot, "
                                                     "its error reported")
     common(lo)
+    site(lo)
     lo.set_defaults(func=_run_client, client_command="localize")
 
     tr = sub.add_parser("track", help="a pose for every frame of a camera stream: stream a scan, a video or an image folder to a running server")
@@ -541,6 +581,7 @@ def register(commands) -> None:
                                                             "trajectory and the per-frame position error (needs matplotlib: pip install 'lcd-service[viewer]')")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     common(tr)
+    site(tr)
     tr.set_defaults(func=_run_client, client_command="track")
 
     cd = sub.add_parser("complete-depth", help="dense depth of an image from sparse depth samples, from a running server")

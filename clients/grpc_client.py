@@ -6,6 +6,7 @@
         for d in client.describe_points_stream(chunks):        # replies in chunk order
             ...
 
+A call's site goes in its request's ``site`` field (left empty for the server's ``default``).
 Each call's ``timeout`` becomes its gRPC deadline, which the server uses as the
 request's deadline. Calls that fail with UNAVAILABLE (queue full, draining,
 unreachable) are retried with bounded exponential backoff; streams are not. Health
@@ -26,7 +27,7 @@ from lcd.codec import from_struct, from_tensor, to_struct, to_tensor
 from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 
 from . import retry, track
-from .calls import AsyncAPI, Call, SyncAPI, stream_chunk
+from .calls import AsyncAPI, Call, SyncAPI, site_name, stream_chunk
 from .errors import LCDError
 from .http import _aiter
 from .results import localization
@@ -55,6 +56,8 @@ _RPC = {
     "localize": ("Localize", lcd_pb2.LocalizeRequest),
     "complete_depth": ("CompleteDepth", lcd_pb2.CompleteDepthRequest),
     "model_card": ("GetModel", lcd_pb2.GetModelRequest),
+    "list_sites": ("ListSites", lcd_pb2.ListSitesRequest),
+    "delete_site": ("DeleteSite", lcd_pb2.DeleteSiteRequest),
 }
 
 
@@ -88,7 +91,10 @@ def encode(call: Call) -> tuple[str, Any]:
 
 
 def _record(submap: lcd_pb2.Submap) -> dict:
-    return from_struct(submap.info) if submap.HasField("info") else {"id": submap.id, "metadata": from_struct(submap.metadata)}
+    record = from_struct(submap.info) if submap.HasField("info") else {"id": submap.id, "metadata": from_struct(submap.metadata)}
+    if submap.site and "site" not in record:
+        record["site"] = submap.site
+    return record
 
 
 def decode(call: Call, reply: Any) -> Any:
@@ -110,6 +116,10 @@ def decode(call: Call, reply: Any) -> Any:
         return [_record(s) for s in reply.submaps]
     if op == "delete_submap":
         return None
+    if op == "list_sites":
+        return [{"site": s.site, "submaps": int(s.submaps), "loaded": bool(s.loaded)} for s in reply.sites]
+    if op == "delete_site":
+        return int(reply.deleted)
     if op == "search_submaps":
         return [{"id": h.id, "score": float(h.score), "metadata": from_struct(h.metadata)} for h in reply.hits]
     if op == "localize":
@@ -177,8 +187,9 @@ class _Grpc:
     """What both gRPC clients share: the target, defaults, the API key metadata, the reply checks."""
 
     def _setup(self, url: str, timeout: float | None, retries: int | retry.Retry, options: list | None, api_key: str | None,
-               ca=None, cert=None, key=None) -> None:  # fmt: skip
+               ca=None, cert=None, key=None, site: str | None = None) -> None:  # fmt: skip
         self.url = url
+        self.site = site_name(site)
         self.target = _target(url)
         self.tls = credentials(ca, cert, key) if url.startswith(("grpcs://", "https://")) or ca is not None or cert is not None else None
         self.timeout = timeout
@@ -211,11 +222,12 @@ class LCDGrpcClient(_Grpc, SyncAPI):
         options: extra gRPC channel options; api_key: sent as ``authorization`` metadata.
         ca: PEM file of the CA that signed the server's certificate (TLS; default: the system's CAs);
         cert, key: PEM files of a client certificate and its key, for mutual TLS.
+        site: the default site of the calls that address submaps (each takes ``site=`` too); None: the server's ``default``.
     """
 
     def __init__(self, url: str = "localhost:50051", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
-                 options: list | None = None, api_key: str | None = None, ca=None, cert=None, key=None):  # fmt: skip
-        self._setup(url, timeout, retries, options, api_key, ca, cert, key)
+                 options: list | None = None, api_key: str | None = None, ca=None, cert=None, key=None, site: str | None = None):  # fmt: skip
+        self._setup(url, timeout, retries, options, api_key, ca, cert, key, site)
         if self.tls is not None:
             self.channel = grpc.secure_channel(self.target, self.tls, options=self.options)
         else:
@@ -297,8 +309,8 @@ class AsyncLCDGrpcClient(_Grpc, AsyncAPI):
     """asyncio gRPC client (``grpc.aio``); the methods of :class:`LCDGrpcClient`, awaitable."""
 
     def __init__(self, url: str = "localhost:50051", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
-                 options: list | None = None, api_key: str | None = None, ca=None, cert=None, key=None):  # fmt: skip
-        self._setup(url, timeout, retries, options, api_key, ca, cert, key)
+                 options: list | None = None, api_key: str | None = None, ca=None, cert=None, key=None, site: str | None = None):  # fmt: skip
+        self._setup(url, timeout, retries, options, api_key, ca, cert, key, site)
         if self.tls is not None:
             self.channel = grpc.aio.secure_channel(self.target, self.tls, options=self.options)
         else:

@@ -9,7 +9,8 @@
 A call's arguments become one JSON body (arrays as NDArrays, :mod:`lcd.arrays`), or a
 multipart body when one of them is encoded bytes (an image file, a depth PNG, a PLY): the
 bytes as file parts, the rest as JSON text parts; the server reads both into the same
-request model. Each call's ``timeout`` is sent as ``X-Request-Timeout`` (the server's
+request model. A call with a ``site`` goes to the same route under ``/sites/{site}`` (none: the unprefixed route, the
+site ``default``). Each call's ``timeout`` is sent as ``X-Request-Timeout`` (the server's
 deadline) and the client waits a little longer, so an expired request comes back as the
 server's 504. 503s and refused connections are retried with bounded exponential backoff.
 """
@@ -27,7 +28,7 @@ import numpy as np
 from lcd import arrays
 
 from . import retry, track
-from .calls import AsyncAPI, Call, SyncAPI, stream_chunk
+from .calls import AsyncAPI, Call, SyncAPI, site_name, stream_chunk
 from .errors import LCDError
 from .results import localization
 
@@ -49,7 +50,16 @@ ROUTES = {
     "localize": ("POST", "/localize"),
     "complete_depth": ("POST", "/depth/complete"),
     "model_card": ("GET", "/models"),
+    "list_sites": ("GET", "/sites"),
+    "delete_site": ("DELETE", "/sites/{site}"),
 }
+SITE_PREFIX = "/sites/{site}"  # a site-scoped call's route with a site: under this prefix
+
+
+def segment(value: str) -> str:
+    """A value as one URL path segment: percent-quoted, and a ``.`` / ``..`` quoted too (httpx would resolve them away)."""
+    quoted = quote(value, safe="")
+    return quoted.replace(".", "%2E") if quoted in (".", "..") else quoted
 
 
 def _json_value(value: Any) -> Any:
@@ -69,7 +79,10 @@ def encode(call: Call, timeout: float | None) -> dict[str, Any]:
     method, path = ROUTES[call.op]
     args = call.given()
     if "{id}" in path:
-        path = path.format(id=quote(args.pop("id"), safe=""))
+        path = path.replace("{id}", segment(args.pop("id")))
+    site = args.pop("site", None)
+    if site is not None:
+        path = path.replace("{site}", segment(site)) if "{site}" in path else SITE_PREFIX.replace("{site}", segment(site)) + path
     headers: dict[str, str] = {}
     out: dict[str, Any] = {"method": method, "url": path, "headers": headers, "timeout": None if timeout is None else timeout + TIMEOUT_GRACE}
     if timeout is not None:
@@ -114,6 +127,10 @@ def decode(call: Call, body: Any) -> Any:
         return body["submaps"]
     if op == "delete_submap":
         return None
+    if op == "list_sites":
+        return [{"site": str(s["site"]), "submaps": int(s["submaps"]), "loaded": bool(s["loaded"])} for s in body["sites"]]
+    if op == "delete_site":
+        return int(body["deleted"])
     if op == "localize":
         return localization(body, _array)
     if op == "complete_depth":
@@ -159,10 +176,11 @@ class _Http:
     """What both HTTP clients share: the base URL, defaults and headers (an API key as a bearer token)."""
 
     def _setup(self, url: str, timeout: float | None, retries: int | retry.Retry, headers: dict | None, api_key: str | None,
-               ca=None, cert=None, key=None) -> dict:  # fmt: skip
+               ca=None, cert=None, key=None, site: str | None = None) -> dict:  # fmt: skip
         if not url.startswith(("http://", "https://")):
             url = ("https://" if ca is not None or cert is not None else "http://") + url
         self.url = url.rstrip("/")
+        self.site = site_name(site)
         self.timeout = timeout
         self.retry = retry.as_retry(retries)
         self.headers = dict(headers or {})
@@ -203,12 +221,13 @@ class LCDClient(_Http, SyncAPI):
         transport: an ``httpx`` transport (tests, proxies).
         ca: PEM file of the CA that signed the server's certificate (default: the system's);
         cert, key: PEM files of a client certificate and its key, for mutual TLS.
+        site: the default site of the calls that address submaps (each takes ``site=`` too); None: the server's ``default``.
     """
 
     def __init__(self, url: str = "http://localhost:8000", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
                  headers: dict | None = None, transport: httpx.BaseTransport | None = None, api_key: str | None = None,
-                 ca=None, cert=None, key=None):  # fmt: skip
-        self.http = httpx.Client(transport=transport, **self._setup(url, timeout, retries, headers, api_key, ca, cert, key))
+                 ca=None, cert=None, key=None, site: str | None = None):  # fmt: skip
+        self.http = httpx.Client(transport=transport, **self._setup(url, timeout, retries, headers, api_key, ca, cert, key, site))
 
     def _send(self, call: Call, timeout: float | None) -> Any:
         kwargs = self._request(call, timeout)
@@ -251,8 +270,8 @@ class AsyncLCDClient(_Http, AsyncAPI):
 
     def __init__(self, url: str = "http://localhost:8000", timeout: float | None = 30.0, retries: int | retry.Retry = 3,
                  headers: dict | None = None, transport: httpx.AsyncBaseTransport | None = None, api_key: str | None = None,
-                 ca=None, cert=None, key=None):  # fmt: skip
-        self.http = httpx.AsyncClient(transport=transport, **self._setup(url, timeout, retries, headers, api_key, ca, cert, key))
+                 ca=None, cert=None, key=None, site: str | None = None):  # fmt: skip
+        self.http = httpx.AsyncClient(transport=transport, **self._setup(url, timeout, retries, headers, api_key, ca, cert, key, site))
 
     async def _send(self, call: Call, timeout: float | None) -> Any:
         kwargs = self._request(call, timeout)

@@ -23,9 +23,12 @@ from . import inputs
 from .errors import LCDError
 from .results import TrackResult, track_result
 
-def config(intrinsics: Any, method: str | None, submaps: Any, candidates: int | None) -> dict:
-    """The session's first message as a dict: intrinsics (checked here), method, submaps, candidates."""
+def config(intrinsics: Any, method: str | None, submaps: Any, candidates: int | None, site: str | None = None) -> dict:
+    """The session's first message as a dict: intrinsics (checked here), method, submaps, candidates, site (None: the
+    server's ``default``; the WebSocket puts it in the URL, ``/sites/{site}/track``)."""
     out: dict[str, Any] = {"intrinsics": intrinsics_dict(intrinsics)}
+    if site is not None:
+        out["site"] = str(site)
     if method is not None:
         out["method"] = str(method)
     if submaps:
@@ -99,7 +102,7 @@ def _grpc_request(kind: str, body: dict):
 
     if kind == "config":
         c = lcd_pb2.TrackConfig(intrinsics=lcd_pb2.Intrinsics(**body["intrinsics"]), submaps=body.get("submaps", []))
-        for field in ("method", "candidates"):
+        for field in ("method", "candidates", "site"):
             if field in body:
                 setattr(c, field, body[field])
         return lcd_pb2.TrackRequest(config=c)
@@ -199,8 +202,12 @@ async def agrpc_track(client, conf: dict, frames, window: int | None, timeout: f
 
 
 # ------------------------------------------------------------------------------ WebSocket
-def ws_url(base: str) -> str:
-    return ("wss://" + base[len("https://"):] if base.startswith("https://") else "ws://" + base[len("http://"):]) + "/track"
+def ws_url(base: str, site: str | None = None) -> str:
+    """The /track WebSocket of an HTTP base URL; of a site: ``/sites/{site}/track``."""
+    from .http import segment
+
+    root = "wss://" + base[len("https://"):] if base.startswith("https://") else "ws://" + base[len("http://"):]
+    return root + ("" if site is None else f"/sites/{segment(site)}") + "/track"
 
 
 def _ws_messages(body: dict) -> list[Any]:
@@ -254,7 +261,8 @@ def ws_track(client, conf: dict, frames: Iterable[Any], window: int | None, time
     from websockets.exceptions import ConnectionClosed, InvalidHandshake
     from websockets.sync.client import connect
 
-    url = ws_url(client.url)
+    conf = dict(conf)
+    url = ws_url(client.url, conf.pop("site", None))
     ssl = client.ssl_context if url.startswith("wss://") else None
     try:
         opened = connect(url, additional_headers=client.headers, ssl=ssl, max_size=None, compression=None, open_timeout=client._probe_timeout(None))
@@ -308,7 +316,8 @@ async def aws_track(client, conf: dict, frames, window: int | None, timeout: flo
 
     from .http import _aiter
 
-    url = ws_url(client.url)
+    conf = dict(conf)
+    url = ws_url(client.url, conf.pop("site", None))
     ssl = client.ssl_context if url.startswith("wss://") else None
     try:
         ws = await connect(url, additional_headers=client.headers, ssl=ssl, max_size=None, compression=None, open_timeout=client._probe_timeout(None))

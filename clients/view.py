@@ -127,7 +127,8 @@ class MapView:
     """A viser server showing a map and results.
 
     Args:
-        client: any SDK client (:func:`lcd.client.connect`), used from this thread only.
+        client: any SDK client (:func:`lcd.client.connect`), used from this thread only; the map shown is its site's
+            (its ``site``, else the server's ``default``).
         host, port: where the web view listens (0: a free port; see :attr:`url`).
         max_points: the point budget of all submaps' clouds together.
         map_name: only the submaps of this map (their ``metadata.map``, as ``lcd map build --name`` sets it).
@@ -141,7 +142,7 @@ class MapView:
         self.server.gui.configure_theme(control_layout="collapsible", show_share_button=False, show_logo=False)
         self._so3 = viser.transforms.SO3
         self.scale, self.extent = 0.1, 1.0  # frustum size and scene diagonal (m), set from the map
-        self.stats: dict[str, Any] = {"submaps": 0, "points": 0, "keyframes": 0, "results": {}}
+        self.stats: dict[str, Any] = {"site": getattr(client, "site", None) or "default", "submaps": 0, "points": 0, "keyframes": 0, "results": {}}
         self._follow: dict[str, int] = {}
         self._info = self.server.gui.add_markdown("loading the map ...")
 
@@ -254,7 +255,7 @@ class MapView:
 
     def _show_info(self) -> None:
         s = self.stats
-        lines = [f"**{s['submaps']} submaps**, {s['points']:,} points, {s['keyframes']} keyframes"]
+        lines = [f"**{s['submaps']} submaps** of site `{s['site']}`, {s['points']:,} points, {s['keyframes']} keyframes"]
         lines += [f"- `{name}`: {n} poses" for name, n in s["results"].items()]
         self._info.content = "\n".join(lines)
 

@@ -49,8 +49,10 @@ def vlad(descriptors: np.ndarray, centers: np.ndarray, power: bool = True, intra
     if len(x) == 0:
         raise ValueError("vlad needs at least one descriptor")
     words = assign(x, c)
-    v = np.zeros_like(c, dtype=np.float64)
-    np.add.at(v, words, x.astype(np.float64) - c[words].astype(np.float64))
+    # residual sums per word as one product: (C, K) membership @ (K, D), minus each word's count times its centre
+    members = np.zeros((len(c), len(x)), np.float64)
+    members[words, np.arange(len(x))] = 1.0
+    v = members @ x.astype(np.float64) - np.bincount(words, minlength=len(c))[:, None] * c.astype(np.float64)
     if power:
         v = np.sign(v) * np.sqrt(np.abs(v))
     if intra:

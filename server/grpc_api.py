@@ -42,7 +42,7 @@ from lcd.v1 import lcd_pb2, lcd_pb2_grpc
 from lcd.errors import InvalidInput, ServiceError
 
 from . import rpc
-from .auth import grpc_caller
+from .auth import ANONYMOUS, Keys, grpc_caller, grpc_site
 from .tracking import FrameIn, open_session
 
 if TYPE_CHECKING:
@@ -83,6 +83,7 @@ def _submap(record: dict) -> lcd_pb2.Submap:
     return lcd_pb2.Submap(
         id=str(record.get("id", "")), metadata=to_struct(record.get("metadata", {})), num_points=int(record.get("num_points", 0)),
         num_descriptors=int(record.get("num_descriptors", 0)), info=to_struct(json.loads(json.dumps(record, default=str))),
+        site=str(record.get("site") or "default"),
     )  # fmt: skip
 
 
@@ -102,6 +103,7 @@ def _track_config(config: lcd_pb2.TrackConfig) -> dict:
     for field in ("method", "candidates"):
         if config.HasField(field):
             out[field] = getattr(config, field)
+    out["site"] = config.site
     return out
 
 
@@ -269,52 +271,73 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
         patches = await self.service.reconstruct(from_tensor(request.descriptors, "descriptors"), request.domain, deadline=rpc.deadline(context))
         return lcd_pb2.ReconstructReply(model=self._model, patches=to_tensor(patches))
 
+    def _site(self, request: Any, context) -> str:
+        """The request's site, checked against its key (PERMISSION_DENIED naming it)."""
+        return grpc_site(self.service.keys, context, request.site, self.service.metrics)
+
     @rpc.unary
     async def AddSubmap(self, request: lcd_pb2.AddSubmapRequest, context) -> lcd_pb2.Submap:
+        site = self._site(request, context)
         keyframes = [_keyframe(kf, i) for i, kf in enumerate(request.keyframes)] or None
         cloud = from_tensor(request.cloud, "cloud") if request.HasField("cloud") or keyframes is None else None
         record = await self.service.add_submap(
             request.id, cloud, from_struct(request.metadata), axes=_tensor(request, "axes"), deadline=rpc.deadline(context), keyframes=keyframes,
-            writer=grpc_caller(context),
+            writer=grpc_caller(context), site=site,
         )
         return _submap(record)
 
     @rpc.unary
     async def ListSubmaps(self, request: lcd_pb2.ListSubmapsRequest, context) -> lcd_pb2.ListSubmapsReply:
-        return lcd_pb2.ListSubmapsReply(submaps=[_submap(r) for r in self.service.list_submaps()])
+        site = self._site(request, context)
+        return lcd_pb2.ListSubmapsReply(submaps=[_submap(r) for r in await self.service.list_submaps(site)])
 
     @rpc.unary
     async def GetSubmap(self, request: lcd_pb2.GetSubmapRequest, context) -> lcd_pb2.Submap:
-        return _submap(self.service.get_submap(request.id))
+        site = self._site(request, context)
+        return _submap(await self.service.get_submap(request.id, site))
 
     @rpc.unary
     async def DeleteSubmap(self, request: lcd_pb2.DeleteSubmapRequest, context) -> lcd_pb2.DeleteSubmapReply:
-        await self.service.delete_submap(request.id)
+        await self.service.delete_submap(request.id, self._site(request, context))
         return lcd_pb2.DeleteSubmapReply()
 
     @rpc.unary
+    async def ListSites(self, request: lcd_pb2.ListSitesRequest, context) -> lcd_pb2.ListSitesReply:
+        metadata = dict(context.invocation_metadata() or ())
+        principal = self.service.keys.identify(Keys.bearer(metadata.get("authorization"))) or ANONYMOUS
+        sites = await self.service.list_sites(principal.sites)
+        return lcd_pb2.ListSitesReply(sites=[lcd_pb2.SiteInfo(**s) for s in sites])
+
+    @rpc.unary
+    async def DeleteSite(self, request: lcd_pb2.DeleteSiteRequest, context) -> lcd_pb2.DeleteSiteReply:
+        site = self._site(request, context)
+        return lcd_pb2.DeleteSiteReply(site=site, deleted=await self.service.delete_site(site, request.confirm))
+
+    @rpc.unary
     async def GetSubmapCloud(self, request: lcd_pb2.GetSubmapCloudRequest, context) -> lcd_pb2.SubmapCloud:
-        points, total = await self.service.submap_cloud(request.id, _optional(request, "max_points"))
+        points, total = await self.service.submap_cloud(request.id, _optional(request, "max_points"), self._site(request, context))
         return lcd_pb2.SubmapCloud(id=request.id, total=total, points=to_tensor(points))
 
     @rpc.unary
     async def GetSubmapKeyframes(self, request: lcd_pb2.GetSubmapKeyframesRequest, context) -> lcd_pb2.SubmapKeyframes:
-        views = await self.service.submap_keyframes(request.id)
+        views = await self.service.submap_keyframes(request.id, self._site(request, context))
         return lcd_pb2.SubmapKeyframes(id=request.id, keyframes=[
             lcd_pb2.KeyframeView(pose=to_tensor(v["pose"]), intrinsics=lcd_pb2.Intrinsics(**v["intrinsics"]), thumbnail=v["thumbnail"]) for v in views
         ])  # fmt: skip
 
     @rpc.unary
     async def SearchSubmaps(self, request: lcd_pb2.SearchSubmapsRequest, context) -> lcd_pb2.SearchSubmapsReply:
+        site = self._site(request, context)
         hits = await self.service.search_submaps(
             _image(request, "input", "SearchSubmaps"), _optional(request, "k"), patch_size=_optional(request, "patch_size"),
-            grid_step=_optional(request, "grid_step"), deadline=rpc.deadline(context),
+            grid_step=_optional(request, "grid_step"), deadline=rpc.deadline(context), site=site,
         )  # fmt: skip
         return lcd_pb2.SearchSubmapsReply(hits=[lcd_pb2.SearchHit(id=str(h["id"]), score=float(h["score"]), metadata=to_struct(h.get("metadata", {}))) for h in hits])
 
     @rpc.unary
     async def Localize(self, request: lcd_pb2.LocalizeRequest, context) -> lcd_pb2.LocalizeReply:
         which_map = request.WhichOneof("map")
+        site = self._site(request, context)
         cloud = {"cloud": lambda: from_tensor(request.cloud, "cloud"), "cloud_ply": lambda: request.cloud_ply}.get(which_map, lambda: None)()
         loc = await self.service.localize(
             _image(request, "image_input", "Localize"), _intrinsics(request.intrinsics) if request.HasField("intrinsics") else None,
@@ -322,7 +345,7 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
             max_keypoints=_optional(request, "max_keypoints"), patch_size=_optional(request, "patch_size"), ratio=_optional(request, "ratio"),
             reprojection_px=_optional(request, "reprojection_px"), depth=_depth(request), depth_scale=_optional(request, "depth_scale"),
             method=_optional(request, "method"), candidates=_optional(request, "candidates"), deadline=rpc.deadline(context),
-            retrieval=_optional(request, "retrieval"),
+            retrieval=_optional(request, "retrieval"), site=site,
         )  # fmt: skip
         reply = lcd_pb2.LocalizeReply(
             model=self._model, success=loc.success, reason=loc.reason, num_keypoints=loc.num_keypoints, num_points=loc.num_points,
@@ -364,7 +387,9 @@ class LCDServicer(lcd_pb2_grpc.LCDServicer):
                     raise InvalidInput(first.message)
                 if first.WhichOneof("message") != "config":
                     raise InvalidInput("the first message of a Track stream must be a TrackConfig (the camera's intrinsics)")
-                session = open_session(self.service, _track_config(first.config))
+                config = _track_config(first.config)
+                config["site"] = grpc_site(self.service.keys, context, config["site"], self.service.metrics)
+                session = await open_session(self.service, config)
 
                 async def read() -> None:
                     try:

@@ -50,7 +50,7 @@ def translate_error(exc: Exception) -> ServiceError:
 def unary(method: Callable) -> Callable:
     """Wrap a unary handler: ServiceError -> abort with its code; count the call."""
 
-    audited = method.__name__ in ("AddSubmap", "DeleteSubmap")  # the audit trail of submap writes (lcd.server.auth)
+    audited = method.__name__ in ("AddSubmap", "DeleteSubmap", "DeleteSite")  # the audit trail of submap writes (lcd.server.auth)
 
     @functools.wraps(method)
     async def handler(self: Any, request: Any, context: grpc.aio.ServicerContext) -> Any:
@@ -72,7 +72,8 @@ def unary(method: Callable) -> Callable:
             if audited:
                 from .auth import audit, grpc_caller
 
-                audit("grpc", f"/lcd.v1.LCD/{method.__name__}", getattr(request, "id", None) or None, grpc_caller(context), context.peer(), code)
+                audit("grpc", f"/lcd.v1.LCD/{method.__name__}", getattr(request, "id", None) or None, grpc_caller(context), context.peer(), code,
+                      getattr(request, "site", None) or "default")  # fmt: skip
                 self.service.metrics.submap_writes.labels(f"/lcd.v1.LCD/{method.__name__}", code).inc()
 
     return handler

@@ -57,7 +57,7 @@ from .batcher import Batcher
 from .jobs import Job
 from .engine import Engine
 from .settings import Settings, keys_of
-from .submaps import MAX_METADATA_BYTES, SubmapStore, check_id, open_store
+from .submaps import DEFAULT_SITE, MAX_METADATA_BYTES, Sites, SubmapStore, check_id, check_site, open_sites
 from .telemetry import Metrics
 
 log = logging.getLogger("lcd.server")
@@ -83,10 +83,11 @@ class Service:
         self.bundle: Bundle | None = None
         self.spec: ModelSpec | None = None
         self.engine: Engine | None = None
-        self.store: SubmapStore | None = None
+        self.sites: Sites | None = None  # the submap store's sites, each its own index (lcd.server.submaps.sites)
         self.batchers: dict[str, Batcher] = {}
         self._prep = ThreadPoolExecutor(max_workers=settings.prep_threads, thread_name_prefix="lcd-prep")
         self._store_io = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lcd-store")  # store writes: file fsyncs, database round trips
+        self._site_io = ThreadPoolExecutor(max_workers=2, thread_name_prefix="lcd-site")  # loading a site's index from the store
         self._prep_jobs = 0
         self._store_lock: asyncio.Lock | None = None
         self.track_sessions: set = set()  # open tracking sessions (lcd.server.tracking)
@@ -101,7 +102,7 @@ class Service:
         faiss.omp_set_num_threads(s.faiss_threads)
         cv2.setNumThreads(1)  # OpenCV runs on the prep threads; no extra pool
         t0 = time.monotonic()
-        self.bundle, self.engine, self.store = await asyncio.to_thread(self._load)
+        self.bundle, self.engine, self.sites = await asyncio.to_thread(self._load)
         self.spec = self.bundle.spec
         self._store_lock = asyncio.Lock()
         for name in self.engine.sessions:
@@ -109,24 +110,30 @@ class Service:
                         dispatch_when_idle=s.dispatch_when_idle, max_in_flight=s.max_batches_in_flight)  # fmt: skip
             b.start()
             self.batchers[name] = b
-        self.metrics.submaps.set_function(lambda: len(self.store))  # replicas see each other's writes
+        self.metrics.submaps.set_function(self.sites.total)  # every site's; replicas see each other's writes
+        self.metrics.sites_loaded.set_function(lambda: len(self.sites.in_memory))
+        self.metrics.index_memory.set_function(lambda: self.sites.memory_bytes)
         self.metrics.registration_cache.set_function(lambda: len(self.map_cache))
         self.ready = True
         self.metrics.ready.set(1)
-        log.info("service: %s ready in %.1f s (D=%d, %d submaps)", self.bundle.name, time.monotonic() - t0, self.bundle.descriptor_dim, len(self.store))
+        log.info("service: %s ready in %.1f s (D=%d, %d submaps in %d sites)", self.bundle.name, time.monotonic() - t0, self.bundle.descriptor_dim,
+                 self.sites.total(), len(self.sites.shared.counts))  # fmt: skip
         if s.registration_warm and s.registration_cache_mb > 0:
             self._prep.submit(self._warm_clouds)
 
     def _warm_clouds(self) -> None:
-        """On a prep thread after start: the stored submaps' registration sides prepared into the cache, newest first,
-        until it is full, so that the first RGB-D query against a submap does not pay for it (1-5 s for a large one)."""
+        """On a prep thread after start: the registration sides of the submaps of the sites in memory prepared into the
+        cache, newest first, until it is full, so that the first RGB-D query against a submap does not pay for it (1-5 s
+        for a large one)."""
         t0, done = time.monotonic(), 0
         conf = defaults.localize(self.settings)["registration"]
-        for record in sorted(self.store.list(), key=lambda r: r.get("created", ""), reverse=True):
+        stores = [st for st in map(self.sites.loaded, self.sites.in_memory) if st is not None]
+        records = [(st, r) for st in stores for r in st.list()]
+        for store, record in sorted(records, key=lambda sr: sr[1].get("created", ""), reverse=True):
             if self.draining or self.map_cache.evictions:
                 break
             try:
-                cloud = self.store.cloud(record["id"]) if record.get("cloud") else None
+                cloud = store.cloud(record["id"]) if record.get("cloud") else None
             except (NotFound, ServiceError):  # deleted since, or the database is away: a query will prepare it
                 continue
             if cloud is not None:
@@ -135,7 +142,7 @@ class Service:
         if done:
             log.info("service: prepared %d submap clouds for registration in %.1f s", done, time.monotonic() - t0)
 
-    def _load(self) -> tuple[Bundle, Engine, SubmapStore]:
+    def _load(self) -> tuple[Bundle, Engine, Sites]:
         s = self.settings
         bundle = load_bundle(s.model_path)
         engine = Engine(bundle, s)
@@ -144,8 +151,8 @@ class Service:
             if s.chunk_tune_s > 0:
                 engine.tune_chunks(s.chunk_tune_s, max_size=s.max_batch_size)
         model_id = {"model": bundle.name, "point_encoder_sha256": bundle.graphs["point_encoder"].sha256}
-        store = open_store(s, bundle.descriptor_dim, model_id, bundle.vocabulary)
-        return bundle, engine, store
+        sites = open_sites(s, bundle.descriptor_dim, model_id, bundle.vocabulary)
+        return bundle, engine, sites
 
     def begin_drain(self) -> None:
         """Readiness off, new requests refused (503 / UNAVAILABLE); admitted ones run on, their batches cut at once."""
@@ -165,8 +172,9 @@ class Service:
         self.metrics.ready.set(0)
         await asyncio.gather(*(b.drain(timeout) for b in self.batchers.values()))
         self._store_io.shutdown(wait=True)
-        if self.store is not None:
-            await asyncio.to_thread(self.store.close, timeout)
+        self._site_io.shutdown(wait=True, cancel_futures=True)
+        if self.sites is not None:
+            await asyncio.to_thread(self.sites.close, timeout)
         if self.engine is not None:
             self.engine.close()
         self._prep.shutdown(wait=True, cancel_futures=True)
@@ -419,10 +427,37 @@ class Service:
         self.limit(len(descriptors), self.settings.max_keypoints, f"{len(descriptors)} descriptors", "max_keypoints")
         return await self._encode(graph, descriptors, d)
 
+    # -- sites -------------------------------------------------------------------------
+    async def site(self, site: str | None = None) -> SubmapStore:
+        """The submaps of one site (None or "": ``default``), its index loaded from the store on a site thread if it
+        is not in memory. Raises InvalidInput for a bad name."""
+        site = check_site(site)
+        store = self.sites.loaded(site)
+        if store is None:
+            store = await asyncio.get_running_loop().run_in_executor(self._site_io, self.sites.get, site)
+        return store
+
+    async def list_sites(self, allowed: frozenset[str] | None = None) -> list[dict]:
+        """The sites that hold submaps, [{"site", "submaps", "loaded"}] by name; ``allowed``: only these (a key's sites;
+        None: all)."""
+        self._check_ready()
+        counts = await asyncio.get_running_loop().run_in_executor(self._site_io, self.sites.counts)
+        loaded = set(self.sites.in_memory)
+        return [{"site": k, "submaps": n, "loaded": k in loaded} for k, n in counts.items() if allowed is None or k in allowed]
+
+    async def delete_site(self, site: str, confirm: str | None) -> int:
+        """Delete every submap of a site; ``confirm`` must repeat the site's name. Returns how many were deleted."""
+        self._check_ready()
+        site = check_site(site)
+        if confirm != site:
+            raise InvalidInput(f"deleting site {site!r} removes all of its submaps: repeat its name as confirm={site!r}")
+        async with self._store_lock:
+            return await asyncio.get_running_loop().run_in_executor(self._store_io, self.sites.drop, site)
+
     # -- submaps -----------------------------------------------------------------------
     async def add_submap(
         self, id: str, cloud: np.ndarray | bytes | None = None, metadata: dict | None = None, axes: Any = None, deadline: float | None = None,
-        keyframes: list[dict] | None = None, writer: str | None = None,
+        keyframes: list[dict] | None = None, writer: str | None = None, site: str | None = None,
     ) -> dict:  # fmt: skip
         """Store a submap: point descriptors on a voxel grid of the cloud (in ``axes``), its VLAD, indexed and persisted.
 
@@ -432,20 +467,22 @@ class Service:
         (4, 4) camera-to-world, intrinsics, depth_scale}, fused into the cloud, their SIFT
         features lifted to 3D and stored beside the descriptors (:func:`lcd.maps.build_submap`).
         writer: the fingerprint of the key that writes it (:func:`lcd.server.auth.fingerprint`), kept in the
-        record as ``written_by`` (both stores; in PostgreSQL in the row's record).
-        Returns the record: id, metadata, num_points, num_descriptors, voxel_size, created (+ keyframes, features, written_by).
+        record as ``written_by`` (both stores; in PostgreSQL in the row's record). site: the site it goes to (``default``).
+        Returns the record: id, site, metadata, num_points, num_descriptors, voxel_size, created (+ keyframes, features, written_by).
         """
         d = self._begin(deadline)
         check_id(id)
+        site = check_site(site)
         metadata = checks.json_object(metadata, "metadata", MAX_METADATA_BYTES)
         checks.exactly_one(cloud=cloud, keyframes=keyframes)
         axes = check_axes(axes)
         if keyframes is not None and axes is not None:
             raise InvalidInput("axes go with a cloud; a submap of keyframes is cut in its middle keyframe's camera axes")
         s = self.settings
-        if id not in self.store:
-            self.limit(len(self.store) + 1, s.max_submaps, f"{len(self.store) + 1} submaps", "max_submaps")
-        extra = {"voxel_size": s.submap_voxel_size}
+        store = await self.site(site)
+        if id not in store:
+            self.limit(len(store) + 1, s.max_submaps, f"{len(store) + 1} submaps in site {site!r}", "max_submaps")
+        extra = {"site": site, "voxel_size": s.submap_voxel_size}
         if writer is not None:
             extra["written_by"] = writer
         features, frames, nominal = None, None, None
@@ -467,9 +504,10 @@ class Service:
             if time.monotonic() >= d:
                 raise DeadlineExceeded(f"deadline exceeded before submap {id!r} was stored")
             # one writer, on the store's own thread: its fsyncs or database round trips never hold up inference
-            record = await asyncio.get_running_loop().run_in_executor(
-                self._store_io, partial(self.store.add, id, descriptors, keypoints, metadata, num_points, extra, features, reg_cloud, views)
-            )
+            def add(store: SubmapStore) -> dict:
+                return store.add(id, descriptors, keypoints, metadata, num_points, extra, features, reg_cloud, views)
+
+            record = await asyncio.get_running_loop().run_in_executor(self._store_io, self.sites.write, site, add)
         if reg_cloud is not None:  # its registration side (normals, gradients, FPFH) prepared now, not by the first RGB-D query
             self._prep.submit(self.map_cache.prepare, reg_cloud, defaults.localize(s)["registration"])
         return record
@@ -479,73 +517,77 @@ class Service:
         s = self.settings
         return await self._prep_run(decode_keyframes, keyframes, s.submap_max_keyframes, s.submap_max_keyframe_pixels, s.max_image_pixels, self.limit)
 
-    def list_submaps(self) -> list[dict]:
-        """Records of all stored submaps, sorted by id."""
+    async def list_submaps(self, site: str | None = None) -> list[dict]:
+        """Records of a site's submaps, sorted by id."""
         self._check_ready()
-        return self.store.list()
+        return (await self.site(site)).list()
 
-    def submap_index(self) -> dict:
-        """The store's search index: ``{"kind": "flat"|"ivf", "size", "dim", "threshold", ...}``."""
+    async def submap_index(self, site: str | None = None) -> dict:
+        """A site's search index: ``{"kind": "flat"|"ivf", "size", "dim", "threshold", ...}``."""
         self._check_ready()
-        return self.store.index_info
+        return (await self.site(site)).index_info
 
-    def get_submap(self, id: str) -> dict:
-        """The record of one submap. Raises NotFound."""
+    async def get_submap(self, id: str, site: str | None = None) -> dict:
+        """The record of one submap of a site. Raises NotFound."""
         self._check_ready()
-        return self.store.get(check_id(id))
+        check_id(id)
+        return (await self.site(site)).get(id)
 
-    async def submap_cloud(self, id: str, max_points: int | None = None) -> tuple[np.ndarray, int]:
+    async def submap_cloud(self, id: str, max_points: int | None = None, site: str | None = None) -> tuple[np.ndarray, int]:
         """What a viewer shows of a submap (:meth:`SubmapStore.view_cloud`: its stored cloud, else its descriptor points, grey),
         thinned to at most ``max_points`` (``submap_cloud_points`` by default, at most ``submap_cloud_max_points``) by a
         uniform seeded subset. Returns (N, 6) float32 xyz metres + rgb in [0, 1] and the stored count. Raises NotFound."""
         self._check_ready()
         max_points = defaults.cloud_points(self.settings, max_points)
-        self.store.get(check_id(id))
-        cloud = await self._prep_run(self.store.view_cloud, id)  # a file or a database row: off the event loop
+        check_id(id)
+        store = await self.site(site)
+        store.get(id)
+        cloud = await self._prep_run(store.view_cloud, id)  # a file or a database row: off the event loop
         return subsample(cloud, max_points, self.settings.seed), len(cloud)
 
-    async def submap_keyframes(self, id: str) -> list[dict]:
+    async def submap_keyframes(self, id: str, site: str | None = None) -> list[dict]:
         """The stored views of a submap's keyframes, in keyframe order: [{"pose" (4, 4) float64 camera-to-world, "intrinsics"
         {fx, fy, cx, cy, width, height} of the thumbnail, "thumbnail" JPEG bytes}]; [] for a cloud submap or one stored
         before views were kept (its record's ``cameras`` still say where the keyframes were). Raises NotFound."""
         self._check_ready()
-        self.store.get(check_id(id))
-        return await self._prep_run(self.store.views, id)
+        check_id(id)
+        store = await self.site(site)
+        store.get(id)
+        return await self._prep_run(store.views, id)
 
-    async def delete_submap(self, id: str) -> None:
-        """Delete a submap (file and index entry). Raises NotFound."""
+    async def delete_submap(self, id: str, site: str | None = None) -> None:
+        """Delete a submap of a site (file and index entry). Raises NotFound."""
         self._check_ready()
-        self.store.get(check_id(id))  # NotFound before taking the lock
+        check_id(id)
+        (await self.site(site)).get(id)  # NotFound before taking the lock
         async with self._store_lock:
-            await asyncio.get_running_loop().run_in_executor(self._store_io, self.store.remove, id)
+            await asyncio.get_running_loop().run_in_executor(self._store_io, self.sites.write, site, lambda store: store.remove(id))
 
     async def search_submaps(
-        self, image: Image, k: int | None = None, patch_size: int | None = None, grid_step: int | None = None, deadline: float | None = None
+        self, image: Image, k: int | None = None, patch_size: int | None = None, grid_step: int | None = None, deadline: float | None = None,
+        site: str | None = None,
     ) -> list[dict]:
-        """Submaps most similar to an image, best first: grid descriptors -> VLAD -> inner-product search.
+        """A site's submaps most similar to an image, best first: grid descriptors -> VLAD -> inner-product search.
 
         Returns [{"id", "score", "metadata"}], at most k (``search_k`` by default).
         """
         d = self._begin(deadline)
         s = self.settings
         k, patch_size, grid_step = defaults.search(s, k, patch_size, grid_step)
+        store = await self.site(site)
         image = await self._image(image)
         n = grid_size(image.shape[0], image.shape[1], grid_step, patch_size)
         self.limit(n, s.max_keypoints, f"{n} grid keypoints (grid_step {grid_step} px)", "max_keypoints")
-        return await self._retrieve(d, image, k, grid_step, patch_size)
-
-    async def _retrieve(self, d: float, image: np.ndarray, k: int, grid_step: int, patch_size: int) -> list[dict]:
-        """The ``k`` stored submaps most like ``image`` (H, W, 3): grid descriptors -> VLAD -> the store's index."""
         descriptors = await self._pipeline(d, describe_grid, image, grid_step, patch_size)
         # the index is thread-safe: a search does not wait for a write in progress
-        return await asyncio.get_running_loop().run_in_executor(self.engine.executor, self.store.search, descriptors, k)
+        return await asyncio.get_running_loop().run_in_executor(self.engine.executor, store.search, descriptors, k)
 
     # -- localization and depth completion ---------------------------------------------
     async def localize(
         self, image: Image, intrinsics: Any, submap_id: str | None = None, cloud: np.ndarray | bytes | None = None, axes: Any = None,
         max_keypoints: int | None = None, patch_size: int | None = None, ratio: float | None = None, reprojection_px: float | None = None,
         depth: np.ndarray | bytes | None = None, depth_scale: float | None = None, method: str | None = None, candidates: int | None = None,
-        deadline: float | None = None, retrieval: str | None = None,
+        deadline: float | None = None, retrieval: str | None = None, site: str | None = None,
     ) -> MapLocalization:  # fmt: skip
         """The camera pose of an image (:func:`lcd.relocalize.localize_in_map`): in a stored submap, a given cloud,
         or, with neither, the top ``candidates`` submaps of the store by VLAD (:func:`lcd.relocalize.retrieve`).
@@ -556,7 +598,7 @@ class Service:
         does) and matched on LCD, or registered to. The 2D footprint of LCD: a fixed ``patch_size`` or the cube at
         each keypoint's ``depth``. retrieval: how a query with depth finds its candidates ("image", "cloud", "fused").
         A pose that cannot be found is success=False with a reason (and every candidate's outcome), not an error; an
-        empty store is NotFound.
+        empty site is NotFound. site: whose submaps (``default``); a given cloud needs none.
         """
         d = self._begin(deadline)
         s = self.settings
@@ -566,10 +608,12 @@ class Service:
         retrieval = defaults.retrieval(s, retrieval)
         if options["method"] == "registration" and depth is None:
             raise InvalidInput("method registration needs the query's depth (with its intrinsics)")
+        store = await self.site(site) if source != "cloud" else None
         if source == "submap":
-            self.store.get(check_id(submap_id))  # an unknown id is 404 before the image is described
-        elif source == "retrieve" and len(self.store) == 0:
-            raise NotFound("no submaps are stored to localize in: add some (POST /submaps, lcd map build), or give submap_id or cloud")
+            store.get(check_id(submap_id))  # an unknown id is 404 before the image is described
+        elif source == "retrieve" and len(store) == 0:
+            where = "" if store.site == DEFAULT_SITE else f" in site {store.site!r}"
+            raise NotFound(f"no submaps are stored to localize in{where}: add some (POST /submaps, lcd map build), or give submap_id or cloud")
         axes = check_axes(axes)
         image = await self._image(image)
         h, w = image.shape[:2]
@@ -586,15 +630,15 @@ class Service:
             loc = await self._pipeline(d, localize_in_map, image, intr, [("cloud", None)], lambda _: MapData(desc3d, xyz, cloud=reg_cloud), depth=depth, **options)
             loc.submap_id, loc.candidates = None, []  # not a stored submap: nothing to name
             return loc
-        load = partial(self.store.map_data, with_cloud=depth is not None)
+        load = partial(store.map_data, with_cloud=depth is not None)
         if submap_id is not None:
             return await self._pipeline(d, localize_in_map, image, intr, [(submap_id, None)], load, depth=depth, **options)
-        return await self._pipeline(d, relocalize, image, intr, self._search, load, k, grid_step=s.search_grid_step_px,
+        return await self._pipeline(d, relocalize, image, intr, partial(self.search_in, store), load, k, grid_step=s.search_grid_step_px,
                                     search_patch=s.search_patch_px, depth=depth, retrieval=retrieval, **options)  # fmt: skip
 
-    def _search(self, descriptors: np.ndarray, k: int) -> list[dict]:
-        """The store's search from a prep thread, run on a compute thread (FAISS never runs beside ONNX)."""
-        return self.engine.executor.submit(self.store.search, descriptors, k).result()
+    def search_in(self, store: SubmapStore, descriptors: np.ndarray, k: int) -> list[dict]:
+        """A site's search from a prep thread, run on a compute thread (FAISS never runs beside ONNX)."""
+        return self.engine.executor.submit(store.search, descriptors, k).result()
 
     async def complete_depth(
         self, image: Image, sparse_uv: np.ndarray, sparse_z: np.ndarray, intrinsics: Any, grid: int | None = None, pose: Any = None,

@@ -83,6 +83,7 @@ class Settings(BaseSettings):
     # postgresql://user:password@host:5432/db URL = a database that many replicas share
     submap_store: SecretStr | None = Field(None, description="postgresql:// URL of a shared submap store; unset: the data_dir folder")
     submap_resync_s: float = Field(30.0, gt=0.0, description="seconds between a replica's full comparisons with the shared store")
+    index_memory_mb: int = Field(4096, ge=0, description="MiB the loaded sites' search indexes may hold in a replica; beyond, the least recently used sites are evicted and reloaded from the store on their next use (0: no bound)")
     providers: Literal["auto", "cpu", "cuda"] = Field("auto", description="onnxruntime execution providers: auto takes CUDA when onnxruntime-gpu has it")
     warmup: bool = Field(True, description="run every graph once before /readyz turns ready")
 
@@ -133,7 +134,7 @@ class Settings(BaseSettings):
     max_radius_factor: float = Field(4.0, ge=1.0, description="a request's cube radius is at most this many model radii")
     max_patch_points: int = Field(lcd_maps.confs["default"]["max_patch_points"], ge=1024, description="points gathered per cube; a denser cube is subsampled first")
     max_patch_px: int = Field(4096, ge=1, description="largest patch footprint or grid step in pixels")
-    max_submaps: int = Field(100_000, ge=1, description="submaps one store holds")
+    max_submaps: int = Field(100_000, ge=1, description="submaps one site holds")
     grpc_max_concurrent_rpcs: int = Field(256, ge=1, description="gRPC calls in progress at once; more get RESOURCE_EXHAUSTED")
 
     # patch extraction / submaps (the cube radius is the model's own, from model.json)

@@ -43,9 +43,11 @@ from lcd.relocalize import relocalize
 from lcd.track import Tracker, near
 
 from . import defaults
+from .submaps import DEFAULT_SITE
 
 if TYPE_CHECKING:
     from .service import Service
+    from .submaps import SubmapStore
 
 log = logging.getLogger("lcd.server")
 
@@ -66,8 +68,8 @@ class FrameIn:
 class TrackSession:
     """One stream's session; see the module docstring. Made by :func:`open_session`."""
 
-    def __init__(self, service: "Service", tracker: Tracker, allowed: set[str] | None, intrinsics: Any):
-        self.service, self.tracker, self.allowed, self.intrinsics = service, tracker, allowed, intrinsics
+    def __init__(self, service: "Service", tracker: Tracker, allowed: set[str] | None, intrinsics: Any, store: "SubmapStore | None" = None):
+        self.service, self.tracker, self.allowed, self.intrinsics, self.store = service, tracker, allowed, intrinsics, store
         self.id = uuid.uuid4().hex[:12]
         s = service.settings
         self.queue, self.idle_s, self.frame_s = s.track_queue, s.track_idle_timeout_s, s.track_frame_timeout_s
@@ -178,7 +180,7 @@ class TrackSession:
     def nearby(self, submap_id: str, T_wc: np.ndarray) -> list[str]:
         """Submaps of ``submap_id``'s map (``metadata.map``) that see what the camera sees (:func:`lcd.track.near` on their
         keyframe ``cameras`` and ``bounds``), best first."""
-        store = self.service.store
+        store = self.store
         try:
             name = store.get(submap_id)["metadata"].get("map")
         except NotFound:
@@ -189,15 +191,20 @@ class TrackSession:
         return near(records, T_wc, self.tracker.conf["near_m"])
 
 
-def open_session(service: "Service", config: dict) -> TrackSession:
+CONFIG_FIELDS = ("intrinsics", "method", "submaps", "candidates", "site")
+
+
+async def open_session(service: "Service", config: dict) -> TrackSession:
     """A session for a stream's first message: ``config`` = {intrinsics (dict, required), method, submaps (ids),
-    candidates}. Raises InvalidInput on a bad config, NotFound when no submap is stored (or a named one is not), and
-    Unavailable when ``track_max_sessions`` are open."""
+    candidates, site (whose submaps; ``default``)}. Raises InvalidInput on a bad config, NotFound when the site holds no
+    submap (or a named one is not there), and Unavailable when ``track_max_sessions`` are open. The caller has checked
+    that its key may use the site."""
     service._check_ready()
     s = service.settings
-    unknown = set(config) - {"intrinsics", "method", "submaps", "candidates"}
+    unknown = set(config) - set(CONFIG_FIELDS)
     if unknown:
-        raise InvalidInput(f"unknown tracking config fields {sorted(unknown)}; known: intrinsics, method, submaps, candidates")
+        raise InvalidInput(f"unknown tracking config fields {sorted(unknown)}; known: {', '.join(CONFIG_FIELDS)}")
+    store = await service.site(config.get("site"))
     if config.get("intrinsics") is None:
         raise InvalidInput("the tracking config needs the camera's intrinsics (fx, fy, cx, cy, width, height)")
     codec.intrinsics(config["intrinsics"], 1, 1)  # fx, fy, cx, cy checked now; the size is each frame's (or the config's, which must match)
@@ -209,17 +216,19 @@ def open_session(service: "Service", config: dict) -> TrackSession:
         if not isinstance(submaps, (list, tuple)) or not all(isinstance(x, str) for x in submaps):
             raise InvalidInput("submaps must be a list of submap ids")
         service.limit(len(submaps), s.max_submaps, f"{len(submaps)} submaps", "max_submaps")
-        missing = [x for x in submaps if x not in service.store]
+        missing = [x for x in submaps if x not in store]
         if missing:
-            raise NotFound(f"no submap with id {missing[0]!r}" + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
+            err = store.not_found(missing[0])
+            raise NotFound(err.message + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""))
         allowed = set(submaps)
-    if len(service.store) == 0:
-        raise NotFound("no submaps are stored to track in: add some (POST /submaps, lcd map build)")
+    if len(store) == 0:
+        where = "" if store.site == DEFAULT_SITE else f" in site {store.site!r}"
+        raise NotFound(f"no submaps are stored to track in{where}: add some (POST /submaps, lcd map build)")
     if len(service.track_sessions) >= s.track_max_sessions:
         service.metrics.limit_rejections.labels("track_max_sessions").inc()
         raise Unavailable(f"{len(service.track_sessions)} tracking sessions are open, the most this server takes (setting track_max_sessions); retry later",
                           s.retry_after_s)  # fmt: skip
-    store, engine, spec = service.store, service.engine, service.spec
+    engine, spec = service.engine, service.spec
 
     def search(descriptors: np.ndarray, count: int) -> list[dict]:
         if allowed is None:
@@ -237,7 +246,7 @@ def open_session(service: "Service", config: dict) -> TrackSession:
         return relocalize(encode, spec, image, intrinsics, search, load, k, grid_step=s.search_grid_step_px,
                           search_patch=s.search_patch_px, depth=depth, retrieval=retrieval, **options)  # fmt: skip
 
-    session = TrackSession(service, None, allowed, config["intrinsics"])  # type: ignore[arg-type]
+    session = TrackSession(service, None, allowed, config["intrinsics"], store)  # type: ignore[arg-type]
     session.tracker = Tracker(None, reloc, with_cloud, session.nearby, map_cache=service.map_cache)
     service.track_sessions.add(session)
     service.metrics.track_sessions.set(len(service.track_sessions))

@@ -35,7 +35,7 @@ class TestService:
         methods = {m.name: m for m in service.methods}
         assert {"DescribeImage", "DescribePoints", "Match", "Reconstruct", "AddSubmap", "SearchSubmaps",
                 "ListSubmaps", "GetSubmap", "GetSubmapCloud", "GetSubmapKeyframes", "DeleteSubmap", "GetModel", "Localize", "CompleteDepth",
-                "Track"} == set(methods)
+                "Track", "ListSites", "DeleteSite"} == set(methods)
         for name in ("DescribePoints", "Track"):
             assert methods[name].client_streaming and methods[name].server_streaming
         assert not any(m.client_streaming or m.server_streaming for n, m in methods.items() if n not in ("DescribePoints", "Track"))

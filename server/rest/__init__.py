@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -33,10 +33,10 @@ from ..oip.rest import REQUEST_MODELS as OIP_REQUEST_MODELS, router as oip_route
 import lcd
 
 from . import docs, live, schema
-from .body import TIMEOUT_HEADER, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
+from .body import TIMEOUT_HEADER, error_responses, json_schema_defs, validation_message  # noqa: F401  (TIMEOUT_HEADER re-exported)
 from .middleware import BodyLimitAndMetrics
 from ..http_errors import Drain, error_body, error_headers, is_oip
-from .routes import REQUEST_MODELS, ROUTERS
+from .routes import REQUEST_MODELS, ROUTERS, SITE_ROUTERS, site_path
 
 log = logging.getLogger("lcd.server")
 
@@ -72,6 +72,8 @@ def create_app(service: Service, settings: Settings) -> FastAPI:
         app.include_router(live.router)
     for router in (*ROUTERS, oip_router):
         app.include_router(router)
+    for router in SITE_ROUTERS:  # the same routes for one site; unprefixed they are the site "default"
+        app.include_router(router, prefix="/sites/{site}", dependencies=[Depends(site_path)], responses=error_responses(400))
 
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, exc: ServiceError):

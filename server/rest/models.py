@@ -158,6 +158,7 @@ class AddSubmapRequest(Request):
 
 class Submap(Reply):
     id: str
+    site: str | None = Field(None, description="the site it belongs to (none: stored before sites, in default)")
     metadata: dict[str, Any]
     num_points: int
     num_descriptors: int
@@ -199,6 +200,21 @@ class SubmapList(Reply):
 class Deleted(Reply):
     id: str
     deleted: bool = True
+
+
+class Site(Reply):
+    site: str = Field(description="its name")
+    submaps: int = Field(description="submaps it holds")
+    loaded: bool = Field(description="whether this replica holds its search index in memory now")
+
+
+class SiteList(Reply):
+    sites: list[Site] = Field(description="the sites that hold submaps and that the key may use, by name")
+
+
+class SiteDeleted(Reply):
+    site: str
+    deleted: int = Field(description="submaps deleted")
 
 
 class SearchRequest(Request):

@@ -10,11 +10,13 @@ from __future__ import annotations
 import base64
 from typing import Any
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Depends, Path, Query, Request
 from fastapi.responses import JSONResponse, Response
 
 from lcd import arrays
 from lcd.errors import InvalidInput
+
+from ..submaps import DEFAULT_SITE, SITE_PATTERN
 
 from . import models as m
 from .body import Deadline, Service, body, error_responses, openapi_body
@@ -22,13 +24,28 @@ from .body import Deadline, Service, body, error_responses, openapi_body
 health = APIRouter(tags=["health"])
 describe = APIRouter(tags=["descriptors"])
 submaps = APIRouter(tags=["submaps"])
+localization = APIRouter(tags=["applications"])  # with submaps: the routes of a site
 applications = APIRouter(tags=["applications"])
+sites = APIRouter(tags=["sites"])
 
 COMMON = (400, 413, 503, 504)
 
 
 def _post(router: APIRouter, path: str, request_model: type[m.Request], response_model: Any, statuses=COMMON, **kw):
     return router.post(path, response_model=response_model, responses=error_responses(*statuses), openapi_extra=openapi_body(request_model), **kw)
+
+
+async def _site(request: Request) -> str:
+    """The site of a site route: ``/sites/{site}/...``, or ``default`` unprefixed (the name is checked by the service)."""
+    return request.path_params.get("site") or DEFAULT_SITE
+
+
+async def site_path(site: str = Path(description="the site: 1-63 characters of [a-z0-9._-], starting with a letter or digit", pattern=SITE_PATTERN.pattern)) -> str:
+    """The ``{site}`` of the ``/sites/{site}`` prefix, declared for the schema (and checked: 400 for a bad name)."""
+    return site
+
+
+Site = Depends(_site)
 
 
 def _reply(body: dict[str, Any], keep_none: tuple[str, ...] = ()) -> Response:
@@ -112,13 +129,13 @@ async def reconstruct(req: m.ReconstructRequest = body(m.ReconstructRequest), se
 
 # --------------------------------------------------------------------------- submaps
 @_post(submaps, "/submaps", m.AddSubmapRequest, m.Submap, response_model_exclude_none=True)
-async def add_submap(request: Request, req: m.AddSubmapRequest = body(m.AddSubmapRequest), service=Service, deadline=Deadline):
+async def add_submap(request: Request, req: m.AddSubmapRequest = body(m.AddSubmapRequest), service=Service, deadline=Deadline, site=Site):
     """Store a 3D submap, of a cloud or of RGB-D keyframes: voxel-grid point descriptors -> VLAD -> FAISS index
     (+ the keyframes' SIFT features lifted to 3D), persisted."""
     request.state.audit_submap_id = req.id  # the audit line names it (lcd.server.auth)
     principal = getattr(request.state, "principal", None)
     return await service.add_submap(req.id, req.cloud, req.metadata, req.axes, deadline, keyframes=_keyframes(req),
-                                    writer=principal.key if principal is not None else None)  # fmt: skip
+                                    writer=principal.key if principal is not None else None, site=site)  # fmt: skip
 
 
 def _keyframes(req: m.AddSubmapRequest) -> list[dict] | None:
@@ -147,49 +164,49 @@ def _keyframes(req: m.AddSubmapRequest) -> list[dict] | None:
 
 
 @submaps.get("/submaps", response_model=m.SubmapList, responses=error_responses(503), response_model_exclude_none=True)
-async def list_submaps(service=Service):
-    """All stored submaps, and the search index in use."""
-    return {"submaps": service.list_submaps(), "index": service.submap_index()}
+async def list_submaps(service=Service, site=Site):
+    """All submaps of the site, and its search index."""
+    return {"submaps": await service.list_submaps(site), "index": await service.submap_index(site)}
 
 
 @submaps.get("/submaps/{submap_id}", response_model=m.Submap, responses=error_responses(400, 404, 503), response_model_exclude_none=True)
-async def get_submap(submap_id: str, service=Service):
+async def get_submap(submap_id: str, service=Service, site=Site):
     """One stored submap."""
-    return service.get_submap(submap_id)
+    return await service.get_submap(submap_id, site)
 
 
 @submaps.get("/submaps/{submap_id}/cloud", response_model=m.SubmapCloud, responses=error_responses(400, 404, 503))
 async def submap_cloud(submap_id: str, max_points: int | None = Query(None, description="at most this many points (default LCD_SUBMAP_CLOUD_POINTS)"),
-                       service=Service):  # fmt: skip
+                       service=Service, site=Site):  # fmt: skip
     """The stored coloured cloud of a submap, thinned to at most max_points (a uniform, seeded subset): what a viewer draws."""
-    points, total = await service.submap_cloud(submap_id, max_points)
+    points, total = await service.submap_cloud(submap_id, max_points, site)
     return _reply({"id": submap_id, "total": total, "points": points})
 
 
 @submaps.get("/submaps/{submap_id}/keyframes", response_model=m.SubmapKeyframes, responses=error_responses(400, 404, 503))
-async def submap_keyframes(submap_id: str, service=Service):
+async def submap_keyframes(submap_id: str, service=Service, site=Site):
     """The keyframes of a submap as a viewer shows them: pose, intrinsics and a small JPEG thumbnail each."""
-    views = await service.submap_keyframes(submap_id)
+    views = await service.submap_keyframes(submap_id, site)
     return {"id": submap_id, "keyframes": [{"pose": v["pose"].tolist(), "intrinsics": v["intrinsics"], "thumbnail": base64.b64encode(v["thumbnail"]).decode("ascii")}
                                            for v in views]}  # fmt: skip
 
 
 @submaps.delete("/submaps/{submap_id}", response_model=m.Deleted, responses=error_responses(400, 404, 503))
-async def delete_submap(submap_id: str, service=Service):
+async def delete_submap(submap_id: str, service=Service, site=Site):
     """Delete a stored submap."""
-    await service.delete_submap(submap_id)
+    await service.delete_submap(submap_id, site)
     return {"id": submap_id, "deleted": True}
 
 
 @_post(submaps, "/submaps/search", m.SearchRequest, list[m.SearchHit])
-async def search_submaps(req: m.SearchRequest = body(m.SearchRequest), service=Service, deadline=Deadline):
-    """Submaps most similar to an image: grid descriptors -> VLAD -> inner-product search."""
-    return await service.search_submaps(req.image, req.k, req.patch_size, req.grid_step, deadline)
+async def search_submaps(req: m.SearchRequest = body(m.SearchRequest), service=Service, deadline=Deadline, site=Site):
+    """The site's submaps most similar to an image: grid descriptors -> VLAD -> inner-product search."""
+    return await service.search_submaps(req.image, req.k, req.patch_size, req.grid_step, deadline, site)
 
 
 # --------------------------------------------------------------------------- localization and depth
-@_post(applications, "/localize", m.LocalizeRequest, m.LocalizeResponse, statuses=(400, 404, 413, 503, 504))
-async def localize(req: m.LocalizeRequest = body(m.LocalizeRequest), service=Service, deadline=Deadline):
+@_post(localization, "/localize", m.LocalizeRequest, m.LocalizeResponse, statuses=(400, 404, 413, 503, 504))
+async def localize(req: m.LocalizeRequest = body(m.LocalizeRequest), service=Service, deadline=Deadline, site=Site):
     """Camera pose of an image: in a stored submap, a given cloud, or (neither) the best submaps by retrieval.
     Keyframe features or LCD 2D descriptors -> matches -> PnP + RANSAC; with depth against a bare cloud, the depth
     cloud registered (LCD 3D + FPFH, colored ICP, a verified fitness). No pose found is ``success: false`` with a
@@ -197,7 +214,7 @@ async def localize(req: m.LocalizeRequest = body(m.LocalizeRequest), service=Ser
     loc = await service.localize(
         req.image, req.intrinsics, req.submap_id, req.cloud, req.axes, req.max_keypoints, req.patch_size, req.ratio,
         req.reprojection_px, req.depth, req.depth_scale, method=req.method, candidates=req.candidates, deadline=deadline,
-        retrieval=req.retrieval,
+        retrieval=req.retrieval, site=site,
     )  # fmt: skip
     body = {**vars(loc), "model": service.model_name, "pose": None if loc.pose is None else loc.pose.tolist(), "inliers": loc.inliers.tolist(),
             "candidates": [c.as_dict() for c in loc.candidates]}  # fmt: skip
@@ -212,8 +229,24 @@ async def complete_depth(req: m.DepthCompleteRequest = body(m.DepthCompleteReque
     return _reply({"model": service.model_name, "depth": depth})
 
 
+# --------------------------------------------------------------------------- sites
+@sites.get("/sites", response_model=m.SiteList, responses=error_responses(503))
+async def list_sites(request: Request, service=Service):
+    """The sites that hold submaps (those the key may use), with their submap counts."""
+    principal = getattr(request.state, "principal", None)
+    return {"sites": await service.list_sites(principal.sites if principal is not None else None)}
+
+
+@sites.delete("/sites/{site}", response_model=m.SiteDeleted, responses=error_responses(400, 503))
+async def delete_site(site: str = Depends(site_path), confirm: str | None = Query(None, description="the site's name again: deleting a site removes every submap of it"),
+                      service=Service):  # fmt: skip
+    """Delete a site and every submap of it (write role; ``confirm`` repeats its name)."""
+    return {"site": site, "deleted": await service.delete_site(site, confirm)}
+
+
 from .track import router as track  # noqa: E402 - the /track WebSocket
 
-ROUTERS = (health, describe, submaps, applications, track)
+ROUTERS = (health, describe, submaps, localization, applications, track, sites)
+SITE_ROUTERS = (submaps, localization, track)  # also under /sites/{site}
 REQUEST_MODELS = (m.DescribeImageRequest, m.DescribePointsRequest, m.MatchRequest, m.ReconstructRequest, m.AddSubmapRequest,
                   m.SearchRequest, m.LocalizeRequest, m.DepthCompleteRequest)  # fmt: skip

@@ -3,8 +3,9 @@
 Messages (client -> server):
 
 1. a text message, the config: ``{"intrinsics": {fx, fy, cx, cy, width, height}, "method"?, "submaps"?,
-   "candidates"?, "api_key"?}`` (``api_key`` where the client cannot send an ``Authorization`` header, as
-   browsers cannot on a WebSocket);
+   "candidates"?, "site"?, "api_key"?}`` (``api_key`` where the client cannot send an ``Authorization`` header, as
+   browsers cannot on a WebSocket; ``site``: whose submaps, ``default`` unless the path is ``/sites/{site}/track``,
+   which it must then agree with);
 2. per frame, one binary message: the JPEG or PNG bytes; a text message before it,
    ``{"timestamp": s, "intrinsics": {...}, "depth": true, "depth_scale": 1000}``, applies to the next frame only
    (with ``"depth": true`` the frame is two binary messages: the image, then its depth as a 16-bit PNG);
@@ -27,7 +28,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from lcd.errors import InvalidInput, ServiceError, TooLarge
 
-from ..auth import Keys, check
+from ..auth import Keys, check, check_site_use
 from ..tracking import FrameIn, open_session
 from ..http_errors import error_body
 
@@ -77,8 +78,13 @@ async def track(websocket: WebSocket) -> None:
         if not isinstance(config, dict):
             raise InvalidInput("the config must be a JSON object {intrinsics, method, submaps, candidates}")
         token = config.pop("api_key", None) or Keys.bearer(websocket.headers.get("authorization"))
-        check(service.keys, token, write=False, metrics=service.metrics if service.keys.enabled else None)
-        session = open_session(service, config)
+        metrics = service.metrics if service.keys.enabled else None
+        principal = check(service.keys, token, write=False, metrics=metrics)
+        in_path = websocket.path_params.get("site")
+        if in_path is not None and config.get("site") not in (None, "", in_path):
+            raise InvalidInput(f"the config names site {config['site']!r} on the stream of site {in_path!r}")
+        config["site"] = check_site_use(principal, in_path or config.get("site"), metrics)
+        session = await open_session(service, config)
     except WebSocketDisconnect:
         return
     except ServiceError as err:

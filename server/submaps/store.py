@@ -30,6 +30,7 @@ import io
 import re
 import threading
 import time
+import weakref
 from typing import Any, Iterator
 
 import numpy as np
@@ -41,13 +42,35 @@ from lcd.vlad import fit_dictionary as train_dictionary, vlad
 
 from .index import MIN_IVF_THRESHOLD, VladIndex, index_confs
 
-FORMAT = "lcd-submaps/1"
+FORMAT = "lcd-submaps/2"  # /2: submaps live in sites (/1, one flat namespace, migrates into the site "default" on open)
+OLD_FORMATS = ("lcd-submaps/1",)
 ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+SITE_PATTERN = re.compile(r"[a-z0-9][a-z0-9._-]{0,62}")
+DEFAULT_SITE = "default"
 MAX_METADATA_BYTES = 64 * 1024
+# what one loaded submap costs a replica besides its vector: its record, the index's bookkeeping and the allocator's
+# slack (measured: RSS per loaded submap of benchmarks/bench_sites.py, 2026-12-24, less the 64 KiB vector)
+RECORD_BYTES = 8192
 
 
 class StoreError(RuntimeError):
     """A store this service cannot open (another model wrote it, bad files, an unreachable database)."""
+
+
+class Dictionary:
+    """The VLAD dictionary of a store, shared by all its sites: (C, D) float32, or None until the first submap fits it."""
+
+    def __init__(self, centers: np.ndarray | None = None):
+        self.centers = centers
+
+
+def check_site(site: Any) -> str:
+    """A site name is 1-63 characters of [a-z0-9._-], starting with a letter or digit; None or "" is ``default``."""
+    if site is None or site == "":
+        return DEFAULT_SITE
+    if not isinstance(site, str) or not SITE_PATTERN.fullmatch(site):
+        raise InvalidInput(f"site must be 1-63 characters of lower-case letters, digits, '.', '_' or '-', starting with a letter or digit; got {site!r}")
+    return site
 
 
 def check_id(submap_id: Any) -> str:
@@ -58,7 +81,11 @@ def check_id(submap_id: Any) -> str:
 
 
 class SubmapStore:
-    """Submaps searchable by VLAD inner product; subclasses keep the persistent copy.
+    """The submaps of one site, searchable by VLAD inner product; subclasses keep the persistent copy.
+
+    Each site of a store is one instance with its own records and index (:class:`~lcd.server.submaps.sites.Sites`
+    loads them on first use and evicts the least recently used); what the sites share (the folder or the database
+    connections, the dictionary) is the subclass's ``shared`` object, made by the first instance when none is given.
 
     Args:
         descriptor_dim: D of the served model.
@@ -69,6 +96,8 @@ class SubmapStore:
             ``vocabulary``); None: fitted on the first submap of an empty store.
         ivf_threshold, pca_dim, nprobe, pca_train: the index settings (``index_confs["default"]``).
         background_rebuilds: build a new index kind off the caller's thread (False in some tests).
+        site: the site this instance holds (:func:`check_site`).
+        dictionary: the store's :class:`Dictionary`, shared by its sites (None: a new one).
 
     Subclasses implement ``add``, ``remove``, ``arrays`` and ``_read_vlads`` (the full VLADs of
     some ids, for an IVF rebuild), and fill the shared state with :meth:`_put` / :meth:`_drop`.
@@ -89,7 +118,10 @@ class SubmapStore:
         nprobe: int | None = None,
         pca_train: int | None = None,
         background_rebuilds: bool = True,
+        site: str = DEFAULT_SITE,
+        dictionary: Dictionary | None = None,
     ):
+        self.site = check_site(site)
         self.dim = descriptor_dim
         self.seed = seed
         self.model_id = model_id
@@ -100,7 +132,9 @@ class SubmapStore:
                 raise StoreError(f"the vocabulary must be (C, {descriptor_dim}), got {vocabulary.shape}")
             clusters = len(vocabulary)
         self.clusters = clusters
-        self.centers: np.ndarray | None = vocabulary
+        self._dictionary = dictionary if dictionary is not None else Dictionary(vocabulary)
+        if self._dictionary.centers is None and vocabulary is not None:
+            self._dictionary.centers = vocabulary
         given = {"ivf_threshold": ivf_threshold, "pca_dim": pca_dim, "nprobe": nprobe, "pca_train": pca_train}
         self.index_conf = {**index_confs["default"], **{k: int(v) for k, v in given.items() if v is not None}}
         minima = {"ivf_threshold": MIN_IVF_THRESHOLD, "pca_dim": 1, "nprobe": 1, "pca_train": 2}
@@ -110,9 +144,37 @@ class SubmapStore:
         self._lock = threading.RLock()
         self._records: dict[str, dict] = {}
         self._versions: dict[str, int] = {}  # the stored version each record was read at
-        self.vlads = VladIndex(self.vlad_dim, self.index_conf, seed, self._read_vlads, background_rebuilds)
+        me = weakref.ref(self)  # not a bound method: no cycle, so an evicted site's index is freed as soon as nothing uses it
+
+        def read_vlads(ids: list[str]) -> Iterator[tuple[str, np.ndarray]]:
+            store = me()
+            return iter(()) if store is None else store._read_vlads(ids)
+
+        self.vlads = VladIndex(self.vlad_dim, self.index_conf, seed, read_vlads, background_rebuilds)
 
     # -- what every store answers ------------------------------------------------------
+    @property
+    def centers(self) -> np.ndarray | None:
+        """The VLAD dictionary (C, D) float32 of the store (every site's), None until the first submap fits it."""
+        return self._dictionary.centers
+
+    @centers.setter
+    def centers(self, value: np.ndarray | None) -> None:
+        self._dictionary.centers = value
+
+    @property
+    def memory_bytes(self) -> int:
+        """What this site holds in memory, estimated: its index's vectors plus :data:`RECORD_BYTES` a submap."""
+        info = self.vlads.info
+        per = 4 * info.get("reduced_dim", info["dim"]) + 16
+        fixed = 4 * info["dim"] * info.get("reduced_dim", 0)  # an IVF index's PCA matrix
+        return len(self._records) * (per + RECORD_BYTES) + fixed
+
+    @property
+    def bytes_per_submap(self) -> int:
+        """What one more submap of an exact index costs in memory (the estimate of :attr:`memory_bytes`)."""
+        return 4 * self.vlad_dim + 16 + RECORD_BYTES
+
     @property
     def vlad_dim(self) -> int:
         """Size C * D of one VLAD vector."""
@@ -134,14 +196,17 @@ class SubmapStore:
             meta["vocabulary_sha256"] = hashlib.sha256(self.centers.tobytes()).hexdigest()
         return meta
 
-    def check_meta(self, stored: dict, where: str) -> None:
-        """StoreError unless ``stored`` (the store's own meta) matches the served model's."""
-        diff = {k: (stored.get(k), v) for k, v in self.expected_meta().items() if stored.get(k) != v}
+    def check_meta(self, stored: dict, where: str) -> bool:
+        """StoreError unless ``stored`` (the store's own meta) matches the served model's; True when it is of an older
+        format this release migrates (:data:`OLD_FORMATS`)."""
+        old = stored.get("format") in OLD_FORMATS
+        diff = {k: (stored.get(k), v) for k, v in self.expected_meta().items() if stored.get(k) != v and not (k == "format" and old)}
         if diff:
             raise StoreError(
                 f"{where} holds submaps of another model, vocabulary or layout ({diff}: stored vs served); "
                 "use another store (its VLADs cannot be compared with this model's)"
             )
+        return old
 
     def __len__(self) -> int:
         return len(self._records)
@@ -154,8 +219,13 @@ class SubmapStore:
         with self._lock:
             record = self._records.get(submap_id) if isinstance(submap_id, str) else None
         if record is None:
-            raise NotFound(f"no submap with id {submap_id!r}")
+            raise self.not_found(submap_id)
         return record
+
+    def not_found(self, submap_id: str) -> NotFound:
+        """The NotFound of an id this site does not hold (naming the site unless it is ``default``)."""
+        where = "" if self.site == DEFAULT_SITE else f" in site {self.site!r}"
+        return NotFound(f"no submap with id {submap_id!r}{where}")
 
     def list(self) -> list[dict]:
         """All records, sorted by id."""

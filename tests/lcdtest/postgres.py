@@ -130,3 +130,15 @@ class PostgresServer:
                 return
             except OSError:
                 time.sleep(0.2)
+
+
+def bench_database(store: str | None, name: str) -> tuple[str, "PostgresServer | None"]:
+    """A benchmark's database: ``store`` (a postgresql:// URL) as given, or a new one on a throw-away server started
+    here, returned too so the caller stops it. SystemExit when none can start."""
+    if store is not None:
+        return store, None
+    why = unavailable()
+    if why:
+        raise SystemExit(f"cannot start PostgreSQL: {why}; pass --store")
+    server = PostgresServer().start()
+    return server.create_database(name), server

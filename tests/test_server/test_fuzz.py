@@ -107,6 +107,8 @@ def _valid(method) -> bytes:
         "DeleteSubmap": lcd_pb2.DeleteSubmapRequest(id="nothing-here"),
         "SearchSubmaps": lcd_pb2.SearchSubmapsRequest(image_array=t(np.zeros((64, 64, 3), np.uint8)), k=2),
         "GetModel": lcd_pb2.GetModelRequest(),
+        "ListSites": lcd_pb2.ListSitesRequest(),
+        "DeleteSite": lcd_pb2.DeleteSiteRequest(site="fuzz-nothing", confirm="fuzz-nothing"),
         "Localize": lcd_pb2.LocalizeRequest(image_array=t(np.zeros((64, 64, 3), np.uint8)), intrinsics=lcd_pb2.Intrinsics(fx=50, fy=50, cx=32, cy=32),
                                             cloud=t(np.random.default_rng(1).uniform(0, 1, (50, 6)).astype(np.float32))),
         "CompleteDepth": lcd_pb2.CompleteDepthRequest(image_array=t(np.zeros((48, 64, 3), np.uint8)), sparse_uv=t(np.array([[5.0, 5.0]], np.float32)),

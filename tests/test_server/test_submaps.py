@@ -112,10 +112,10 @@ class TestPersistence:
     def test_crash_leftovers_are_ignored(self, tmp_path):
         rng = np.random.default_rng(4)
         add(store(tmp_path), "kept", unit(rng, 100))
-        (tmp_path / "submaps" / ".half.npz.x1y2.tmp").write_bytes(b"torn write")
+        (tmp_path / "sites" / "default" / ".half.npz.x1y2.tmp").write_bytes(b"torn write")
         again = store(tmp_path)
         assert [r["id"] for r in again.list()] == ["kept"]
-        assert not list((tmp_path / "submaps").glob(".*.tmp"))
+        assert not list((tmp_path / "sites" / "default").glob(".*.tmp"))
 
     def test_another_model_is_refused(self, tmp_path):
         store(tmp_path)
@@ -192,7 +192,7 @@ class TestRemove:
         add(s, "a", a)
         add(s, "b", unit(rng, 100))
         s.remove("a")
-        assert not (tmp_path / "submaps" / "a.npz").exists()
+        assert not (tmp_path / "sites" / "default" / "a.npz").exists()
         assert [h["id"] for h in s.search(a, k=5)] == ["b"] and s.index.ntotal == 1
 
 
@@ -248,7 +248,7 @@ class TestIds:
         views = place_views(9, 2)
         add(s, "Room", views[0][1], {"k": "upper"})
         add(s, "room", views[1][1], {"k": "lower"})
-        files = sorted(p.name.lower() for p in (tmp_path / "submaps").glob("*.npz"))
+        files = sorted(p.name.lower() for p in (tmp_path / "sites" / "default").glob("*.npz"))
         assert len(files) == len(set(files)) == 2  # distinct even on a case-insensitive volume
         again = store(tmp_path)
         assert again.get("Room")["metadata"] == {"k": "upper"} and again.get("room")["metadata"] == {"k": "lower"}
@@ -257,15 +257,15 @@ class TestIds:
         s = store(tmp_path)
         views = place_views(10, 2)
         add(s, "old", views[0][1])
-        new_path = next((tmp_path / "submaps").glob("*.npz"))
+        new_path = next((tmp_path / "sites" / "default").glob("*.npz"))
         with np.load(new_path) as z:  # an older file: named <id>.npz, no stored VLAD
             legacy = {k: z[k] for k in ("descriptors", "keypoints", "record")}
         new_path.unlink()
-        np.savez(tmp_path / "submaps" / "old.npz", **legacy)
+        np.savez(tmp_path / "sites" / "default" / "old.npz", **legacy)
         again = store(tmp_path)
         assert again.search(views[0][1], k=1)[0]["id"] == "old"
         add(again, "old", views[1][1], {"v": 2})
-        assert [p.name for p in (tmp_path / "submaps").glob("*.npz")] != ["old.npz"] and len(list((tmp_path / "submaps").glob("*.npz"))) == 1
+        assert [p.name for p in (tmp_path / "sites" / "default").glob("*.npz")] != ["old.npz"] and len(list((tmp_path / "sites" / "default").glob("*.npz"))) == 1
         assert store(tmp_path).get("old")["metadata"] == {"v": 2}
 
 
@@ -283,7 +283,7 @@ class TestIndexChoice:
         assert kinds == ["flat"] * 23 + ["ivf"] * 7
         info = s.index_info  # the PCA was fitted on the 24 vectors present at the switch: 23 directions
         assert info["size"] == len(s) == 30 and info["reduced_dim"] == 23 and info["nlist"] == round(4 * np.sqrt(24)) and info["nprobe"] == 4
-        assert len(list((tmp_path / "submaps").glob("*.npz"))) == 30
+        assert len(list((tmp_path / "sites" / "default").glob("*.npz"))) == 30
 
     def test_ivf_ranks_like_exact_search_on_clustered_data(self, tmp_path, one_faiss_thread):
         views = place_views(1, 40)

@@ -154,36 +154,42 @@ class Keyframe(_message.Message):
     def __init__(self, color: _Optional[bytes] = ..., color_array: _Optional[_Union[Tensor, _Mapping]] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., pose: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ...) -> None: ...
 
 class AddSubmapRequest(_message.Message):
-    __slots__ = ("id", "cloud", "metadata", "axes", "keyframes")
+    __slots__ = ("id", "cloud", "metadata", "axes", "keyframes", "site")
     ID_FIELD_NUMBER: _ClassVar[int]
     CLOUD_FIELD_NUMBER: _ClassVar[int]
     METADATA_FIELD_NUMBER: _ClassVar[int]
     AXES_FIELD_NUMBER: _ClassVar[int]
     KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     id: str
     cloud: Tensor
     metadata: _struct_pb2.Struct
     axes: Tensor
     keyframes: _containers.RepeatedCompositeFieldContainer[Keyframe]
-    def __init__(self, id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ...) -> None: ...
+    site: str
+    def __init__(self, id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., keyframes: _Optional[_Iterable[_Union[Keyframe, _Mapping]]] = ..., site: _Optional[str] = ...) -> None: ...
 
 class Submap(_message.Message):
-    __slots__ = ("id", "num_points", "num_descriptors", "metadata", "info")
+    __slots__ = ("id", "num_points", "num_descriptors", "metadata", "info", "site")
     ID_FIELD_NUMBER: _ClassVar[int]
     NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
     NUM_DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
     METADATA_FIELD_NUMBER: _ClassVar[int]
     INFO_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     id: str
     num_points: int
     num_descriptors: int
     metadata: _struct_pb2.Struct
     info: _struct_pb2.Struct
-    def __init__(self, id: _Optional[str] = ..., num_points: _Optional[int] = ..., num_descriptors: _Optional[int] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., info: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ...) -> None: ...
+    site: str
+    def __init__(self, id: _Optional[str] = ..., num_points: _Optional[int] = ..., num_descriptors: _Optional[int] = ..., metadata: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., info: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., site: _Optional[str] = ...) -> None: ...
 
 class ListSubmapsRequest(_message.Message):
-    __slots__ = ()
-    def __init__(self) -> None: ...
+    __slots__ = ("site",)
+    SITE_FIELD_NUMBER: _ClassVar[int]
+    site: str
+    def __init__(self, site: _Optional[str] = ...) -> None: ...
 
 class ListSubmapsReply(_message.Message):
     __slots__ = ("submaps",)
@@ -192,34 +198,40 @@ class ListSubmapsReply(_message.Message):
     def __init__(self, submaps: _Optional[_Iterable[_Union[Submap, _Mapping]]] = ...) -> None: ...
 
 class GetSubmapRequest(_message.Message):
-    __slots__ = ("id",)
+    __slots__ = ("id", "site")
     ID_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     id: str
-    def __init__(self, id: _Optional[str] = ...) -> None: ...
+    site: str
+    def __init__(self, id: _Optional[str] = ..., site: _Optional[str] = ...) -> None: ...
 
 class DeleteSubmapRequest(_message.Message):
-    __slots__ = ("id",)
+    __slots__ = ("id", "site")
     ID_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     id: str
-    def __init__(self, id: _Optional[str] = ...) -> None: ...
+    site: str
+    def __init__(self, id: _Optional[str] = ..., site: _Optional[str] = ...) -> None: ...
 
 class DeleteSubmapReply(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class SearchSubmapsRequest(_message.Message):
-    __slots__ = ("image", "image_array", "k", "patch_size", "grid_step")
+    __slots__ = ("image", "image_array", "k", "patch_size", "grid_step", "site")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
     PATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     GRID_STEP_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     image_array: Tensor
     k: int
     patch_size: int
     grid_step: int
-    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., k: _Optional[int] = ..., patch_size: _Optional[int] = ..., grid_step: _Optional[int] = ...) -> None: ...
+    site: str
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., k: _Optional[int] = ..., patch_size: _Optional[int] = ..., grid_step: _Optional[int] = ..., site: _Optional[str] = ...) -> None: ...
 
 class SearchHit(_message.Message):
     __slots__ = ("id", "score", "metadata")
@@ -238,12 +250,14 @@ class SearchSubmapsReply(_message.Message):
     def __init__(self, hits: _Optional[_Iterable[_Union[SearchHit, _Mapping]]] = ...) -> None: ...
 
 class GetSubmapCloudRequest(_message.Message):
-    __slots__ = ("id", "max_points")
+    __slots__ = ("id", "max_points", "site")
     ID_FIELD_NUMBER: _ClassVar[int]
     MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     id: str
     max_points: int
-    def __init__(self, id: _Optional[str] = ..., max_points: _Optional[int] = ...) -> None: ...
+    site: str
+    def __init__(self, id: _Optional[str] = ..., max_points: _Optional[int] = ..., site: _Optional[str] = ...) -> None: ...
 
 class SubmapCloud(_message.Message):
     __slots__ = ("id", "total", "points")
@@ -256,10 +270,12 @@ class SubmapCloud(_message.Message):
     def __init__(self, id: _Optional[str] = ..., total: _Optional[int] = ..., points: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class GetSubmapKeyframesRequest(_message.Message):
-    __slots__ = ("id",)
+    __slots__ = ("id", "site")
     ID_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     id: str
-    def __init__(self, id: _Optional[str] = ...) -> None: ...
+    site: str
+    def __init__(self, id: _Optional[str] = ..., site: _Optional[str] = ...) -> None: ...
 
 class KeyframeView(_message.Message):
     __slots__ = ("pose", "intrinsics", "thumbnail")
@@ -279,6 +295,42 @@ class SubmapKeyframes(_message.Message):
     keyframes: _containers.RepeatedCompositeFieldContainer[KeyframeView]
     def __init__(self, id: _Optional[str] = ..., keyframes: _Optional[_Iterable[_Union[KeyframeView, _Mapping]]] = ...) -> None: ...
 
+class ListSitesRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class SiteInfo(_message.Message):
+    __slots__ = ("site", "submaps", "loaded")
+    SITE_FIELD_NUMBER: _ClassVar[int]
+    SUBMAPS_FIELD_NUMBER: _ClassVar[int]
+    LOADED_FIELD_NUMBER: _ClassVar[int]
+    site: str
+    submaps: int
+    loaded: bool
+    def __init__(self, site: _Optional[str] = ..., submaps: _Optional[int] = ..., loaded: _Optional[bool] = ...) -> None: ...
+
+class ListSitesReply(_message.Message):
+    __slots__ = ("sites",)
+    SITES_FIELD_NUMBER: _ClassVar[int]
+    sites: _containers.RepeatedCompositeFieldContainer[SiteInfo]
+    def __init__(self, sites: _Optional[_Iterable[_Union[SiteInfo, _Mapping]]] = ...) -> None: ...
+
+class DeleteSiteRequest(_message.Message):
+    __slots__ = ("site", "confirm")
+    SITE_FIELD_NUMBER: _ClassVar[int]
+    CONFIRM_FIELD_NUMBER: _ClassVar[int]
+    site: str
+    confirm: str
+    def __init__(self, site: _Optional[str] = ..., confirm: _Optional[str] = ...) -> None: ...
+
+class DeleteSiteReply(_message.Message):
+    __slots__ = ("site", "deleted")
+    SITE_FIELD_NUMBER: _ClassVar[int]
+    DELETED_FIELD_NUMBER: _ClassVar[int]
+    site: str
+    deleted: int
+    def __init__(self, site: _Optional[str] = ..., deleted: _Optional[int] = ...) -> None: ...
+
 class GetModelRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
@@ -296,7 +348,7 @@ class ModelCard(_message.Message):
     def __init__(self, name: _Optional[str] = ..., descriptor_dim: _Optional[int] = ..., trained: _Optional[bool] = ..., card: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px", "axes", "method", "candidates", "retrieval")
+    __slots__ = ("image", "image_array", "intrinsics", "submap_id", "cloud", "cloud_ply", "depth_png", "depth", "depth_scale", "max_keypoints", "patch_size", "ratio", "reprojection_px", "axes", "method", "candidates", "retrieval", "site")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     IMAGE_ARRAY_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
@@ -314,6 +366,7 @@ class LocalizeRequest(_message.Message):
     METHOD_FIELD_NUMBER: _ClassVar[int]
     CANDIDATES_FIELD_NUMBER: _ClassVar[int]
     RETRIEVAL_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     image_array: Tensor
     intrinsics: Intrinsics
@@ -331,7 +384,8 @@ class LocalizeRequest(_message.Message):
     method: str
     candidates: int
     retrieval: str
-    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., method: _Optional[str] = ..., candidates: _Optional[int] = ..., retrieval: _Optional[str] = ...) -> None: ...
+    site: str
+    def __init__(self, image: _Optional[bytes] = ..., image_array: _Optional[_Union[Tensor, _Mapping]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., submap_id: _Optional[str] = ..., cloud: _Optional[_Union[Tensor, _Mapping]] = ..., cloud_ply: _Optional[bytes] = ..., depth_png: _Optional[bytes] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., depth_scale: _Optional[float] = ..., max_keypoints: _Optional[int] = ..., patch_size: _Optional[int] = ..., ratio: _Optional[float] = ..., reprojection_px: _Optional[float] = ..., axes: _Optional[_Union[Tensor, _Mapping]] = ..., method: _Optional[str] = ..., candidates: _Optional[int] = ..., retrieval: _Optional[str] = ..., site: _Optional[str] = ...) -> None: ...
 
 class LocalizeCandidate(_message.Message):
     __slots__ = ("submap_id", "score", "method", "success", "reason", "num_matches", "num_inliers", "fitness", "inlier_rmse")
@@ -432,16 +486,18 @@ class CompleteDepthReply(_message.Message):
     def __init__(self, model: _Optional[str] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
 
 class TrackConfig(_message.Message):
-    __slots__ = ("intrinsics", "method", "submaps", "candidates")
+    __slots__ = ("intrinsics", "method", "submaps", "candidates", "site")
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     SUBMAPS_FIELD_NUMBER: _ClassVar[int]
     CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    SITE_FIELD_NUMBER: _ClassVar[int]
     intrinsics: Intrinsics
     method: str
     submaps: _containers.RepeatedScalarFieldContainer[str]
     candidates: int
-    def __init__(self, intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., method: _Optional[str] = ..., submaps: _Optional[_Iterable[str]] = ..., candidates: _Optional[int] = ...) -> None: ...
+    site: str
+    def __init__(self, intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., method: _Optional[str] = ..., submaps: _Optional[_Iterable[str]] = ..., candidates: _Optional[int] = ..., site: _Optional[str] = ...) -> None: ...
 
 class TrackFrame(_message.Message):
     __slots__ = ("image", "image_array", "timestamp", "intrinsics", "depth_png", "depth", "depth_scale")

@@ -94,6 +94,16 @@ class LCDStub:
                 request_serializer=lcd_dot_v1_dot_lcd__pb2.GetModelRequest.SerializeToString,
                 response_deserializer=lcd_dot_v1_dot_lcd__pb2.ModelCard.FromString,
                 _registered_method=True)
+        self.ListSites = channel.unary_unary(
+                '/lcd.v1.LCD/ListSites',
+                request_serializer=lcd_dot_v1_dot_lcd__pb2.ListSitesRequest.SerializeToString,
+                response_deserializer=lcd_dot_v1_dot_lcd__pb2.ListSitesReply.FromString,
+                _registered_method=True)
+        self.DeleteSite = channel.unary_unary(
+                '/lcd.v1.LCD/DeleteSite',
+                request_serializer=lcd_dot_v1_dot_lcd__pb2.DeleteSiteRequest.SerializeToString,
+                response_deserializer=lcd_dot_v1_dot_lcd__pb2.DeleteSiteReply.FromString,
+                _registered_method=True)
         self.Localize = channel.unary_unary(
                 '/lcd.v1.LCD/Localize',
                 request_serializer=lcd_dot_v1_dot_lcd__pb2.LocalizeRequest.SerializeToString,
@@ -189,6 +199,18 @@ class LCDServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ListSites(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def DeleteSite(self, request, context):
+        """Missing associated documentation comment in .proto file."""
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def Localize(self, request, context):
         """The camera pose of an image in a stored submap or a given cloud.
         """
@@ -272,6 +294,16 @@ def add_LCDServicer_to_server(servicer, server):
                     servicer.GetModel,
                     request_deserializer=lcd_dot_v1_dot_lcd__pb2.GetModelRequest.FromString,
                     response_serializer=lcd_dot_v1_dot_lcd__pb2.ModelCard.SerializeToString,
+            ),
+            'ListSites': grpc.unary_unary_rpc_method_handler(
+                    servicer.ListSites,
+                    request_deserializer=lcd_dot_v1_dot_lcd__pb2.ListSitesRequest.FromString,
+                    response_serializer=lcd_dot_v1_dot_lcd__pb2.ListSitesReply.SerializeToString,
+            ),
+            'DeleteSite': grpc.unary_unary_rpc_method_handler(
+                    servicer.DeleteSite,
+                    request_deserializer=lcd_dot_v1_dot_lcd__pb2.DeleteSiteRequest.FromString,
+                    response_serializer=lcd_dot_v1_dot_lcd__pb2.DeleteSiteReply.SerializeToString,
             ),
             'Localize': grpc.unary_unary_rpc_method_handler(
                     servicer.Localize,
@@ -613,6 +645,60 @@ class LCD:
             '/lcd.v1.LCD/GetModel',
             lcd_dot_v1_dot_lcd__pb2.GetModelRequest.SerializeToString,
             lcd_dot_v1_dot_lcd__pb2.ModelCard.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ListSites(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/lcd.v1.LCD/ListSites',
+            lcd_dot_v1_dot_lcd__pb2.ListSitesRequest.SerializeToString,
+            lcd_dot_v1_dot_lcd__pb2.ListSitesReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def DeleteSite(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/lcd.v1.LCD/DeleteSite',
+            lcd_dot_v1_dot_lcd__pb2.DeleteSiteRequest.SerializeToString,
+            lcd_dot_v1_dot_lcd__pb2.DeleteSiteReply.FromString,
             options,
             channel_credentials,
             insecure,
