@@ -124,8 +124,9 @@ def main(argv: list[str] | None = None) -> None:
     clusters, dim = vocabulary.shape
     model_id = {"model": bundle.name, "point_encoder_sha256": bundle.graphs["point_encoder"].sha256}
     per_submap = 4 * clusters * dim + 16 + RECORD_BYTES
-    # `hold` sites and what loading one more holds at once besides (lcd.server.submaps.sites.LOAD_BATCHES)
-    budget_mb = int(np.ceil((args.hold * args.per_site + LOAD_BATCHES * BUILD_CHUNK) * per_submap / 2**20))
+    # `hold` sites once a load is done, and while one runs `hold - 1` beside what it holds: the site twice and a batch of
+    # rows (lcd.server.submaps.sites)
+    budget_mb = int(np.ceil(((args.hold + 1) * args.per_site + LOAD_BATCHES * BUILD_CHUNK) * per_submap / 2**20))
     url, pg = bench_database(args.store, "bench_sites")
     try:
         PostgresStore(url, dim, model_id, clusters, vocabulary=vocabulary).close()  # the store's own schema and meta

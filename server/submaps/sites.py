@@ -8,7 +8,9 @@ dictionary) is the store's ``shared`` object, opened once.
 
 Memory: every loaded site's :attr:`~lcd.server.submaps.store.SubmapStore.memory_bytes` counts against the budget
 (``LCD_INDEX_MEMORY_MB``); loading a site, or writing to one, beyond it evicts the least recently used others first
-(never the one being loaded or written: a single site larger than the budget is still served, alone, and logged). An evicted site is read back from
+(never the one being loaded or written: a single site larger than the budget is still served, alone, and logged). A
+load first makes room for what it holds while it runs (twice the site, and a batch of rows), so the loaded sites and
+a load in flight stay within the budget together. An evicted site is read back from
 the store on its next use; nothing stored is touched.
 
 Ordering: a write goes through :meth:`Sites.write`, which, under the store's lock, takes the site's current instance
@@ -35,6 +37,8 @@ from .store import DEFAULT_SITE, SubmapStore, check_site
 log = logging.getLogger("lcd.server")
 T = TypeVar("T")
 LOAD_BATCHES = 2  # chunks of BUILD_CHUNK vectors a load holds besides the index it builds (a cursor batch, a stacked chunk)
+# a load also holds its site twice for a moment (the index's array grows by copying): with these, loaded sites and the
+# load in flight stay within the budget together
 
 
 @lru_cache(maxsize=1)
@@ -108,8 +112,10 @@ class Sites:
             store = self.loaded(site)
             if store is not None:
                 return store
-            # the site's estimate, and what building its index holds at once besides (a batch of rows and its stacked copy)
-            incoming = int(self.shared.counts.get(site, 0)) * self._per_submap + LOAD_BATCHES * BUILD_CHUNK * self._per_submap
+            # what building its index holds at once: the site twice (FAISS grows its array by copying) and a batch of rows
+            # with its stacked copy
+            count = int(self.shared.counts.get(site, 0))
+            incoming = (2 * count + LOAD_BATCHES * min(count, BUILD_CHUNK)) * self._per_submap
             with self._lock:  # room first, so the site being read never sits beside what it will displace
                 evicted = self._evict(keep=site, incoming=incoming)
             if evicted:
