@@ -38,7 +38,20 @@ RUN python -m venv /opt/venv \
  && /opt/venv/bin/python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
  # the service needs neither the installers nor the dependencies' own test suites (about 80 MB)
  && /opt/venv/bin/python -m pip uninstall -q -y pip setuptools wheel \
- && find /opt/venv -depth -type d -name tests -path '*/site-packages/*' -exec rm -rf {} +
+ && find /opt/venv -depth -type d -name tests -path '*/site-packages/*' -exec rm -rf {} + \
+ # nor what no module of the service loads (docker/check_image.py, run below, proves the rest imports and runs):
+ # onnxruntime's C-API library, which its Python binding does not link (35 MB), and its transformer tools;
+ # the SciPy subpackages nothing imports (statistics, file formats, signal processing, ...: 27 MB; the service
+ # uses its k-d tree, interpolation, filters and, through them, linalg, sparse, special, optimize, fft)
+ && site="$(/opt/venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
+ && rm -f "$site"/onnxruntime/capi/libonnxruntime.so.* \
+ && rm -rf "$site"/onnxruntime/transformers "$site"/onnxruntime/datasets \
+ && (cd "$site/scipy" && rm -rf stats io signal integrate odr misc datasets fftpack differentiate cluster) \
+ # numpy's and SciPy's wheels carry byte-identical copies of libgfortran / libquadmath: one file, two names
+ && for lib in "$site"/scipy.libs/*; do \
+        twin="$site/numpy.libs/$(basename "$lib")"; \
+        if cmp -s "$lib" "$twin"; then ln -f "$twin" "$lib"; fi; \
+    done
 
 FROM ${BASE} AS runtime
 # libgomp: OpenMP runtime of faiss-cpu and onnxruntime wheels
@@ -56,6 +69,9 @@ ENV PATH="/opt/venv/bin:${PATH}" \
     PYTHONUNBUFFERED=1 \
     LCD_HOST=0.0.0.0
 USER lcd
+# every module of the service imports and every bundled graph runs after the removals above
+COPY docker/check_image.py /app/check_image.py
+RUN python /app/check_image.py /app/models
 EXPOSE 8000 50051
 # ready = models loaded and warmed up; urllib raises on 503, so no curl is needed
 HEALTHCHECK --interval=10s --timeout=3s --start-period=60s --retries=3 \

@@ -16,6 +16,9 @@ import sys
 from importlib.metadata import entry_points
 
 GROUP = "lcd.commands"
+# the extra (pyproject.toml) that brings each optional import: a command run without it says which to install
+EXTRAS = {"h5py": "data", "torch": "train", "onnx": "train", "onnxscript": "train", "matplotlib": "viewer", "viser": "viewer",
+          "onnxruntime": "server", "cv2": "server", "scipy": "server", "faiss": "server", "fastapi": "server", "uvicorn": "server"}  # fmt: skip
 
 
 class Commands:
@@ -97,7 +100,14 @@ def _open_scans(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
     _open_scans(args)
-    args.func(args)
+    try:
+        args.func(args)
+    except ModuleNotFoundError as exc:
+        extra = EXTRAS.get((exc.name or "").split(".")[0])
+        if extra is None:
+            raise
+        command = " ".join(x for x in (args.command, getattr(args, f"{args.command}_command", None)) if isinstance(x, str))
+        raise SystemExit(f"lcd {command}: needs {exc.name}, from the {extra} extra: pip install 'lcd-service[{extra}]'") from None
 
 
 if __name__ == "__main__":

@@ -43,8 +43,8 @@ REPLICAS = ("lcd-a", "lcd-b")
 READS = 20
 BUILD_TIMEOUT_S = 1800  # a cold machine: debootstrap, then every package from the mirrors
 READY_TIMEOUT_S = 240
-# a regression guard, not the goal (700 MB): torch alone would add about 800 MB
-MAX_IMAGE_MB = 1000
+# the goal (issue 43): what docker/Dockerfile leaves out keeps it below (torch alone would add about 800 MB)
+MAX_IMAGE_MB = 700
 
 
 class Stack:
@@ -219,7 +219,7 @@ class TestStack:
         stack.run("podman", "exec", container, "test", "-f", "/app/models/lcd-d256/model.json")
         size_mb = image["Size"] / 1e6
         stack.figures["service image"] = f"{size_mb:.0f} MB"
-        assert size_mb < MAX_IMAGE_MB, f"{SERVICE_IMAGE} is {size_mb:.0f} MB"
+        assert size_mb <= MAX_IMAGE_MB, f"{SERVICE_IMAGE} is {size_mb:.0f} MB"
 
     def test_every_health_check_passes(self, stack):
         for service in ("postgres", *REPLICAS, "lb"):

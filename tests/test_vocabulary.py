@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 
 import numpy as np
 import pytest
@@ -63,6 +64,14 @@ class TestBundle:
         cli(["export", "vocabulary", "--model", str(bundle), "--data", str(synthetic_h5), "--words", "8", "--rows", "40", "--seed", "1"])
         assert "8 words fitted on 80 descriptors" in capsys.readouterr().out
         assert load_bundle(bundle).vocabulary.shape[0] == 8
+
+    def test_cli_without_h5py_names_the_extra(self, bundle, synthetic_h5, monkeypatch):
+        # the service image has no h5py (the data extra): the command says what to install, no traceback
+        monkeypatch.setitem(sys.modules, "h5py", None)
+        with pytest.raises(SystemExit) as exc:
+            cli(["export", "vocabulary", "--model", str(bundle), "--data", str(synthetic_h5), "--words", "8", "--rows", "40"])
+        assert str(exc.value) == "lcd export vocabulary: needs h5py, from the data extra: pip install 'lcd-service[data]'"
+        assert load_bundle(bundle).vocabulary is None  # nothing written
 
     def test_a_bundle_without_one(self, bundle_dir):
         assert load_bundle(bundle_dir).vocabulary is None
