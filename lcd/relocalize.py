@@ -37,11 +37,11 @@ import numpy as np
 
 from lcd import checks
 from lcd.bundle import ModelSpec
-from lcd.describe import Encode, describe_grid
+from lcd.describe import Encode, describe_grid, describe_map
 from lcd.geometry import Intrinsics
 from lcd.localize import ImageLocalization, detect_keypoints, localize, sift_features
 from lcd.maps import LiftedFeatures
-from lcd.patches import footprint_px
+from lcd.patches import footprint_px, voxel_mean
 from lcd.rgbd import MapCache, MapCloud, Registration, RGBDQuery, prepare_map, register
 from lcd.rgbd import confs as rgbd_confs
 
@@ -388,6 +388,26 @@ def _pose(uv, desc2d, desc3d, xyz, intrinsics, ratio, used: str, pnp: dict) -> I
         num_keypoints=int(len(uv)), num_points=int(len(desc3d)), num_matches=int(len(matches)), num_inliers=int(est.num_inliers),
         uv=np.asarray(uv, np.float32)[matches[:, 0]], xyz=np.asarray(xyz, np.float32)[matches[:, 1]], inliers=np.asarray(est.inliers, bool).reshape(-1),
     )  # fmt: skip
+
+
+def localize_in_cloud(
+    encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, cloud: np.ndarray, *, voxel_size: float,
+    map_keypoints: int | None = None, axes: np.ndarray | None = None, max_patch_points: int | None = None, method: str = "auto",
+    depth: np.ndarray | None = None, **kwargs,
+) -> MapLocalization:  # fmt: skip
+    """The pose of a photo in a cloud that comes with the query, not a stored submap: the cloud described on the submap
+    voxel grid in ``axes`` (as a submap is when stored), then :func:`localize_in_map` against it (``kwargs`` are its
+    options). A given cloud has no keyframes, so ``"auto"`` and ``"features"`` mean registration for a query with depth
+    (to the cloud at the registration's ``cloud_voxel``) and LCD 2D-3D without. The result names no submap."""
+    desc3d, xyz = describe_map(encode, spec, cloud, voxel_size, map_keypoints, axes=axes, seed=kwargs.get("seed", 0), max_patch_points=max_patch_points)
+    reg_cloud = None
+    if depth is not None:
+        reg_cloud = voxel_mean(cloud, (kwargs.get("registration") or {}).get("cloud_voxel", 0.01)).astype(np.float32)
+    if method in ("auto", "features"):
+        method = "registration" if depth is not None else "lcd"
+    loc = localize_in_map(encode, spec, image, intrinsics, [("cloud", None)], lambda _: MapData(desc3d, xyz, cloud=reg_cloud), method, depth=depth, **kwargs)
+    loc.submap_id, loc.candidates = None, []  # not a stored submap: nothing to name
+    return loc
 
 
 def relocalize(

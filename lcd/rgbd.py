@@ -30,6 +30,7 @@ import hashlib
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from typing import Callable, Iterable
 
 import numpy as np
 from scipy.ndimage import minimum_filter
@@ -325,6 +326,21 @@ class MapCache:
                     self._bytes -= old.nbytes
                     self.evictions += 1
         return prepared
+
+    def warm(self, clouds: Iterable[Callable[[], np.ndarray | None]], conf: dict | None = None, stop: Callable[[], bool] = lambda: False) -> int:
+        """Prepare the clouds the loaders give, in their order, until the cache is full (its first eviction) or ``stop()``
+        says so; a loader may give None (nothing to prepare). Returns how many were prepared. The service runs it after
+        a start, newest submaps first, so that the first RGB-D query against a submap does not pay for it (1-5 s for a
+        large one)."""
+        done = 0
+        for load in clouds:
+            if stop() or self.evictions:
+                break
+            cloud = load()
+            if cloud is not None:
+                self.prepare(cloud, conf)
+                done += 1
+        return done
 
     def __len__(self) -> int:
         return len(self._items)

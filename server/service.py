@@ -48,8 +48,7 @@ from lcd.depth import check_samples, complete_depth
 from lcd.errors import DeadlineExceeded, InvalidInput, NotFound, ServiceError, Unavailable
 from lcd.maps import Keyframe, build_submap, decode_keyframes, keyframe_views, stored_fields, subsample
 from lcd.matching import match_descriptors
-from lcd.patches import voxel_mean
-from lcd.relocalize import MapData, MapLocalization, check_map_source, localize_in_map, relocalize
+from lcd.relocalize import MapLocalization, check_map_source, localize_in_cloud, localize_in_map, relocalize
 from lcd.rgbd import MapCache, check_depth
 
 from . import defaults
@@ -122,23 +121,18 @@ class Service:
             self._prep.submit(self._warm_clouds)
 
     def _warm_clouds(self) -> None:
-        """On a prep thread after start: the registration sides of the submaps of the sites in memory prepared into the
-        cache, newest first, until it is full, so that the first RGB-D query against a submap does not pay for it (1-5 s
-        for a large one)."""
-        t0, done = time.monotonic(), 0
-        conf = defaults.localize(self.settings)["registration"]
-        stores = [st for st in map(self.sites.loaded, self.sites.in_memory) if st is not None]
-        records = [(st, r) for st in stores for r in st.list()]
-        for store, record in sorted(records, key=lambda sr: sr[1].get("created", ""), reverse=True):
-            if self.draining or self.map_cache.evictions:
-                break
+        """On a prep thread after start: the stored clouds of the sites in memory into the registration cache
+        (:meth:`lcd.rgbd.MapCache.warm`), newest submap first."""
+        def load(store: SubmapStore, id: str) -> np.ndarray | None:
             try:
-                cloud = store.cloud(record["id"]) if record.get("cloud") else None
+                return store.cloud(id)
             except (NotFound, ServiceError):  # deleted since, or the database is away: a query will prepare it
-                continue
-            if cloud is not None:
-                self.map_cache.prepare(cloud, conf)
-                done += 1
+                return None
+
+        t0 = time.monotonic()
+        stores = [st for st in map(self.sites.loaded, self.sites.in_memory) if st is not None]
+        records = sorted(((st, r) for st in stores for r in st.list() if r.get("cloud")), key=lambda sr: sr[1].get("created", ""), reverse=True)
+        done = self.map_cache.warm((partial(load, st, r["id"]) for st, r in records), defaults.localize(self.settings)["registration"], lambda: self.draining)
         if done:
             log.info("service: prepared %d submap clouds for registration in %.1f s", done, time.monotonic() - t0)
 
@@ -622,14 +616,8 @@ class Service:
             depth = check_depth(await self._depth(depth, h, w, depth_scale))
         options["map_cache"] = self.map_cache
         if cloud is not None:
-            cloud = await self._cloud(cloud)
-            desc3d, xyz = await self._pipeline(d, describe_map, cloud, s.submap_voxel_size, s.submap_max_keypoints, axes=axes, seed=s.seed, max_patch_points=s.max_patch_points)
-            reg_cloud = voxel_mean(cloud, s.submap_cloud_voxel or 0.01).astype(np.float32) if depth is not None else None
-            if options["method"] in ("auto", "features"):
-                options["method"] = "registration" if depth is not None else "lcd"
-            loc = await self._pipeline(d, localize_in_map, image, intr, [("cloud", None)], lambda _: MapData(desc3d, xyz, cloud=reg_cloud), depth=depth, **options)
-            loc.submap_id, loc.candidates = None, []  # not a stored submap: nothing to name
-            return loc
+            return await self._pipeline(d, localize_in_cloud, image, intr, await self._cloud(cloud), voxel_size=s.submap_voxel_size, map_keypoints=s.submap_max_keypoints,
+                                        axes=axes, max_patch_points=s.max_patch_points, depth=depth, **options)  # fmt: skip
         load = partial(store.map_data, with_cloud=depth is not None)
         if submap_id is not None:
             return await self._pipeline(d, localize_in_map, image, intr, [(submap_id, None)], load, depth=depth, **options)

@@ -119,6 +119,15 @@ class TestMapCache:
         assert len(small) == 1 and small.prepare(two) is not None and small.hits == 1
         assert len(MapCache(0).__dict__["_items"]) == 0 and MapCache(0).prepare(one) is not None
 
+    def test_warm_stops_when_full_or_told(self, maps):
+        one, two = maps["near"].cloud, maps["far"].cloud
+        loaders = [lambda: one, lambda: None, lambda: two]
+        assert MapCache(1 << 30).warm(loaders) == 2  # None: nothing to prepare
+        nbytes = MapCache(1 << 30).prepare(one).nbytes
+        small = MapCache(int(nbytes * 1.5))  # room for one: the second evicts, and warming stops there
+        assert small.warm(loaders + [lambda: one]) == 2 and len(small) == 1 and small.evictions == 1
+        assert MapCache(1 << 30).warm(loaders, stop=lambda: True) == 0
+
 
 class TestThroughRelocalize:
     def run(self, scene, maps, candidates, method="auto", depth=True, **kw):

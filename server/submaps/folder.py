@@ -175,11 +175,12 @@ class FolderStore(SubmapStore):
 
     # -- start-up ----------------------------------------------------------------------
     def _open(self) -> None:
-        # loading reads each file's record and stored VLAD, not its descriptors
-        entries: dict[str, tuple[dict, Path, np.ndarray, int]] = {}
+        # loading reads each file's record, then streams the stored VLADs into the index: what a load holds besides
+        # the index is one build chunk of vectors (as PostgreSQL's), never the site's vectors all at once
+        entries: dict[str, tuple[dict, Path, int]] = {}
         for path in sorted(self.dir.glob("*.npz")):
             try:
-                record, vector, version = self._read_head(path)
+                record, version = self._read_record(path)
             except Exception as exc:  # atomic writes make this a foreign or damaged file
                 log.error("submaps: skipping unreadable %s (%s)", path, exc)
                 continue
@@ -187,19 +188,36 @@ class FolderStore(SubmapStore):
                 raise StoreError(f"{path} exists but {self.root / 'dictionary.npy'} does not; the folder was not written by this service")
             sid = record["id"]
             if sid in entries:  # a crash between writing a renamed file and removing the old one: the newest wins
-                keep, drop = sorted([entries[sid], (record, path, vector, version)], key=lambda e: e[3], reverse=True)
+                keep, drop = sorted([entries[sid], (record, path, version)], key=lambda e: e[2], reverse=True)
                 drop[1].unlink(missing_ok=True)
                 entries[sid] = keep
             else:
-                entries[sid] = (record, path, vector, version)
-        for sid, (record, path, _, version) in entries.items():
+                entries[sid] = (record, path, version)
+        for sid, (record, path, version) in entries.items():
             self._records[sid], self._files[sid], self._versions[sid] = record, path, version
         order = np.random.default_rng(self.seed).permutation(len(entries))  # an IVF build fits its PCA on the first vectors
         ids = list(entries)
-        self.vlads.load(((ids[i], entries[ids[i]][2]) for i in order), len(ids))
-        if entries:
-            self.shared.counts[self.site] = len(entries)
+
+        def vectors() -> Iterator[tuple[str, np.ndarray]]:
+            for i in order:
+                sid = ids[i]
+                try:
+                    yield sid, self._read_head(self._files[sid])[1]
+                except Exception as exc:  # noqa: BLE001 - its record was readable a moment ago: leave the submap out
+                    log.error("submaps: skipping %s: its VLAD is unreadable (%s)", self._files[sid], exc)
+                    for held in (self._records, self._files, self._versions):
+                        held.pop(sid, None)
+
+        self.vlads.load(vectors(), len(ids))
+        if self._records:
+            self.shared.counts[self.site] = len(self._records)
         log.info("submaps: site %r: %d loaded from %s (%s index)", self.site, len(self._records), self.root, self.index.kind)
+
+    @staticmethod
+    def _read_record(path: Path) -> tuple[dict, int]:
+        """The record and the write version (ns) of a submap file (the zip's small members only)."""
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(bytes(z["record"]).decode()), int(z["version"]) if "version" in z.files else 0
 
     def _read_head(self, path: Path) -> tuple[dict, np.ndarray, int]:
         """The record, the VLAD and the write version (ns) of a submap file (older files get their VLAD computed)."""

@@ -81,7 +81,6 @@ class Sites:
         self._per_submap = 0  # the estimate of one submap's memory, from the first store
         self.loads = 0
         self.evictions = 0
-        self.load_seconds = 0.0
 
     def preload(self, store: SubmapStore) -> None:
         """Hold an already opened site's store (the one that opened the shared state, at start-up)."""
@@ -128,7 +127,6 @@ class Sites:
                 self._loaded[site] = store
                 self._loading.pop(site, None)
                 self.loads += 1
-                self.load_seconds += seconds
                 evicted = self._evict(keep=site)
             if evicted:
                 give_back_memory()
@@ -184,11 +182,6 @@ class Sites:
     def total(self) -> int:
         """Submaps of every site, as last known here (no I/O)."""
         return sum(self.shared.counts.values())
-
-    def count(self, site: str) -> int:
-        """Submaps of one site, as last known here (no I/O)."""
-        store = self.loaded(site)
-        return len(store) if store is not None else int(self.shared.counts.get(site, 0))
 
     # -- writes ---------------------------------------------------------------------------
     def write(self, site: str, fn: Callable[[SubmapStore], T]) -> T:
