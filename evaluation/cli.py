@@ -58,6 +58,8 @@ def _eval_registration(esub: argparse._SubParsersAction) -> None:
     r.add_argument("--min-overlap", type=float, default=0.3, help="fragment pairs evaluated: overlap at least this")
     r.add_argument("--max-iterations", type=int, default=100_000, help="RANSAC hypotheses per pair at most")
     r.add_argument("--no-mutual", dest="mutual", action="store_false", help="RANSAC on all nearest-neighbour matches, not only mutual ones")
+    r.add_argument("--patch-axes", choices=["fragment", "world"], default="fragment",
+                   help="LCD 3D patches in each fragment's own axes (its first camera; default) or in the scan's world axes")
     r.add_argument("--seed", type=int, default=0)
     r.set_defaults(func=_run_eval)
 
@@ -84,7 +86,7 @@ def _eval_place_recognition(esub: argparse._SubParsersAction) -> None:
     p.add_argument("--cloud-voxel", dest="cloud_voxel", type=float, default=None, help="voxel size of the fused clouds in m (default 0.01)")
     p.add_argument("--clusters", type=int, default=None, help="VLAD dictionary words (default 64, the service's)")
     p.add_argument("--grid-step", dest="grid_step", type=int, default=None, help="query patch grid step in px (default 32, the service's)")
-    p.add_argument("--patch-size", dest="patch_size", type=int, default=None, help="query patch side in px (default 64, the service's)")
+    p.add_argument("--patch-size", dest="patch_size", type=int, nargs="+", default=None, help="query patch sides in px, each on its grid (default 96 192 256, the service's; 64 was the release before)")
     p.add_argument("--max-n", dest="max_n", type=int, default=None, help="largest N of recall@N (default 25, capped at the number of submaps)")
     p.add_argument("--position-m", dest="position_m", type=float, default=None, help="a submap is a hit with a frame this close to the query (default 0.5 m)")
     p.add_argument("--angle-deg", dest="angle_deg", type=float, default=None, help="... and at most this rotation away (default 30 degrees)")

@@ -17,7 +17,8 @@ the others'. Protocol (one or more RGB-D scans with poses):
   the cloud's own axes for a world model; the camera of the window's middle frame for a
   camera model, given as the request's ``axes``), the bundle's point encoder.
 - Query descriptors with the service's pipeline (:func:`lcd.describe.describe_grid`, as
-  ``POST /submaps/search``): ``patch_size`` px patches on a ``grid_step`` px grid.
+  ``POST /submaps/search``): patches of each ``patch_size`` side on its grid (one side on ``grid_step``; several,
+  as the service's default 96 and 192 px, each on ``max(grid_step, side / 4)``: :func:`lcd.describe.grid_scales`).
 - VLAD (:mod:`lcd.vlad`, power and intra normalisation unless turned off) over one
   dictionary: the bundle's vocabulary (``lcd export vocabulary``) when it has one, else
   the old store rule (fitted on the first submap), and exact inner-product ranking.
@@ -53,6 +54,7 @@ import numpy as np
 import lcd
 from lcd.bundle import ModelSpec
 from lcd.describe import describe_grid, describe_map
+from lcd.relocalize import SEARCH_PATCH_PX
 from lcd.scans import Scan, open_scan, parse_frames
 from lcd.vlad import fit_dictionary, vlad
 from lcd.evaluation.common import EvalError, load_encoders, format_table, frames_str, pyplot, save_figure, voxel_downsample, write_json, write_plots
@@ -64,7 +66,7 @@ confs = {
         "submap_frames": 100, "submap_stride": 50, "query_every": 10, "query_offset": 5,
         "cloud_stride": 4, "cloud_voxel": 0.01, "max_depth": 4.0,
         "voxel_size": lcd.RADIUS, "max_keypoints": 2048, "clusters": 64,
-        "grid_step": 32, "patch_size": 64, "max_n": 25, "noise": 0.1,
+        "grid_step": 32, "patch_size": SEARCH_PATCH_PX, "max_n": 25, "noise": 0.1,
         "position_m": 0.5, "angle_deg": 30.0,
         "dictionary": "auto", "power_norm": True, "intra_norm": True, "oracle": True,
     },

@@ -100,18 +100,28 @@ def fpfh_describer(voxel: float = _D["voxel"]) -> Describer:
     return describe
 
 
-def lcd_describer(model: str | Path, batch: int = 64, threads: int | None = None, seed: int = 0) -> Describer:
-    """A bundle's point encoder on (1024, 6) patches of the dense cloud around the keypoints (local axes, seeded resampling)."""
+PATCH_AXES = ("fragment", "world")
+
+
+def lcd_describer(model: str | Path, batch: int = 64, threads: int | None = None, seed: int = 0, axes: str = "fragment") -> Describer:
+    """A bundle's point encoder on (1024, 6) patches of the dense cloud around the keypoints (seeded resampling), cut in
+    ``axes``: "fragment", its own axes (its first camera's: what a camera-axes model was trained on), or "world", the
+    scan's world axes (a fragment given in a map frame, described without the ``axes`` a submap request can carry)."""
+    if axes not in PATCH_AXES:
+        raise EvalError(f"patch axes must be one of {', '.join(PATCH_AXES)}, got {axes!r}")
     enc = load_encoders(model, batch=batch, threads=threads)
 
     def describe(fragment: Fragment, keypoints: np.ndarray) -> np.ndarray:
         if not len(keypoints):
             return np.zeros((0, enc.bundle.descriptor_dim), np.float32)
         rng = np.random.default_rng([seed, fragment.index])
-        patches, valid = CloudPatcher(fragment.cloud).patches(fragment.points[keypoints], rng, radius=enc.bundle.radius, num_points=enc.bundle.num_points)
-        if not valid.all():
+        R = np.asarray(fragment.pose[:3, :3], np.float64).T if axes == "world" else None  # the world's axes, in the fragment's frame
+        patches, valid = CloudPatcher(fragment.cloud).patches(fragment.points[keypoints], rng, radius=enc.bundle.radius, num_points=enc.bundle.num_points, axes=R)
+        if not valid.all() and R is None:  # the keypoints were chosen for their patches in the fragment's axes
             raise EvalError(f"fragment {fragment.index}: {int((~valid).sum())} of {len(keypoints)} keypoints have no valid 3D patch")
-        return enc.points(patches)
+        out = enc.points(patches)
+        out[~valid] = 0.0  # a turned cube may hold too few points: a zero descriptor, which matches nothing well
+        return out
 
     describe.bundle = enc.bundle
     return describe
@@ -221,6 +231,7 @@ def evaluate_registration(
     max_iterations: int = _D["max_iterations"],
     confidence: float = _D["confidence"],
     seed: int = 0,
+    patch_axes: str = "fragment",
 ) -> dict:
     """Registration recall and feature-match recall of several descriptors on the same fragments, pairs and keypoints.
 
@@ -242,10 +253,10 @@ def evaluate_registration(
 
     todo: dict[str, tuple[str, Describer]] = {}
     if model is not None:
-        d = lcd_describer(model, seed=seed)
+        d = lcd_describer(model, seed=seed, axes=patch_axes)
         todo[d.bundle.name] = ("model", d)
         if baseline_model is not None and Path(baseline_model).resolve() != Path(model).resolve():
-            b = lcd_describer(baseline_model, seed=seed)
+            b = lcd_describer(baseline_model, seed=seed, axes=patch_axes)
             todo[f"{b.bundle.name} (untrained baseline)" if b.bundle.name in todo else b.bundle.name] = ("baseline", b)
     if fpfh:
         todo["fpfh"] = ("hand-crafted", fpfh_describer(voxel))
@@ -294,7 +305,7 @@ def evaluate_registration(
         "settings": {"fragment_frames": fragment_frames, "frame_stride": frame_stride, "depth_stride": depth_stride, "max_depth": max_depth,
                      "cloud_voxel": cloud_voxel, "voxel": voxel, "max_keypoints": max_keypoints, "min_overlap": min_overlap,
                      "overlap_radius": _D["overlap_radius_voxels"] * voxel, "ransac_threshold": _D["ransac_threshold_voxels"] * voxel,
-                     "max_iterations": max_iterations, "confidence": confidence, "mutual": mutual, "seed": seed,
+                     "max_iterations": max_iterations, "confidence": confidence, "mutual": mutual, "seed": seed, "patch_axes": patch_axes,
                      "rmse_threshold": _D["rmse_threshold"], "tau1": _D["tau1"], "tau2": _D["tau2"]},  # fmt: skip
         "fragments": [{"index": f.index, "frames": [f.frames[0], f.frames[-1]], "fused_frames": len(f.frames), "points": len(f.points),
                        "dense_points": len(f.cloud), "keypoints": len(kp)} for f, kp in zip(fragments, keypoints)],  # fmt: skip
@@ -387,7 +398,7 @@ def main(args: argparse.Namespace) -> dict:
     result = evaluate_registration(
         args.scan, args.model, baseline_model=baseline, frames=args.frames, fragment_frames=args.fragment_frames,
         frame_stride=args.frame_stride, depth_stride=args.depth_stride, voxel=args.voxel, max_keypoints=args.max_keypoints,
-        min_overlap=args.min_overlap, mutual=args.mutual, max_iterations=args.max_iterations, seed=args.seed,
+        min_overlap=args.min_overlap, mutual=args.mutual, max_iterations=args.max_iterations, seed=args.seed, patch_axes=args.patch_axes,
     )  # fmt: skip
     out = Path(args.out)
     result["files"] = {"json": str(out / "registration.json"), "plot": str(out / "registration.png")}

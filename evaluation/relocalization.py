@@ -34,7 +34,7 @@ import numpy as np
 from lcd.maps import Keyframe, build_submap, confs as map_confs
 from lcd.patches import voxel_mean
 from lcd.rgbd import confs as rgbd_confs
-from lcd.relocalize import DEFAULT_SCALES, MapData, localize_in_map, retrieve
+from lcd.relocalize import DEFAULT_SCALES, SEARCH_PATCH_PX, MapData, localize_in_map, retrieve
 from lcd.scans import open_scan, parse_frames, plan_submaps
 from lcd.vlad import fit_dictionary, vlad
 from lcd.evaluation.common import EvalError, settings, format_table, frames_str, load_encoders
@@ -56,7 +56,7 @@ confs = {
         "patch_size": None,  # the service's default: each submap's own footprint (its nominal depth); a number fixes it
         "scales": DEFAULT_SCALES,  # the service's localize_scales: the footprint's multiples each query keypoint is described at
         "grid_step": 32,  # the service's search_grid_step_px
-        "search_patch": 64,  # the service's search_patch_px
+        "search_patch": SEARCH_PATCH_PX,  # the service's search_patch_px
         "feature_ratio": 0.9,  # the service's localize_feature_ratio
         "ratio": None,  # the service's localize_ratio 1.0: off
         "reprojection_px": 8.0,

@@ -30,7 +30,7 @@ import numpy as np
 
 from lcd.localize import pose_error
 from lcd.maps import confs as map_confs
-from lcd.relocalize import RGBDQuery, localize_in_map, retrieve, retrieve_rgbd
+from lcd.relocalize import SEARCH_PATCH_PX, RGBDQuery, localize_in_map, retrieve, retrieve_rgbd
 from lcd.rgbd import confs as rgbd_confs
 from lcd.scans import open_scan, parse_frames, plan_submaps
 from lcd.vlad import vlad
@@ -51,7 +51,7 @@ confs = {
         "max_patch_points": map_confs["default"]["max_patch_points"],
         "cloud_voxel": rgbd_confs["default"]["cloud_voxel"],  # the service's submap_cloud_voxel
         "grid_step": 32,
-        "search_patch": 64,
+        "search_patch": SEARCH_PATCH_PX,  # the service's search_patch_px
         "query_keypoints": 1024,
         "enough_fitness": 0.8,  # the service's localize_enough_fitness
         "clusters": 64,

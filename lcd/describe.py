@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections import deque
 from concurrent.futures import Future
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -185,24 +185,39 @@ def describe_map(
     return desc[valid], kp[valid]
 
 
-def describe_grid(encode: Encode, spec: ModelSpec, image: np.ndarray, grid_step: int, patch_size: int) -> np.ndarray:
-    """Descriptors (L, D) of the valid ``patch_size`` px patches on a regular ``grid_step`` px grid of an image
-    (the 2D side of place recognition)."""
-    image = checks.image(image)
+def grid_scales(grid_step: int, patch_size: int | Sequence[int]) -> list[tuple[int, int]]:
+    """(side, step) of each grid of a search image: one side on ``grid_step``, or several sides, each on a grid of
+    ``max(grid_step, side // 4)`` px (a large patch needs fewer positions: 96 px on 32, 192 px on 48)."""
+    if isinstance(patch_size, (int, np.integer)):
+        return [(checks.integer(patch_size, "patch_size", 1), checks.integer(grid_step, "grid_step", 1))]
+    sizes = [checks.integer(p, "patch_size", 1) for p in patch_size]
+    if not sizes:
+        raise checks.InvalidInput("patch_size: give at least one side")
     grid_step = checks.integer(grid_step, "grid_step", 1)
-    patch_size = checks.integer(patch_size, "patch_size", 1)
+    return [(p, max(grid_step, p // 4)) for p in sizes]
+
+
+def describe_grid(encode: Encode, spec: ModelSpec, image: np.ndarray, grid_step: int, patch_size: int | Sequence[int]) -> np.ndarray:
+    """Descriptors (L, D) of the valid patches on regular grids of an image (the 2D side of place recognition):
+    ``patch_size`` px patches every ``grid_step`` px, or, for several sides, every side on its own grid
+    (:func:`grid_scales`), all in one set. A side larger than the image is left out."""
+    image = checks.image(image)
     h, w = image.shape[:2]
-    uv = grid_keypoints(h, w, grid_step, margin_px=patch_size // 2)
-    if len(uv) == 0:
-        raise checks.InvalidInput(f"image of {w}x{h} pixels is too small for {patch_size} px patches")
-    desc, valid = describe_image(encode, spec, image, uv, patch_size=patch_size)
-    return desc[valid]
+    grids = grid_scales(grid_step, patch_size)
+    out = []
+    for side, step in grids:
+        uv = grid_keypoints(h, w, step, margin_px=side // 2)
+        if len(uv):
+            desc, valid = describe_image(encode, spec, image, uv, patch_size=side)
+            out.append(desc[valid])
+    if not out:
+        raise checks.InvalidInput(f"image of {w}x{h} pixels is too small for {min(s for s, _ in grids)} px patches")
+    return np.concatenate(out)
 
 
-def grid_size(height: int, width: int, grid_step: int, patch_size: int) -> int:
+def grid_size(height: int, width: int, grid_step: int, patch_size: int | Sequence[int]) -> int:
     """How many keypoints :func:`describe_grid` cuts from an image of this size (to cap a request before any work)."""
-    m = patch_size // 2
-    return len(range(m, width - m, grid_step)) * len(range(m, height - m, grid_step))
+    return sum(len(range(s // 2, width - s // 2, step)) * len(range(s // 2, height - s // 2, step)) for s, step in grid_scales(grid_step, patch_size))
 
 
 def check_axes(axes: Any, name: str = "axes") -> np.ndarray | None:

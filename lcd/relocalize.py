@@ -31,7 +31,7 @@ submaps come from differs (the store, or maps the evaluation builds in memory).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -53,6 +53,12 @@ DEFAULT_PATCH_PX = 64  # the LCD footprint of a query without depth against a ma
 # neighbours pick the scale per map point): the real depth of a keypoint is not the map's nominal one.
 DEFAULT_SCALES = (0.7, 1.0, 1.4)
 MAX_SCALES = 5
+# The sides (px) of a retrieval's grid patches (lcd.describe.grid_scales: 96 px every 32, 192 every 48, 256 every 64;
+# 288 patches of a 640 x 480 photo against 234 for 64 px alone). A 2D patch learned the footprint of a 0.15 m cube: 64 px
+# is that cube at about 2.7 m (f = 585), 96 px at 1.8 m, 192 px at 0.9 m, 256 px at 0.7 m. 64 px alone missed the
+# close-range APC desk (recall@1 0.20 there, 0.72 over it and two SUN3D fragments); these three sides: 0.96, the right
+# room for every photo (docs/guides/place-recognition.md has the study and its commands).
+SEARCH_PATCH_PX = (96, 192, 256)
 
 
 @dataclass
@@ -111,7 +117,7 @@ class MapLocalization(ImageLocalization):
 
 
 def retrieve(encode: Encode, spec: ModelSpec, image: np.ndarray, search: Callable[[np.ndarray, int], list[dict]], k: int,
-             grid_step: int = 32, patch_size: int = 64) -> list[tuple[str, float]]:  # fmt: skip
+             grid_step: int = 32, patch_size: int | Sequence[int] = SEARCH_PATCH_PX) -> list[tuple[str, float]]:  # fmt: skip
     """The ``k`` submaps most like the image, best first: ``[(submap_id, score)]``.
 
     search(descriptors (L, D), k) -> [{"id", "score", ...}] is the store's search (VLAD + inner product).
@@ -412,7 +418,7 @@ def localize_in_cloud(
 
 def relocalize(
     encode: Encode, spec: ModelSpec, image: np.ndarray, intrinsics: Intrinsics, search: Callable[[np.ndarray, int], list[dict]],
-    load: Callable[[str], MapData], k: int, *, grid_step: int = 32, search_patch: int = 64, retrieval: str = "image", **kwargs,
+    load: Callable[[str], MapData], k: int, *, grid_step: int = 32, search_patch: int | Sequence[int] = SEARCH_PATCH_PX, retrieval: str = "image", **kwargs,
 ) -> MapLocalization:  # fmt: skip
     """Where was this photo taken: the ``k`` submaps most like it (:func:`retrieve`, or with depth and ``retrieval``
     "cloud" / "fused" :func:`retrieve_rgbd`), then a pose in each (:func:`localize_in_map`, ``kwargs`` are its options).
@@ -441,7 +447,7 @@ def fuse_rankings(rankings: list[list[tuple[str, float]]], k: int) -> list[tuple
 
 
 def retrieve_rgbd(encode: Encode, spec: ModelSpec, image: np.ndarray, rgbd: RGBDQuery, search: Callable[[np.ndarray, int], list[dict]], k: int,
-                  retrieval: str = "fused", grid_step: int = 32, patch_size: int = 64) -> list[tuple[str, float]]:  # fmt: skip
+                  retrieval: str = "fused", grid_step: int = 32, patch_size: int | Sequence[int] = SEARCH_PATCH_PX) -> list[tuple[str, float]]:  # fmt: skip
     """Candidates of a depth query: by the VLAD of its cloud's LCD 3D descriptors ("cloud"), or that ranking and the
     image's (:func:`retrieve`) fused (:func:`fuse_rankings`; "fused"). Returns ``[(submap_id, score)]``, best first."""
     _, desc = rgbd.lcd

@@ -53,13 +53,9 @@ def candidates(s: Settings, k: Any = None) -> int:
     return checks.integer(s.localize_candidates if k is None else k, "candidates", 1, s.localize_max_candidates)
 
 
-def search(s: Settings, k: Any = None, patch_size: Any = None, grid_step: Any = None) -> tuple[int, int, int]:
-    """(k, patch_size, grid_step) of a submap search from the ``search_*`` settings."""
-    return (checks.integer(s.search_k if k is None else k, "k", 1, s.max_search_k),
-            checks.integer(s.search_patch_px if patch_size is None else patch_size, "patch_size", 1, s.max_patch_px),
+def search(s: Settings, k: Any = None, patch_size: Any = None, grid_step: Any = None) -> tuple[int, int | tuple[int, ...], int]:
+    """(k, patch side(s), grid_step) of a submap search from the ``search_*`` settings: a request's ``patch_size`` is one
+    side on its grid step; without one, the ``search_patch_px`` sides (:func:`lcd.describe.grid_scales`)."""
+    sides = tuple(s.search_patch_px) if patch_size is None else checks.integer(patch_size, "patch_size", 1, s.max_patch_px)
+    return (checks.integer(s.search_k if k is None else k, "k", 1, s.max_search_k), sides,
             checks.integer(s.search_grid_step_px if grid_step is None else grid_step, "grid_step", 1, s.max_patch_px))  # fmt: skip
-
-
-def cloud_points(s: Settings, max_points: Any = None) -> int:
-    """Points of a submap cloud read: ``submap_cloud_points`` unless the request says, at most ``submap_cloud_max_points``."""
-    return checks.integer(s.submap_cloud_points if max_points is None else max_points, "max_points", 1, s.submap_cloud_max_points)

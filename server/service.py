@@ -622,7 +622,7 @@ class Service:
         if submap_id is not None:
             return await self._pipeline(d, localize_in_map, image, intr, [(submap_id, None)], load, depth=depth, **options)
         return await self._pipeline(d, relocalize, image, intr, partial(self.search_in, store), load, k, grid_step=s.search_grid_step_px,
-                                    search_patch=s.search_patch_px, depth=depth, retrieval=retrieval, **options)  # fmt: skip
+                                    search_patch=tuple(s.search_patch_px), depth=depth, retrieval=retrieval, **options)  # fmt: skip
 
     def search_in(self, store: SubmapStore, descriptors: np.ndarray, k: int) -> list[dict]:
         """A site's search from a prep thread, run on a compute thread (FAISS never runs beside ONNX)."""

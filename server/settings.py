@@ -10,16 +10,16 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import Field, SecretStr, model_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 from lcd import maps as lcd_maps
 from lcd import rgbd as lcd_rgbd
 from lcd.bundle import GRAPHS
-from lcd.relocalize import DEFAULT_SCALES, check_scales
+from lcd.relocalize import DEFAULT_SCALES, SEARCH_PATCH_PX, check_scales
 
 DEFAULT_MODEL = Path("models") / "lcd-d256"
 # server/ is mapped to lcd.server, so the repository root is one level above this file's folder.
@@ -155,7 +155,10 @@ class Settings(BaseSettings):
     submap_cloud_points: int = Field(20_000, ge=1, description="points of a submap's cloud read (GET /submaps/{id}/cloud) unless the request says")
     submap_cloud_max_points: int = Field(1_000_000, ge=1, description="the most points a submap cloud read may ask for")
     search_grid_step_px: int = Field(32, ge=1, description="pixels between a search image's grid patches")
-    search_patch_px: int = Field(64, ge=4, description="side in pixels of a search image's grid patches")
+    search_patch_px: list[int] = Field(default_factory=lambda: list(SEARCH_PATCH_PX),
+                                       description="sides in pixels of a search image's grid patches when the request gives none: each side on a grid of "
+                                                   "max(search_grid_step_px, side / 4) px, all in one VLAD (JSON list, or one number; 1-4 sides of at least 4 px). "
+                                                   "Two sides find close-range rooms (0.4-1.4 m) that 64 px misses; see docs/guides/place-recognition.md")
     search_k: int = Field(5, ge=1, description="hits of a submap search unless the request says")
     max_search_k: int = Field(1000, ge=1, description="the most hits a search may ask for")
     # submap index (lcd.server.submaps): exact inner product below the threshold, PCA + IVF from it on
@@ -208,8 +211,16 @@ class Settings(BaseSettings):
     depth_max_grid: int = Field(100, ge=1, description="the largest grid a request may ask for")
     depth_max_samples: int = Field(200_000, ge=1, description="sparse depth samples per request")
 
+    @field_validator("search_patch_px", mode="before")
+    @classmethod
+    def _one_or_more(cls, value: Any) -> Any:
+        return [value] if isinstance(value, (int, str)) and not str(value).strip().startswith("[") else value
+
     @model_validator(mode="after")
     def _check(self) -> "Settings":
+        sides = self.search_patch_px
+        if not 1 <= len(sides) <= 4 or len(set(sides)) != len(sides) or min(sides) < 4 or max(sides) > self.max_patch_px:
+            raise ValueError(f"search_patch_px: 1-4 distinct sides in [4, max_patch_px {self.max_patch_px}], got {sides}")
         for field in ("max_batch_sizes", "chunk_sizes"):
             bad = {k: v for k, v in getattr(self, field).items() if k not in GRAPHS or v < 1}
             if bad:

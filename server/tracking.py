@@ -244,7 +244,7 @@ async def open_session(service: "Service", config: dict) -> TrackSession:
     def reloc(encode, image, intrinsics, depth=None):
         load = store.map_data if depth is None else with_cloud
         return relocalize(encode, spec, image, intrinsics, search, load, k, grid_step=s.search_grid_step_px,
-                          search_patch=s.search_patch_px, depth=depth, retrieval=retrieval, **options)  # fmt: skip
+                          search_patch=tuple(s.search_patch_px), depth=depth, retrieval=retrieval, **options)  # fmt: skip
 
     session = TrackSession(service, None, allowed, config["intrinsics"], store)  # type: ignore[arg-type]
     session.tracker = Tracker(None, reloc, with_cloud, session.nearby, map_cache=service.map_cache)

@@ -9,7 +9,7 @@ import pytest
 
 from lcd.bundle import ModelSpec
 from lcdtest.helpers import fake_encode
-from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_size
+from lcd.describe import check_axes, describe_cloud, describe_grid, describe_image, describe_map, grid_scales, grid_size
 from lcd.patches import CloudPatcher, grid_keypoints, image_patches
 
 SPEC = ModelSpec(descriptor_dim=4)
@@ -105,6 +105,19 @@ class TestDescribeImage:
         image = np.zeros((64, 96, 3), np.uint8)
         d = describe_grid(fake_encode, SPEC, image, 16, 32)
         assert len(d) == grid_size(64, 96, 16, 32) == len(grid_keypoints(64, 96, 16, margin_px=16))
+
+    def test_several_sides_each_on_its_grid(self):
+        image = (np.random.default_rng(2).random((120, 160, 3)) * 255).astype(np.uint8)
+        assert grid_scales(32, 64) == [(64, 32)] and grid_scales(32, (96, 192, 256)) == [(96, 32), (192, 48), (256, 64)]
+        # one set: each side's patches on its own grid; 192 and 256 px do not fit a 160 x 120 photo and are left out
+        d = describe_grid(fake_encode, SPEC, image, 32, (48, 96, 192, 256))
+        parts = [describe_grid(fake_encode, SPEC, image, 32, 48), describe_grid(fake_encode, SPEC, image, 32, 96)]
+        np.testing.assert_allclose(d, np.concatenate(parts), atol=1e-6)
+        assert len(d) == grid_size(120, 160, 32, (48, 96, 192, 256)) == sum(len(p) for p in parts)
+        with pytest.raises(ValueError, match="too small for 192 px"):
+            describe_grid(fake_encode, SPEC, image, 32, (192, 256))
+        with pytest.raises(ValueError, match="at least one side"):
+            grid_scales(32, ())
 
     def test_exception(self):
         image = np.zeros((8, 8, 3), np.uint8)

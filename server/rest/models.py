@@ -221,8 +221,8 @@ class SearchRequest(Request):
     files: ClassVar[tuple[str, ...]] = ("image",)
     image: ArrayOrFile = Field(description="(H, W, 3) uint8 RGB, or a PNG / JPEG file part")
     k: int | None = Field(None, description="hits (default 5)")
-    patch_size: int | None = Field(None, description="pixels of the grid patches (default 64)")
-    grid_step: int | None = Field(None, description="pixels between grid keypoints (default 32)")
+    patch_size: int | None = Field(None, description="pixels of the grid patches, one side on grid_step (default: the server's sides, 96, 192 and 256, each on its own grid)")
+    grid_step: int | None = Field(None, description="pixels between grid keypoints (default 32; a default side of s px uses max(grid_step, s / 4))")
 
 
 class SearchHit(Reply):

@@ -12,7 +12,8 @@ from lcd.geometry import transform
 from lcd.registration import make_fragments, relative_pose, select_keypoints
 from lcd.scans import open_scan
 from lcd.evaluation.registration import evaluate_pair, evaluate_registration, fpfh_describer, fragment_pairs, lcd_describer, table
-from lcd.evaluation.common import DEFAULT_BASELINE, EvalError, write_json
+from lcd.evaluation.common import DEFAULT_BASELINE, EvalError, load_encoders, write_json
+from lcd.patches import CloudPatcher
 
 PNG = b"\x89PNG\r\n\x1a\n"
 # 4 fragments of 5 frames (every 2nd fused) and 150 keypoints each keep the LCD encoder's work at 600 patches
@@ -106,6 +107,20 @@ class TestDescribers:
         np.testing.assert_allclose(np.linalg.norm(z, axis=1), 1.0, atol=1e-4)
         h = fpfh_describer()(f, kp)
         assert h.shape == (20, 33) and (h >= 0).all()
+
+    def test_world_axes(self, fragments):
+        # world axes: each patch cut in the world's axes as seen from the fragment, the same cut as CloudPatcher with that rotation
+        f = fragments[1]
+        kp = select_keypoints(f, 20, np.random.default_rng(0))
+        world = lcd_describer(DEFAULT_BASELINE, axes="world")(f, kp)
+        enc = load_encoders(DEFAULT_BASELINE)
+        patches, valid = CloudPatcher(f.cloud).patches(f.points[kp], np.random.default_rng([0, f.index]), axes=f.pose[:3, :3].T)
+        expected = enc.points(patches)
+        expected[~valid] = 0.0
+        np.testing.assert_allclose(world, expected, atol=1e-5)
+        assert not np.allclose(world, lcd_describer(DEFAULT_BASELINE)(f, kp), atol=1e-3)  # the fragment's own axes differ
+        with pytest.raises(EvalError, match="patch axes"):
+            lcd_describer(DEFAULT_BASELINE, axes="gravity")
 
 
 class TestCli:

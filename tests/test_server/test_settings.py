@@ -64,6 +64,16 @@ class TestSettings:
             with pytest.raises(ValidationError, match="localize_scales"):
                 Settings()
 
+    def test_search_patch_sides(self, monkeypatch):
+        assert Settings().search_patch_px == [96, 192, 256]
+        for value, sides in (("64", [64]), ("[64]", [64]), ("[96, 192]", [96, 192])):  # one number, as before, or a list
+            monkeypatch.setenv("LCD_SEARCH_PATCH_PX", value)
+            assert Settings().search_patch_px == sides
+        for bad in ("[]", "[96, 96]", "[2]", "[8, 16, 32, 64, 128]", "[8192]"):
+            monkeypatch.setenv("LCD_SEARCH_PATCH_PX", bad)
+            with pytest.raises(ValidationError, match="search_patch_px"):
+                Settings()
+
     def test_unknown_setting_is_refused(self):
         with pytest.raises(ValidationError):
             Settings(max_batch=3)
