@@ -59,3 +59,8 @@ def search(s: Settings, k: Any = None, patch_size: Any = None, grid_step: Any = 
     sides = tuple(s.search_patch_px) if patch_size is None else checks.integer(patch_size, "patch_size", 1, s.max_patch_px)
     return (checks.integer(s.search_k if k is None else k, "k", 1, s.max_search_k), sides,
             checks.integer(s.search_grid_step_px if grid_step is None else grid_step, "grid_step", 1, s.max_patch_px))  # fmt: skip
+
+
+def cloud_points(s: Settings, max_points: Any = None) -> int:
+    """Points of a submap cloud read: ``submap_cloud_points`` unless the request says, at most ``submap_cloud_max_points``."""
+    return checks.integer(s.submap_cloud_points if max_points is None else max_points, "max_points", 1, s.submap_cloud_max_points)
