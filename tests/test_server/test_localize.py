@@ -215,7 +215,7 @@ BAD_REST = [
     ("unknown submap", {"json": body(submap_id="no-such-map")}, 404, "no-such-map"),
     ("bad submap id", {"json": body(submap_id="../etc")}, 400, "submap id"),
     ("submap and cloud", {"json": body(cloud=enc(CLOUD))}, 400, "at most one of submap_id or cloud"),
-    ("retrieval on an image too small for its grid", {"json": body(submap_id=None)}, 400, "too small for 64 px patches"),
+    ("retrieval on an image too small for its grid", {"json": body(submap_id=None)}, 400, "too small for 96 px patches"),
     ("features with a cloud", {"json": body(submap_id=None, cloud=enc(CLOUD), method="features")}, 400, "a cloud has no keyframe features"),
     ("unknown method", {"json": body(method="sift")}, 400, "method"),
     ("candidates with a submap", {"json": body(candidates=2)}, 400, "candidates go with retrieval"),
@@ -255,7 +255,7 @@ class TestLocalizeBadInput:
         "fields,code,phrase",
         [
             ({"submap_id": "no-such-map"}, grpc.StatusCode.NOT_FOUND, "no-such-map"),
-            ({}, grpc.StatusCode.INVALID_ARGUMENT, "too small for 64 px patches"),
+            ({}, grpc.StatusCode.INVALID_ARGUMENT, "too small for 96 px patches"),
             ({"submap_id": SUBMAP, "intrinsics": None}, grpc.StatusCode.INVALID_ARGUMENT, "intrinsics"),
             ({"submap_id": SUBMAP, "intrinsics": lcd_pb2.Intrinsics(fx=-1, fy=50, cx=31.5, cy=23.5)}, grpc.StatusCode.INVALID_ARGUMENT, "fx, fy > 0"),
             ({"submap_id": SUBMAP, "image_array": None}, grpc.StatusCode.INVALID_ARGUMENT, "needs image or image_array"),
